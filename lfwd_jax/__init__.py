@@ -1,0 +1,30 @@
+"""lfwd_jax: a differentiable JAX simulator of the dynamic load plate test with the Light Falling Weight
+Device (LFWD), after C. Adam and D. Adam, with Wolf's cone soil model, the saw-tooth loading/unloading
+stiffness and the near-field spring.
+
+>>> import lfwd_jax as lf
+>>> res = lf.simulate(lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=8e7))
+>>> print(res.summary())  # doctest: +SKIP
+"""
+import jax as _jax
+
+_jax.config.update("jax_enable_x64", True)  # float64 throughout the simulator
+
+from .api import check_inputs, run, simulate  # noqa: E402
+from .device import STANDARD_DEVICE, Device  # noqa: E402
+from .errors import LFWDError, ParameterError, ScenarioError  # noqa: E402
+from .evaluate import EVALUATION_KEYS, evaluate_drops, evd  # noqa: E402
+from .result import Result  # noqa: E402
+from .scenario import Scenario, from_dict, load  # noqa: E402
+from .soil import SOIL_MODELS, Cone, Lumped, NearField, Rigid, SawTooth, SawToothNearField, SoilCoefficients  # noqa: E402
+from .solver import SERIES, Options  # noqa: E402
+from .system import System, assemble  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Cone", "Device", "EVALUATION_KEYS", "LFWDError", "Lumped", "NearField", "Options", "ParameterError", "Result",
+    "Rigid", "SERIES", "SOIL_MODELS", "STANDARD_DEVICE", "SawTooth", "SawToothNearField", "Scenario", "ScenarioError",
+    "SoilCoefficients", "System", "assemble", "check_inputs", "evaluate_drops", "evd", "from_dict", "load", "run",
+    "simulate",
+]

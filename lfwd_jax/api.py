@@ -1,0 +1,68 @@
+"""What users call: ``simulate`` (validated, returns a Result) and ``run`` (pure, for jit/vmap/grad)."""
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import numpy as np
+
+from .device import Device
+from .errors import ParameterError
+from .evaluate import evaluate_drops
+from .soil import SOIL_MODELS
+from .solver import SERIES, Options, check_resolution, simulate_system
+from .system import assemble
+
+
+def _soil_types():
+    return tuple(SOIL_MODELS.values())
+
+
+@partial(jax.jit, static_argnames=("keep",))
+def run(device: Device, soil, options: Options, keep: tuple = SERIES):
+    """Pure, differentiable simulation: ``(series, evaluation)`` as dicts of (drops, ...) arrays.
+
+    No validation beyond what the pytrees did when they were built; use :func:`simulate` for checked input.
+    Works under ``jax.vmap`` over batched Device/soil leaves and under ``jax.grad``/``jax.jacfwd``.
+    """
+    system = assemble(device, soil.coefficients(device.plate_radius))
+    need = tuple(dict.fromkeys(tuple(keep) + ("zp", "vp", "ap", "Fb", "dFb", "Fs", "contact", "event")))
+    series, info = simulate_system(system, options, keep=need)
+    evaluation = evaluate_drops(series, info, options.dt, device.plate_radius)
+    return {k: series[k] for k in keep}, evaluation
+
+
+def check_inputs(device: Device, soil, options: Options) -> None:
+    """The checks that need concrete numbers: types, and dt against the stiffest mode (ParameterError)."""
+    if not isinstance(device, Device):
+        raise ParameterError("device", f"must be a lfwd_jax.Device, got {type(device).__name__}")
+    if not isinstance(soil, _soil_types()):
+        names = ", ".join(SOIL_MODELS)
+        raise ParameterError("soil", f"must be one of the soil models ({names}), got {type(soil).__name__}")
+    if not isinstance(options, Options):
+        raise ParameterError("simulation", f"must be lfwd_jax.Options, got {type(options).__name__}")
+    check_resolution(assemble(device, soil.coefficients(device.plate_radius)), options)
+
+
+def simulate(soil, device: Device | None = None, options: Options | None = None, **option_overrides):
+    """Simulate the load plate test and return a :class:`~lfwd_jax.result.Result`.
+
+    >>> import lfwd_jax as lf
+    >>> res = lf.simulate(lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=8e7), drops=6)
+    >>> round(float(res.evaluation["s_max_mm"][0]), 3) > 0
+    True
+
+    ``option_overrides`` (dt, duration, drops, switching, smooth_width, catch) update ``options``.
+    Raises ParameterError for input out of range, including a dt too coarse for the stiffest mode.
+    """
+    from .result import Result
+
+    device = Device() if device is None else device
+    options = Options() if options is None else options
+    if option_overrides:
+        options = options.replace(**option_overrides)
+    check_inputs(device, soil, options)
+    series, evaluation = run(device, soil, options)
+    series = {k: np.asarray(v) for k, v in series.items()}
+    evaluation = {k: np.asarray(v) for k, v in evaluation.items()}
+    return Result(device=device, soil=soil, options=options, series=series, evaluation=evaluation)

@@ -1,0 +1,91 @@
+"""Command line: ``lfwd simulate SCENARIO.toml -o OUT.csv [--json SUMMARY.json] [--plot FIG.png]``.
+
+A thin shell over the Python API. Bad input prints one line ``lfwd: error: <field>: <problem>`` to stderr
+and exits with status 2, without a traceback and without writing any output file.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import LFWDError, ParameterError
+
+EXIT_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage block
+        sys.stderr.write(f"lfwd: error: {message} (see lfwd --help)\n")
+        raise SystemExit(EXIT_INPUT)
+
+
+def _check_output(option: str, path: str | None, suffixes: tuple) -> None:
+    if path is None:
+        return
+    p = Path(path)
+    if p.suffix.lower() not in suffixes:
+        raise ParameterError(option, f"must end in {' or '.join(suffixes)}, got {path!r}")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ParameterError(option, f"directory does not exist: {parent}")
+    if p.is_dir():
+        raise ParameterError(option, f"is a directory: {path}")
+
+
+def cmd_simulate(args) -> int:
+    from . import scenario as sc
+    from ._io import commit_outputs
+
+    _check_output("-o/--output", args.output, (".csv",))
+    _check_output("--json", args.json, (".json",))
+    _check_output("--plot", args.plot, (".png", ".pdf", ".svg"))
+    scen = sc.load(args.scenario)
+    result = scen.simulate()
+    writers = [(args.output, result.to_csv)]
+    if args.json:
+        writers.append((args.json, lambda p: p.write_text(json.dumps(result.summary_dict(), indent=2) + "\n")))
+    if args.plot:
+        from .plotting import plot_result
+
+        fig = plot_result(result)
+        fmt = Path(args.plot).suffix.lstrip(".").lower()
+        writers.append((args.plot, lambda p: fig.savefig(p, dpi=130, bbox_inches="tight", format=fmt)))
+    commit_outputs(writers)
+    if not args.quiet:
+        print(result.summary())
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="lfwd", description="Simulate the dynamic load plate test (Light Falling Weight Device).")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser)
+    s = sub.add_parser("simulate", help="simulate a scenario (TOML, SI units) and write the time series as CSV")
+    s.add_argument("scenario", help="scenario TOML file")
+    s.add_argument("-o", "--output", required=True, help="output CSV of the time series")
+    s.add_argument("--json", help="write the evaluation summary as JSON")
+    s.add_argument("--plot", help="write a figure (.png, .pdf or .svg)")
+    s.add_argument("-q", "--quiet", action="store_true", help="do not print the summary table")
+    s.set_defaults(func=cmd_simulate)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_INPUT
+    try:
+        return args.func(args)
+    except LFWDError as e:
+        sys.stderr.write(f"lfwd: error: {e}\n")
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        sys.stderr.write("lfwd: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,76 @@
+"""Evaluation of a drop as the device reports it: s_max, Evd, s/v, contact duration, peak forces.
+
+Peaks are refined inside the step with the cubic Hermite interpolant of the sampled value and its rate
+(zp with vp, vp with ap, Fb with dFb/dt), so they do not suffer the O(dt^2) error of a grid maximum.
+All functions are jax-traceable (vmap, grad).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .constants import EVD_FACTOR, EVD_STRESS
+
+#: Keys of the per-drop evaluation, with units in the names.
+EVALUATION_KEYS = (
+    "s_max_mm",
+    "Evd_MN_m2",
+    "s_over_v_ms",
+    "plate_velocity_max_m_s",
+    "buffer_force_max_N",
+    "soil_force_max_N",
+    "plate_acceleration_max_m_s2",
+    "contact_duration_s",
+    "n_uplifts",
+    "permanent_set_mm",
+)
+
+
+def refined_max(x, dx, dt, valid=None):
+    """Maximum of a sampled function from its samples x and rates dx (last axis is time), step dt [s].
+
+    Inside each step where dx turns from positive to non-positive, the maximum of the cubic Hermite
+    interpolant is used. ``valid`` (same shape as x[..., 1:]) masks steps where the rate jumps.
+    """
+    x0, x1 = x[..., :-1], x[..., 1:]
+    d0, d1 = dx[..., :-1] * dt, dx[..., 1:] * dt
+    turning = (d0 > 0) & (d1 <= 0)
+    if valid is not None:
+        turning = turning & valid
+    den = jnp.where(turning, d0 - d1, 1.0)
+    th = jnp.clip(jnp.where(turning, d0 / den, 0.5), 0.0, 1.0)
+    for _ in range(3):  # Newton on p'(theta) = 0
+        t2 = th * th
+        dp = (6 * t2 - 6 * th) * (x0 - x1) + (3 * t2 - 4 * th + 1) * d0 + (3 * t2 - 2 * th) * d1
+        ddp = (12 * th - 6) * (x0 - x1) + (6 * th - 4) * d0 + (6 * th - 2) * d1
+        step = dp / jnp.where(ddp < 0, ddp, -1.0)
+        th = jnp.clip(th - jnp.where(turning & (ddp < 0), step, 0.0), 0.0, 1.0)
+    t2, t3 = th * th, th * th * th
+    p = (2 * t3 - 3 * t2 + 1) * x0 + (t3 - 2 * t2 + th) * d0 + (3 * t2 - 2 * t3) * x1 + (t3 - t2) * d1
+    interior = jnp.where(turning, p, -jnp.inf)
+    return jnp.maximum(jnp.max(x, axis=-1), jnp.max(interior, axis=-1))
+
+
+def evd(s_max, plate_radius, stress=EVD_STRESS):
+    """Dynamic deformation modulus Evd [Pa] = 1.5 r sigma / s_max (sigma = 0.1 MN/m^2 by the standard)."""
+    return EVD_FACTOR * plate_radius * stress / s_max
+
+
+def evaluate_drops(series, info, dt, plate_radius):
+    """Per-drop evaluation from the series of :func:`lfwd_jax.solver.simulate_system` (leading axis: drop)."""
+    steady = series["event"][..., 1:] == 0  # steps without a switch: rates are continuous there
+    s_max = refined_max(series["zp"], series["vp"], dt)
+    v_max = refined_max(series["vp"], series["ap"], dt, valid=steady)
+    in_contact = (series["contact"][..., 1:] > 0.5) & (series["contact"][..., :-1] > 0.5)
+    Fb_max = refined_max(series["Fb"], series["dFb"], dt, valid=steady & in_contact)
+    return {
+        "s_max_mm": s_max * 1e3,
+        "Evd_MN_m2": evd(s_max, plate_radius) / 1e6,
+        "s_over_v_ms": s_max / v_max * 1e3,
+        "plate_velocity_max_m_s": v_max,
+        "buffer_force_max_N": Fb_max,
+        "soil_force_max_N": jnp.max(series["Fs"], axis=-1),
+        "plate_acceleration_max_m_s2": jnp.max(series["ap"], axis=-1),
+        "contact_duration_s": info["t_first_uplift"],
+        "n_uplifts": info["n_uplifts"],
+        "permanent_set_mm": info["permanent_set"] * 1e3,
+    }

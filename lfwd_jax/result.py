@@ -1,0 +1,155 @@
+"""The result of a simulation: time series and evaluation per drop, with summary, export and plots."""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+
+import numpy as np
+
+from ._io import atomic_path, write_text
+from .evaluate import EVALUATION_KEYS, evd
+
+#: CSV columns after time_s: (column name, function of the series of one drop).
+CSV_COLUMNS = (
+    ("plate_displacement_m", lambda s: s["zp"]),
+    ("plate_velocity_m_s", lambda s: s["vp"]),
+    ("plate_acceleration_m_s2", lambda s: s["ap"]),
+    ("weight_displacement_m", lambda s: s["z0"]),
+    ("weight_velocity_m_s", lambda s: s["v0"]),
+    ("node_displacement_m", lambda s: s["zn"]),
+    ("buffer_force_N", lambda s: s["Fb"]),
+    ("soil_force_N", lambda s: s["Fs"]),
+    ("in_contact", lambda s: s["contact"]),
+    ("loading_branch", lambda s: 1.0 - s["branch"]),  # 1 on the loading branch, 0 unloading
+    ("plastic_offset_m", lambda s: s["zpl"]),
+)
+
+#: Keys of the JSON summary (first drop, and each entry of "drops").
+SUMMARY_KEYS = ("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N", "contact_duration_s")
+
+
+def _num(x):
+    """A JSON-safe float: None for nan/inf."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+@dataclasses.dataclass(frozen=True)
+class Result:
+    """What :func:`lfwd_jax.simulate` returns.
+
+    series: dict of (drops, n_steps + 1) numpy arrays (SI units; z positive downward; displacements from
+    the plate's rest position at the start of each drop; time from each drop's first impact).
+    evaluation: dict of (drops,) arrays, keys in ``lfwd_jax.evaluate.EVALUATION_KEYS``.
+    """
+
+    device: object
+    soil: object
+    options: object
+    series: dict
+    evaluation: dict
+
+    @property
+    def time(self) -> np.ndarray:
+        """Sample times [s] of one drop, from its first impact."""
+        return np.arange(self.options.n_steps + 1) * self.options.dt
+
+    @property
+    def drops(self) -> int:
+        return self.options.drops
+
+    def drop(self, i: int) -> dict:
+        """The evaluation of drop ``i`` as a dict of floats."""
+        return {k: float(self.evaluation[k][i]) for k in EVALUATION_KEYS}
+
+    def test_evaluation(self, preload: int = 3, measuring: int = 3):
+        """Device-style result of the standard sequence: Evd from the mean s_max of the measuring drops.
+
+        Returns None when the run has fewer than ``preload + measuring`` drops.
+        """
+        if self.drops < preload + measuring:
+            return None
+        s = self.evaluation["s_max_mm"][preload : preload + measuring]
+        s_mean = float(np.mean(s))
+        sv = float(np.mean(self.evaluation["s_over_v_ms"][preload : preload + measuring]))
+        return {
+            "preload_drops": preload,
+            "measuring_drops": measuring,
+            "s_mean_mm": s_mean,
+            "Evd_MN_m2": float(evd(s_mean * 1e-3, float(self.device.plate_radius))) / 1e6,
+            "s_over_v_ms": sv,
+        }
+
+    def summary_dict(self) -> dict:
+        """The JSON summary: the first drop's figures at top level and a "drops" list."""
+        drops = [{k: _num(self.evaluation[k][i]) for k in EVALUATION_KEYS} for i in range(self.drops)]
+        out = {k: drops[0][k] for k in SUMMARY_KEYS}
+        out["drops"] = drops
+        test = self.test_evaluation()
+        if test is not None:
+            out["test"] = test
+        out["soil_model"] = self.soil.name
+        out["dt_s"] = self.options.dt
+        out["duration_s"] = self.options.duration
+        out["switching"] = self.options.switching
+        return out
+
+    def summary(self) -> str:
+        """A readable table of the evaluation per drop."""
+        head = f"{'drop':>4} {'s_max [mm]':>11} {'Evd [MN/m2]':>12} {'s/v [ms]':>9} {'Fb_max [kN]':>12} {'contact [ms]':>13} {'set [mm]':>9}"
+        lines = [f"lfwd_jax result: soil {self.soil.name}, {self.drops} drop(s), dt = {self.options.dt:g} s", head]
+        for i in range(self.drops):
+            e = self.drop(i)
+            lines.append(
+                f"{i + 1:>4} {e['s_max_mm']:>11.4f} {e['Evd_MN_m2']:>12.2f} {e['s_over_v_ms']:>9.3f} "
+                f"{e['buffer_force_max_N'] / 1e3:>12.3f} {e['contact_duration_s'] * 1e3:>13.3f} {e['permanent_set_mm']:>9.4f}"
+            )
+        test = self.test_evaluation()
+        if test is not None:
+            lines.append(
+                f"test ({test['preload_drops']} + {test['measuring_drops']} drops): s = {test['s_mean_mm']:.4f} mm, "
+                f"Evd = {test['Evd_MN_m2']:.2f} MN/m2, s/v = {test['s_over_v_ms']:.3f} ms"
+            )
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:  # notebooks show the summary
+        return self.summary()
+
+    def table(self) -> tuple[list[str], np.ndarray]:
+        """(column names, rows) of the CSV export; a ``drop`` column leads when drops > 1."""
+        names = ["time_s"] + [c[0] for c in CSV_COLUMNS]
+        t = self.time
+        blocks = []
+        for i in range(self.drops):
+            one = {k: v[i] for k, v in self.series.items()}
+            cols = [t] + [f(one) for _, f in CSV_COLUMNS]
+            block = np.column_stack(cols)
+            if self.drops > 1:
+                block = np.column_stack([np.full(len(t), i + 1), block])
+            blocks.append(block)
+        if self.drops > 1:
+            names = ["drop"] + names
+        return names, np.vstack(blocks)
+
+    def to_csv(self, path) -> None:
+        """Write the time series (atomically)."""
+        names, rows = self.table()
+        int_cols = {"drop", "in_contact", "loading_branch"} if self.options.switching == "masked" else {"drop"}
+        with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(names)
+            fmt = [(lambda v: str(int(round(v)))) if n in int_cols else (lambda v: repr(float(v))) for n in names]
+            for row in rows:
+                w.writerow([f(v) for f, v in zip(fmt, row)])
+
+    def to_json(self, path) -> None:
+        """Write :meth:`summary_dict` (atomically)."""
+        write_text(path, json.dumps(self.summary_dict(), indent=2) + "\n")
+
+    def plot(self, path=None, drop: int = 0):
+        """Waveforms and the soil's force-displacement loop; saved to ``path`` if given. Returns the figure."""
+        from .plotting import plot_result
+
+        return plot_result(self, path=path, drop=drop)

@@ -1,0 +1,526 @@
+"""How the piecewise-linear system is solved: one jitted fixed-step ``lax.scan`` per drop, float64.
+
+Exact propagators. Each of the four linear modes (contact/flight x loading/unloading) has an exact
+discrete propagator y(t + dt) = Phi y(t) on the augmented state y = [z0, v0, zp, vp, zn, 1, zpl] (gravity and
+the plastic offset ride along as constant entries). Phi is computed once per run, outside the scan, by
+scaling and squaring a Taylor series (fixed cost, so it vmaps). Inside the scan a step is elementwise
+arithmetic on scalars: the coefficients of the mode in force are selected with ``jnp.where`` and applied.
+Between switches the solution is therefore exact at any dt; all error comes from where a switch falls.
+
+Switching (``switching="masked"``). After the step is taken in the current mode, the four switching
+functions are evaluated at both ends with their rates: the buffer force (zero-force uplift, eq 16), the
+precompression stop (eq 17), the gap between weight and top plate (re-contact) and the node velocity
+(saw-tooth reversal, eqs 5-7). The earliest crossing is located inside the step, at the fraction theta of
+the step, as the root of the cubic Hermite interpolant of its switching function. The new mode is chosen
+with ``jnp.where`` and the step is corrected for the part (1 - theta) dt it spent in the wrong mode:
+- uplift (zero force or stop) and re-contact: the buffer-force impulse over (1 - theta) dt that the wrong
+  mode applied (or omitted) is removed (or added) from the weight's and plate's velocities, with its first
+  moment from their displacements. Where the force jumps (re-contact, the stop of eq 17) this carries the
+  event-time term of the gradient that plain masking drops (MODEL_NOTES item 8).
+- reversal: the plastic offset is set with the node position interpolated at theta, so eq (5) holds at the
+  located reversal, not at the end of the step.
+The remaining error is second order in dt at each event (docs/accuracy.md shows how it falls with dt).
+
+Smooth switching (``switching="smooth"``). The contact state is a weight w in [0, 1]; each step blends the
+contact and flight propagators, and w is updated with logistic weights of width ``smooth_width`` seconds
+(converted to each switching function through its rate). It tends to unlocated masking as the width
+goes to 0. Saw-tooth reversals, where the force is continuous, are handled as in masked mode.
+
+No Python loop runs over time steps and no host callback runs inside the scan, so ``jit``, ``vmap``,
+``grad`` and ``jacfwd`` apply to :func:`simulate_system` and to everything built on it.
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import lru_cache
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import check, pytree_dataclass, static_field
+from .errors import ParameterError
+from .system import N_AUG, N_STATE, System, mode_matrix, node_acceleration, reversal_offset, vector_field
+
+SWITCHING = ("masked", "smooth")
+
+#: Round-off tolerance [m] on the gap between weight and top plate before a re-contact is declared.
+GAP_TOL = 1e-13
+
+#: Event codes of the ``event`` series (0 = no event in the step ending at that sample).
+EVENTS = ("none", "uplift_force", "uplift_stop", "recontact", "reversal")
+
+#: Layout of the record packed at each grid point: the carried state, then what is observed there.
+CARRY_KEYS = ("z0", "v0", "zp", "vp", "zn", "one", "zpl", "contact", "branch", "delta", "nsep", "t_sep")
+OBS_KEYS = ("a0", "ap", "vn", "Fb", "dFb", "Fs", "event")
+RECORD = CARRY_KEYS + OBS_KEYS
+
+#: Everything a run can record at each grid point (see :func:`simulate_system`).
+SERIES = ("z0", "v0", "zp", "vp", "zn", "a0", "ap", "vn", "Fb", "dFb", "Fs", "contact", "branch", "zpl", "event")
+
+
+@pytree_dataclass
+class Options:
+    """How to solve (all static: they fix array shapes and the compiled program).
+
+    dt [s]: fixed step (default 1e-5 s; docs/accuracy.md shows the error against dt).
+    duration [s]: length of each drop's record after its first impact.
+    drops: number of drops in a row; the soil's plastic state carries from drop to drop.
+    switching: "masked" (exact branch choice, switches located inside the step) or "smooth".
+    smooth_width [s]: width of the logistic switch in "smooth" mode (default 2 dt).
+    catch: catch the weight after its first rebound (no re-contact), as operators do.
+    squarings: scaling-and-squaring depth of the propagators (handles stiff near-field nodes).
+    """
+
+    dt: float = static_field(default=1e-5)
+    duration: float = static_field(default=0.06)
+    drops: int = static_field(default=1)
+    switching: str = static_field(default="masked")
+    smooth_width: float | None = static_field(default=None)
+    catch: bool = static_field(default=False)
+    squarings: int = static_field(default=12)
+
+    def __post_init__(self):
+        check("simulation.dt", self.dt, gt=0, le=1e-3, unit="s")
+        check("simulation.duration", self.duration, gt=0, le=10.0, unit="s")
+        if isinstance(self.drops, bool) or not isinstance(self.drops, (int, np.integer)) or not 1 <= self.drops <= 1000:
+            raise ParameterError("simulation.drops", f"must be an integer in [1, 1000], got {self.drops!r}")
+        if self.switching not in SWITCHING:
+            raise ParameterError("simulation.switching", f"must be one of {', '.join(SWITCHING)}, got {self.switching!r}")
+        if self.smooth_width is not None:
+            check("simulation.smooth_width", self.smooth_width, gt=0, le=1e-2, unit="s")
+        if not isinstance(self.catch, (bool, np.bool_)):
+            raise ParameterError("simulation.catch", f"must be true or false, got {self.catch!r}")
+        if isinstance(self.squarings, bool) or not isinstance(self.squarings, int) or not 0 <= self.squarings <= 40:
+            raise ParameterError("simulation.squarings", f"must be an integer in [0, 40], got {self.squarings!r}")
+        if self.duration / self.dt > 5e6:
+            raise ParameterError("simulation.duration", f"duration / dt must be <= 5e6 steps, got {self.duration / self.dt:.3g}")
+        if self.duration / self.dt < 10:
+            raise ParameterError("simulation.dt", f"must be <= duration / 10 = {self.duration / 10:g} s, got {self.dt:g}")
+
+    @property
+    def n_steps(self) -> int:
+        """Steps per drop, round(duration / dt)."""
+        return int(round(self.duration / self.dt))
+
+    @property
+    def width(self) -> float:
+        """The smooth-switching width [s]."""
+        return self.smooth_width if self.smooth_width is not None else 2.0 * self.dt
+
+    def replace(self, **changes) -> "Options":
+        return dataclasses.replace(self, **changes)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# propagators (once per run)
+
+TAYLOR_ORDER = 12
+
+
+def expm_fixed(Abar, h, squarings: int):
+    """exp(Abar h) by a Taylor series of order 12 at h / 2^squarings, then squaring (fixed cost)."""
+    X = Abar * (h / 2.0**squarings)
+    eye = jnp.eye(Abar.shape[-1], dtype=X.dtype)
+    P = eye
+    for kk in range(TAYLOR_ORDER, 0, -1):  # Horner: I + X (I + X/2 (I + X/3 (...)))
+        P = eye + (X @ P) / kk
+    for _ in range(squarings):
+        P = P @ P
+    return P
+
+
+def _modes():
+    return ((0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0))  # (contact, branch), index 2 contact + branch
+
+
+def propagators(system: System, options: Options):
+    """Phi for the four modes, as a (4, 5, 7) array (the rows of the constant and zpl are trivial)."""
+    return jnp.stack(
+        [expm_fixed(mode_matrix(system, c, b), options.dt, options.squarings)[:N_STATE] for c, b in _modes()]
+    )
+
+
+def _pattern(system: System) -> np.ndarray:
+    """Static (5, 7) mask of the propagator entries that can be nonzero in any mode, for this model type."""
+    return _pattern_for(system.nearfield, system.rigid)
+
+
+@lru_cache(maxsize=None)
+def _pattern_for(nearfield: bool, rigid: bool) -> np.ndarray:
+    with jax.ensure_compile_time_eval():
+        return _reachable(nearfield, rigid)
+
+
+def _reachable(nearfield: bool, rigid: bool) -> np.ndarray:
+    probe = System(
+        m=10.0, M=20.0, k=3e5, c=100.0, z0pre=0.001, v1=3.0, K_l=2e7, K_u=3e7, C_l=3e4, C_u=4e4, K_p=5e7,
+        nearfield=nearfield, rigid=rigid,
+    )
+    reach = np.zeros((N_STATE, N_AUG), bool)
+    for c, b in _modes():
+        A = np.abs(np.asarray(mode_matrix(probe, c, b))) > 0
+        R = np.eye(N_AUG, dtype=bool) | A
+        for _ in range(N_AUG):
+            R = R | ((R.astype(int) @ A.astype(int)) > 0)
+        reach |= R[:N_STATE]
+    return reach
+
+
+def _coefficients(tables, pattern, contact, branch):
+    """Entries of Phi for the mode (contact, branch), selected elementwise (no gather)."""
+    out = {}
+    for i in range(N_STATE):
+        for j in range(N_AUG):
+            if pattern[i, j]:
+                t = tables[:, i, j]
+                flight = jnp.where(branch > 0.5, t[1], t[0])
+                cont = jnp.where(branch > 0.5, t[3], t[2])
+                out[i, j] = jnp.where(contact > 0.5, cont, flight)
+    return out
+
+
+def _propagate(coef, pattern, y):
+    """y -> Phi y with the selected coefficients (y is a tuple of 7 scalars)."""
+    new = []
+    for i in range(N_STATE):
+        acc = 0.0
+        for j in range(N_AUG):
+            if pattern[i, j]:
+                acc = acc + coef[i, j] * y[j]
+        new.append(acc)
+    return tuple(new) + tuple(y[N_STATE:])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# switching
+
+
+def hermite_root(s0, d0, s1, d1, iterations: int = 3):
+    """Root theta in [0, 1] of the cubic Hermite interpolant with s(0) = s0 >= 0 > s1 = s(1), slopes d0, d1
+    (per unit theta). Safeguarded Newton from the secant estimate; differentiable in all four inputs."""
+    den = jnp.where(s0 - s1 > 0, s0 - s1, 1.0)
+    th = jnp.clip(s0 / den, 0.0, 1.0)
+    lo, hi = jnp.zeros_like(th), jnp.ones_like(th)
+    for _ in range(iterations):
+        t2 = th * th
+        t3 = t2 * th
+        p = (2 * t3 - 3 * t2 + 1) * s0 + (t3 - 2 * t2 + th) * d0 + (3 * t2 - 2 * t3) * s1 + (t3 - t2) * d1
+        dp = (6 * t2 - 6 * th) * (s0 - s1) + (3 * t2 - 4 * th + 1) * d0 + (3 * t2 - 2 * th) * d1
+        lo = jnp.where(p > 0, th, lo)
+        hi = jnp.where(p > 0, hi, th)
+        newton = th - p / jnp.where(dp < 0, dp, -1.0)
+        ok = (dp < 0) & (newton >= lo) & (newton <= hi)
+        th = jnp.where(ok, newton, 0.5 * (lo + hi))
+    return th
+
+
+def hermite_value(theta, s0, d0, s1, d1):
+    """Cubic Hermite interpolant at theta (slopes per unit theta)."""
+    t2 = theta * theta
+    t3 = t2 * theta
+    return (2 * t3 - 3 * t2 + 1) * s0 + (t3 - 2 * t2 + theta) * d0 + (3 * t2 - 2 * t3) * s1 + (t3 - t2) * d1
+
+
+def hermite_tail_moments(theta, s0, d0, s1, d1):
+    """Integrals over [theta, 1] of the Hermite cubic p: (int p, int p (1 - tau)), in units of the step."""
+
+    def prim(t):  # antiderivatives of p and of p (1 - t), basis by basis
+        t2, t3, t4, t5 = t * t, t**3, t**4, t**5
+        P = [t4 / 2 - t3 + t, t4 / 4 - 2 * t3 / 3 + t2 / 2, t3 - t4 / 2, t4 / 4 - t3 / 3]
+        # int h(t)(1 - t) = int h - int t h
+        Q = [
+            P[0] - (2 * t5 / 5 - 3 * t4 / 4 + t2 / 2),
+            P[1] - (t5 / 5 - t4 / 2 + t3 / 3),
+            P[2] - (3 * t4 / 4 - 2 * t5 / 5),
+            P[3] - (t5 / 5 - t4 / 4),
+        ]
+        return P, Q
+
+    P1, Q1 = prim(1.0)
+    Pt, Qt = prim(theta)
+    coeffs = (s0, d0, s1, d1)
+    i1 = sum(cf * (a - b) for cf, a, b in zip(coeffs, P1, Pt))
+    i2 = sum(cf * (a - b) for cf, a, b in zip(coeffs, Q1, Qt))
+    return i1, i2
+
+
+def _relax(s: System, delta, tau):
+    """Buffer compression after tau [s] of free relaxation, k e + c de/dt = 0, down to the stop z0pre."""
+    c_safe = jnp.where(s.c > 0, s.c, 1.0)
+    decay = jnp.where(s.c > 0, jnp.exp(-s.k * tau / c_safe), 0.0)
+    return jnp.maximum(s.z0pre, delta * decay)
+
+
+def _relax_rate(s: System, delta):
+    c_safe = jnp.where(s.c > 0, s.c, 1.0)
+    return jnp.where(delta > s.z0pre, -s.k / c_safe * delta, 0.0)
+
+
+def _rates(s: System, y, contact, branch):
+    """Vector field at y plus the quantities the switching functions need."""
+    z0, v0, zp, vp, zn, _, zpl = y
+    d = vector_field(s, z0, v0, zp, vp, zn, zpl, contact, branch)
+    d["an"] = node_acceleration(s, vp, d["dzn"], d["dvp"], branch)
+    d["dFb"] = s.k * (v0 - vp) + s.c * (d["dv0"] - d["dvp"])  # rate of the buffer force in contact
+    return d
+
+
+def _switching(s: System, y, d, branch, delta):
+    """(value, rate) of the switching functions: force (eq 16), stop (eq 17), gap (re-contact), reversal."""
+    z0, v0, zp, vp = y[0], y[1], y[2], y[3]
+    force = (s.k * (z0 - zp) + s.c * (v0 - vp), d["dFb"])
+    stop = (z0 - zp - s.z0pre, v0 - vp)
+    gap = (zp + delta - z0, vp + _relax_rate(s, delta) - v0)
+    sign = 1.0 - 2.0 * branch  # loading: dzn/dt >= 0 until the reversal; unloading: <= 0
+    rev = (sign * d["dzn"], sign * d["an"])
+    return force, stop, gap, rev
+
+
+# ----------------------------------------------------------------------------------------------------------
+# one step
+
+
+def _keep(tree, one):
+    """Materialise intermediate results that many later expressions share.
+
+    XLA's CPU fusion duplicates cheap elementwise producers into every consumer, which re-runs the whole
+    step many times over (measured: ~25,000 fused operations per step instead of ~1,500). Dividing by the
+    state's constant 1 is exact and counts as expensive for XLA, so the value is computed once and stored.
+    """
+    return jax.tree.map(lambda x: x / one, tree)
+
+
+def _record(s: System, y, contact, branch, delta, nsep, t_sep, event):
+    """The packed record of one grid point: carried state followed by what is observed there."""
+    d = _keep(_rates(s, y, contact, branch), y[5])
+    obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=contact * d["dFb"], Fs=d["Fs"], event=event)
+    values = tuple(y) + (contact, branch, delta, nsep, t_sep) + tuple(obs[k] for k in OBS_KEYS)
+    return jnp.stack([jnp.asarray(v, jnp.float64) for v in values])
+
+
+def _unpack(r):
+    y = tuple(r[i] for i in range(N_AUG))
+    return (y,) + tuple(r[N_AUG + i] for i in range(5))
+
+
+def _impulse_shift(s: System, y, i1, i2):
+    """Apply a buffer-force impulse i1 [N s] with first moment i2 [N s^2] (weight up, plate down)."""
+    z0, v0, zp, vp, zn, one, zpl = y
+    if s.rigid:
+        return (z0 - i2 / s.m, v0 - i1 / s.m, zp, vp, zn, one, zpl)
+    return (z0 - i2 / s.m, v0 - i1 / s.m, zp + i2 / s.M, vp + i1 / s.M, zn, one, zpl)
+
+
+def _step_masked(s: System, options: Options, tables, pattern, r, n):
+    y, contact, branch, delta, nsep, t_sep = _unpack(r)
+    dt = options.dt
+    coef = _coefficients(tables, pattern, contact, branch)
+    one = y[5]
+    y1 = _keep(_propagate(coef, pattern, y), one)
+    d0 = _keep(_rates(s, y, contact, branch), one)
+    d1 = _keep(_rates(s, y1, contact, branch), one)
+    in_contact = contact > 0.5
+    delta0 = jnp.where(in_contact, y[0] - y[2], delta)
+    delta1 = jnp.where(in_contact, y1[0] - y1[2], _relax(s, delta, dt))
+    sw0 = _switching(s, y, d0, branch, delta0)
+    sw1 = _switching(s, y1, d1, branch, delta1)
+    can_recontact = jnp.logical_not(in_contact)
+    if options.catch:
+        can_recontact = can_recontact & (nsep < 0.5)
+    active = (in_contact, in_contact, can_recontact, jnp.asarray(not s.rigid))
+    thetas, hits = [], []
+    for q, ((a0, r0), (a1, r1), act) in enumerate(zip(sw0, sw1, active)):
+        if q == 2:  # the gap opens only at second order after a zero-force uplift: ignore round-off
+            hit = act & (a1 < -GAP_TOL) & (a1 < a0)
+        else:
+            hit = act & (a1 < 0)
+        th = hermite_root(jnp.maximum(a0, 0.0), r0 * dt, jnp.minimum(a1, -1e-300), r1 * dt)
+        th = jnp.where(a0 <= 0, 0.0, th)
+        thetas.append(_keep(jnp.where(hit, th, 2.0), one))
+        hits.append(hit)
+    th_force, th_stop, th_gap, th_rev = thetas
+    theta = jnp.minimum(jnp.minimum(th_force, th_stop), jnp.minimum(th_gap, th_rev))
+    any_hit = theta <= 1.0
+    theta = jnp.minimum(theta, 1.0)
+    is_force = any_hit & (th_force == theta)
+    is_stop = any_hit & (th_stop == theta) & jnp.logical_not(is_force)
+    is_uplift = is_force | is_stop
+    is_gap = any_hit & (th_gap == theta) & jnp.logical_not(is_uplift)
+    is_rev = any_hit & jnp.logical_not(is_uplift | is_gap)
+
+    # buffer-force impulse over the tail (1 - theta) dt of the step
+    (f0, fr0), (f1, fr1) = sw0[0], sw1[0]
+    i1_c, i2_c = hermite_tail_moments(theta, f0, fr0 * dt, f1, fr1 * dt)  # what contact applied after theta
+    # state at theta (Hermite in time, from the old mode's rates); the contact force there and its rate
+    dkeys = ("dz0", "dv0", "dzp", "dvp", "dzn")
+    yt = tuple(hermite_value(theta, y[i], d0[dkeys[i]] * dt, y1[i], d1[dkeys[i]] * dt) for i in range(N_STATE))
+    yt = _keep(yt, one) + (y[5], y[6])
+    dt_c = _keep(_rates(s, yt, 1.0, branch), one)
+    Fg, dFg = dt_c["Fb"], dt_c["dFb"]  # re-contact: the contact force that flight omitted
+    tail = (1.0 - theta) * dt
+    i1_g = Fg * tail + 0.5 * dFg * tail**2
+    i2_g = 0.5 * Fg * tail**2 + dFg * tail**3 / 6.0
+    i1 = jnp.where(is_uplift, -i1_c * dt, jnp.where(is_gap, i1_g, 0.0))
+    i2 = jnp.where(is_uplift, -i2_c * dt * dt, jnp.where(is_gap, i2_g, 0.0))
+    i1, i2 = _keep((i1, i2), one)
+    y_ev = _impulse_shift(s, y1, i1, i2)
+    # reversal: eqs (6)/(7) at the node position interpolated at theta
+    zpl_new = reversal_offset(s, branch, yt[4], y[6])
+    y_ev = y_ev[:6] + (jnp.where(is_rev, zpl_new, y[6]),)
+
+    delta_sep = yt[0] - yt[2]
+    contact_new = jnp.where(is_uplift, 0.0, jnp.where(is_gap, 1.0, contact))
+    branch_new = jnp.where(is_rev, 1.0 - branch, branch)
+    delta_new = jnp.where(is_uplift, _relax(s, delta_sep, tail), delta1)
+    nsep_new = nsep + is_uplift.astype(nsep.dtype)
+    t_sep_new = jnp.where(is_uplift & (nsep < 0.5), (n + theta) * dt, t_sep)
+    y_new = _keep(tuple(jnp.where(any_hit, a, b) for a, b in zip(y_ev, y1)), one)
+    event = jnp.where(is_force, 1, jnp.where(is_stop, 2, jnp.where(is_gap, 3, jnp.where(is_rev, 4, 0))))
+    return _record(s, y_new, contact_new, branch_new, delta_new, nsep_new, t_sep_new, event)
+
+
+def _logistic(value, rate, width):
+    """Weight that ``value`` has crossed below 0: a logistic in time of width ``width`` [s]."""
+    return jax.nn.sigmoid(-value / (jnp.abs(rate) * width + 1e-30))
+
+
+def _step_smooth(s: System, options: Options, tables, pattern, r, n):
+    y, w, branch, delta, nsep, t_sep = _unpack(r)
+    dt = options.dt
+    yc = _propagate(_coefficients(tables, pattern, 1.0, branch), pattern, y)
+    yf = _propagate(_coefficients(tables, pattern, 0.0, branch), pattern, y)
+    y1 = tuple(w * a + (1.0 - w) * b for a, b in zip(yc, yf))
+    d0 = _rates(s, y, w, branch)
+    d1 = _rates(s, y1, w, branch)
+    delta_flight = _relax(s, delta, dt)
+    d1c = _rates(s, y1, 1.0, branch)
+    force, stop, _, _ = _switching(s, y1, d1c, branch, delta_flight)
+    p_sep = 1.0 - (1.0 - _logistic(*force, options.width)) * (1.0 - _logistic(*stop, options.width))
+    gap = _switching(s, y1, d1, branch, delta_flight)[2]
+    p_con = _logistic(*gap, options.width)
+    if options.catch:
+        p_con = jnp.where(nsep > 0.5, 0.0, p_con)
+    w_new = w * (1.0 - p_sep) + (1.0 - w) * p_con
+    delta_new = w * (y1[0] - y1[2]) + (1.0 - w) * delta_flight
+    sep = (w >= 0.5) & (w_new < 0.5)
+    nsep_new = nsep + sep.astype(nsep.dtype)
+    t_sep_new = jnp.where(sep & (nsep < 0.5), (n + 1) * dt, t_sep)
+    # saw-tooth reversal (force-continuous): located as in masked mode
+    r0 = _switching(s, y, d0, branch, delta)[3]
+    r1 = _switching(s, y1, d1, branch, delta_new)[3]
+    hit = jnp.asarray(not s.rigid) & (r1[0] < 0)
+    th = jnp.where(r0[0] <= 0, 0.0, hermite_root(jnp.maximum(r0[0], 0.0), r0[1] * dt, jnp.minimum(r1[0], -1e-300), r1[1] * dt))
+    znt = hermite_value(th, y[4], d0["dzn"] * dt, y1[4], d1["dzn"] * dt)
+    zpl = jnp.where(hit, reversal_offset(s, branch, znt, y[6]), y[6])
+    y_new = y1[:6] + (zpl,)
+    branch_new = jnp.where(hit, 1.0 - branch, branch)
+    event = jnp.where(hit, 4, jnp.where(sep, 1, 0))
+    return _record(s, y_new, w_new, branch_new, delta_new, nsep_new, t_sep_new, event)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# drops
+
+
+def _initial(s: System, zp0, zpl0, branch0):
+    """Record at a drop's first impact (t = 0): weight on the top plate at v1, plate at rest at zp0."""
+    zero = 0.0 * zp0
+    y = (zp0 + s.z0pre, s.v1 + zero, zp0, zero, zp0, 1.0 + zero, zpl0)
+    return _record(s, y, 1.0 + zero, branch0 + zero, s.z0pre + zero, zero, jnp.nan + zero, zero)
+
+
+def _run_drop(s: System, options: Options, tables, pattern, zp0, zpl0, branch0):
+    """One drop: a (n_steps + 1, len(RECORD)) array of records.
+
+    The scan emits the record it was given, not the one it computes: XLA's CPU fusion would otherwise
+    recompute the whole step once for the carry and once for the output (measured: 2x to 8x the work).
+    """
+    step = _step_smooth if options.switching == "smooth" else _step_masked
+
+    def body(r, n):
+        return step(s, options, tables, pattern, r, n), r
+
+    last, records = jax.lax.scan(body, _initial(s, zp0, zpl0, branch0), jnp.arange(options.n_steps))
+    return jnp.concatenate([records, last[None]])
+
+
+def simulate_system(system: System, options: Options, keep: tuple = SERIES):
+    """Run ``options.drops`` drops and return ``(series, info)``.
+
+    series: dict of (drops, n_steps + 1) arrays for the names in ``keep`` (see ``SERIES``): displacements
+    z0, zp, zn and the offset zpl are measured from the plate's rest position at the start of each drop
+    (what the device records), time runs from each drop's first impact.
+    info: per-drop arrays ``t_first_uplift`` [s] (nan if none), ``n_uplifts``, ``rest_position`` [m] (of the
+    plate before the drop, from the rest position before the first drop) and ``permanent_set`` [m].
+
+    Between drops the system settles at zero soil force on its final branch (plate and node at the branch's
+    plastic offset), and the weight is lifted and dropped again.
+    """
+    keep = tuple(keep)
+    unknown = [k for k in keep if k not in SERIES]
+    if unknown:
+        raise ParameterError("keep", f"unknown series {unknown}; choose from {', '.join(SERIES)}")
+    tables = propagators(system, options)
+    pattern = _pattern(system)
+    col = {name: i for i, name in enumerate(RECORD)}
+
+    def drop(c, _):
+        zp0, zpl0, branch0 = c
+        rec = _run_drop(system, options, tables, pattern, zp0, zpl0, branch0)
+        end = rec[-1]
+        zpl_end = end[col["zpl"]]
+        series = {}
+        for k in keep:
+            v = rec[:, col[k]]
+            series[k] = v - zp0 if k in ("z0", "zp", "zn", "zpl") else v
+        info = dict(
+            t_first_uplift=end[col["t_sep"]],
+            n_uplifts=end[col["nsep"]],
+            rest_position=zp0,
+            permanent_set=zpl_end - zp0,
+        )
+        return (zpl_end, zpl_end, end[col["branch"]]), (series, info)
+
+    zero = 0.0 * system.m
+    _, (series, info) = jax.lax.scan(drop, (zero, zero, zero), None, length=options.drops)
+    return series, info
+
+
+# ----------------------------------------------------------------------------------------------------------
+# checks that need concrete numbers (run by the Python API before compiling)
+
+
+def mode_rates(system: System) -> tuple[float, float]:
+    """(largest damped angular frequency |Im lambda| [rad/s], fastest rate |lambda| [1/s]) over the modes."""
+    omega, rate = 0.0, 0.0
+    for c, b in _modes():
+        A = np.asarray(mode_matrix(system, c, b))[:N_STATE, :N_STATE]
+        lam = np.linalg.eigvals(A)
+        omega = max(omega, float(np.max(np.abs(lam.imag))))
+        rate = max(rate, float(np.max(np.abs(lam))))
+    return omega, rate
+
+
+def check_resolution(system: System, options: Options, samples_per_period: float = 20.0) -> None:
+    """Raise ParameterError if dt is too coarse for the stiffest oscillation, or the node too stiff."""
+    try:
+        omega, rate = mode_rates(system)
+    except Exception:  # noqa: BLE001 - abstract (traced) values: nothing to check
+        return
+    if omega > 0:
+        period = 2 * np.pi / omega
+        dt_max = period / samples_per_period
+        if options.dt > dt_max * (1 + 1e-12):
+            raise ParameterError(
+                "simulation.dt",
+                f"{options.dt:g} s is too coarse for the stiffest mode (period {period * 1e3:.3g} ms): "
+                f"dt must be <= {dt_max:.3g} s",
+            )
+    if rate * options.dt / 2.0**options.squarings > 0.5:
+        limit = 0.5 * 2.0**options.squarings / rate
+        raise ParameterError(
+            "soil.K_p",
+            f"the near-field node is too stiff for dt = {options.dt:g} s (rate {rate:.3g} 1/s); "
+            f"use dt <= {limit:.3g} s or a smaller K_p",
+        )
