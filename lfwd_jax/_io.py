@@ -7,13 +7,41 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _stage(path: Path) -> str:
+    """A new empty temporary file beside ``path``, with the permissions a plain ``open(path, "w")`` gives.
+
+    (``mkstemp`` creates files readable only by their owner; the renamed output would keep that mode.)
+    """
+    directory = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp", dir=directory)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())
+    finally:
+        os.close(fd)
+    return tmp
+
+
+def missing_parents(path) -> list[Path]:
+    """The directories above ``path`` that do not exist yet, outermost first."""
+    missing = []
+    parent = Path(path).absolute().parent
+    while not parent.exists():
+        missing.append(parent)
+        parent = parent.parent
+    return missing[::-1]
+
+
 @contextmanager
 def atomic_path(path):
     """Yield a temporary path next to ``path``; on success rename it to ``path``, on error delete it."""
     path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp", dir=directory)
-    os.close(fd)
+    tmp = _stage(path)
     try:
         yield Path(tmp)
         os.replace(tmp, path)
@@ -31,20 +59,31 @@ def write_text(path, text: str) -> None:
 def commit_outputs(writers) -> None:
     """Write several files all-or-nothing: ``writers`` is a list of (path, fn(tmp_path)).
 
-    Every file is written to a temporary name first; only when all succeeded are they renamed into place.
+    Missing parent directories are created. Every file is written to a temporary name first; only when all
+    succeeded are they renamed into place. On failure the temporary files and the directories this call
+    created are removed again.
     """
-    staged = []
+    staged, created = [], []
+    done = False
     try:
         for path, fn in writers:
             path = Path(path)
-            directory = path.parent if str(path.parent) else Path(".")
-            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp", dir=directory)
-            os.close(fd)
+            for d in missing_parents(path):
+                d.mkdir()
+                created.append(d)
+            tmp = _stage(path)
             staged.append((tmp, path))
             fn(Path(tmp))
         for tmp, path in staged:
             os.replace(tmp, path)
+        done = True
     finally:
         for tmp, _ in staged:
             if os.path.exists(tmp):
                 os.unlink(tmp)
+        if not done:
+            for d in reversed(created):
+                try:
+                    d.rmdir()
+                except OSError:
+                    pass

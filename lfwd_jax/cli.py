@@ -1,7 +1,8 @@
 """Command line: ``lfwd simulate SCENARIO.toml -o OUT.csv [--json SUMMARY.json] [--plot FIG.png]``.
 
 A thin shell over the Python API. Bad input prints one line ``lfwd: error: <field>: <problem>`` to stderr
-and exits with status 2, without a traceback and without writing any output file.
+and exits with status 2, without a traceback and without writing any output file. Missing parent
+directories of the outputs are created once the simulation has succeeded.
 """
 from __future__ import annotations
 
@@ -27,11 +28,14 @@ def _check_output(option: str, path: str | None, suffixes: tuple) -> None:
     p = Path(path)
     if p.suffix.lower() not in suffixes:
         raise ParameterError(option, f"must end in {' or '.join(suffixes)}, got {path!r}")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise ParameterError(option, f"directory does not exist: {parent}")
     if p.is_dir():
         raise ParameterError(option, f"is a directory: {path}")
+    from ._io import missing_parents
+
+    missing = missing_parents(p)
+    existing = (missing[0] if missing else p.absolute()).parent
+    if not existing.is_dir():
+        raise ParameterError(option, f"cannot create a file below {existing}: it is not a directory")
 
 
 def cmd_simulate(args) -> int:
@@ -63,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
     s = sub.add_parser("simulate", help="simulate a scenario (TOML, SI units) and write the time series as CSV")
     s.add_argument("scenario", help="scenario TOML file")
-    s.add_argument("-o", "--output", required=True, help="output CSV of the time series")
+    s.add_argument("-o", "--output", required=True, help="output CSV of the time series (missing directories are created)")
     s.add_argument("--json", help="write the evaluation summary as JSON")
     s.add_argument("--plot", help="write a figure (.png, .pdf or .svg)")
     s.add_argument("-q", "--quiet", action="store_true", help="do not print the summary table")
@@ -82,6 +86,10 @@ def main(argv=None) -> int:
     except LFWDError as e:
         sys.stderr.write(f"lfwd: error: {e}\n")
         return EXIT_INPUT
+    except OSError as e:  # writing the outputs failed (permissions, disk full): no traceback either
+        where = f"{e.filename}: " if e.filename else ""
+        sys.stderr.write(f"lfwd: error: {where}{e.strerror or e}\n")
+        return 1
     except KeyboardInterrupt:
         sys.stderr.write("lfwd: interrupted\n")
         return 130

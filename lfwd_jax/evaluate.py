@@ -6,6 +6,7 @@ All functions are jax-traceable (vmap, grad).
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from .constants import EVD_FACTOR, EVD_STRESS
@@ -38,10 +39,12 @@ def refined_max(x, dx, dt, valid=None):
         turning = turning & valid
     den = jnp.where(turning, d0 - d1, 1.0)
     th = jnp.clip(jnp.where(turning, d0 / den, 0.5), 0.0, 1.0)
+    th = jax.lax.stop_gradient(th)  # at a maximum dp/dtheta = 0: the peak's gradient needs no d theta
+    x0s, x1s, d0s, d1s = (jax.lax.stop_gradient(v) for v in (x0, x1, d0, d1))
     for _ in range(3):  # Newton on p'(theta) = 0
         t2 = th * th
-        dp = (6 * t2 - 6 * th) * (x0 - x1) + (3 * t2 - 4 * th + 1) * d0 + (3 * t2 - 2 * th) * d1
-        ddp = (12 * th - 6) * (x0 - x1) + (6 * th - 4) * d0 + (6 * th - 2) * d1
+        dp = (6 * t2 - 6 * th) * (x0s - x1s) + (3 * t2 - 4 * th + 1) * d0s + (3 * t2 - 2 * th) * d1s
+        ddp = (12 * th - 6) * (x0s - x1s) + (6 * th - 4) * d0s + (6 * th - 2) * d1s
         step = dp / jnp.where(ddp < 0, ddp, -1.0)
         th = jnp.clip(th - jnp.where(turning & (ddp < 0), step, 0.0), 0.0, 1.0)
     t2, t3 = th * th, th * th * th

@@ -41,6 +41,11 @@ SOIL_KEYS = {
     "rigid": ((), ()),
 }
 
+#: Allowed range of the keys a soil model requires (as checked by the models in soil.py), for messages.
+REQUIRED_SOIL_RANGES = {
+    "E_dyn": "> 0 Pa", "E_dyn_l": "> 0 Pa", "E_dyn_u": "> 0 Pa", "K_p": "> 0 N/m", "K": "> 0 N/m", "C": ">= 0 N s/m",
+}
+
 #: [simulation] keys (fields of Options).
 SIMULATION_KEYS = ("dt", "duration", "drops", "switching", "smooth_width", "catch")
 
@@ -127,7 +132,7 @@ def from_dict(data: dict) -> Scenario:
             raise ScenarioError(f"soil.{key}", f"unknown key; model {model!r} takes: {', '.join(required + optional) or 'no other keys'}")
     for key in required:
         if key not in soil_sec:
-            raise ScenarioError(f"soil.{key}", f"is required by model {model!r} (SI units)")
+            raise ScenarioError(f"soil.{key}", f"is required by model {model!r}, a number {REQUIRED_SOIL_RANGES[key]}")
     kwargs = {}
     for k, v in soil_sec.items():
         if k == "damping":
@@ -147,7 +152,7 @@ def from_dict(data: dict) -> Scenario:
         if key not in SIMULATION_KEYS:
             raise ScenarioError(f"simulation.{key}", f"unknown key; allowed: {', '.join(SIMULATION_KEYS)}")
         if key == "drops":
-            opts[key] = _number("simulation.drops", v, integer=True)
+            opts[key] = v  # Options checks it: "must be an integer in [1, 1000]"
         elif key == "switching":
             if not isinstance(v, str):
                 raise ScenarioError("simulation.switching", f"must be \"masked\" or \"smooth\", got {v!r}")

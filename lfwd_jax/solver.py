@@ -196,23 +196,49 @@ def _propagate(coef, pattern, y):
 # switching
 
 
+def _hermite_poly(th, s0, d0, s1, d1):
+    """Cubic Hermite interpolant p(theta) and its derivative (slopes d0, d1 per unit theta)."""
+    t2 = th * th
+    t3 = t2 * th
+    p = (2 * t3 - 3 * t2 + 1) * s0 + (t3 - 2 * t2 + th) * d0 + (3 * t2 - 2 * t3) * s1 + (t3 - t2) * d1
+    dp = (6 * t2 - 6 * th) * (s0 - s1) + (3 * t2 - 4 * th + 1) * d0 + (3 * t2 - 2 * th) * d1
+    return p, dp
+
+
 def hermite_root(s0, d0, s1, d1, iterations: int = 3):
-    """Root theta in [0, 1] of the cubic Hermite interpolant with s(0) = s0 >= 0 > s1 = s(1), slopes d0, d1
-    (per unit theta). Safeguarded Newton from the secant estimate; differentiable in all four inputs."""
-    den = jnp.where(s0 - s1 > 0, s0 - s1, 1.0)
-    th = jnp.clip(s0 / den, 0.0, 1.0)
+    """Root theta in [0, 1] of the cubic Hermite interpolant with s(0) = s0 > 0 > s1 = s(1), slopes d0, d1
+    (per unit theta).
+
+    A safeguarded Newton iteration (bisection fallback) from the secant estimate finds the root without
+    gradients; one last Newton step carries them, which is the implicit-function derivative
+    d theta = -dp / p'(theta) (exact at the root, whatever path the safeguarded iteration took).
+    """
+    sg = jax.lax.stop_gradient
+    a0, b0, a1, b1 = sg(s0), sg(d0), sg(s1), sg(d1)
+    th = jnp.clip(a0 / (a0 - a1), 0.0, 1.0)
     lo, hi = jnp.zeros_like(th), jnp.ones_like(th)
     for _ in range(iterations):
-        t2 = th * th
-        t3 = t2 * th
-        p = (2 * t3 - 3 * t2 + 1) * s0 + (t3 - 2 * t2 + th) * d0 + (3 * t2 - 2 * t3) * s1 + (t3 - t2) * d1
-        dp = (6 * t2 - 6 * th) * (s0 - s1) + (3 * t2 - 4 * th + 1) * d0 + (3 * t2 - 2 * th) * d1
+        p, dp = _hermite_poly(th, a0, b0, a1, b1)
         lo = jnp.where(p > 0, th, lo)
         hi = jnp.where(p > 0, hi, th)
         newton = th - p / jnp.where(dp < 0, dp, -1.0)
         ok = (dp < 0) & (newton >= lo) & (newton <= hi)
         th = jnp.where(ok, newton, 0.5 * (lo + hi))
-    return th
+    p, dp = _hermite_poly(th, s0, d0, s1, d1)
+    step = p / jnp.where(sg(dp) < 0, dp, -1.0)
+    return jnp.clip(th - jnp.where(sg(dp) < 0, step, 0.0), 0.0, 1.0)
+
+
+def _located(hit, s0, d0, s1, d1):
+    """Event fraction theta for a switching function that crossed below 0 in the step (``hit``).
+
+    theta = 0 when it was already <= 0 at the start (an event carried over from the previous step). The
+    inputs of the root are replaced by harmless values where they are not used ("double where"), so that
+    no 0/0 enters reverse-mode gradients.
+    """
+    valid = hit & (s0 > 0)
+    th = hermite_root(jnp.where(valid, s0, 1.0), jnp.where(valid, d0, 0.0), jnp.where(valid, s1, -1.0), jnp.where(valid, d1, 0.0))
+    return jnp.where(valid, th, 0.0)
 
 
 def hermite_value(theta, s0, d0, s1, d1):
@@ -312,6 +338,40 @@ def _impulse_shift(s: System, y, i1, i2):
     return (z0 - i2 / s.m, v0 - i1 / s.m, zp + i2 / s.M, vp + i1 / s.M, zn, one, zpl)
 
 
+def _reversal_tail(s: System, y_end, yt, d_t, contact, branch, zpl_new, T):
+    """Correct the end of a step whose last T seconds ran on the old saw-tooth branch.
+
+    Near field: the massless node obeys C_i dzn/dt = K_p (zp - zn) - K_i (zn - zpl) (A11.2); it is solved
+    exactly over T in the new branch from its position at the reversal, with the plate moving linearly.
+    Cone on the plate: the plate's velocity and displacement get the integral of the force difference
+    (K_new - K_old)(zp - z_y) + (C_new - C_old) vp, with vp = ap t after the turning point.
+    """
+    z0, v0, zp, vp, zn, one = y_end[:6]
+    b_new = 1.0 - branch
+    if s.rigid:
+        return y_end[:6]
+    if s.nearfield:
+        K, C = s.K(b_new), s.C(b_new)
+        a = (s.K_p + K) / C
+        beta0 = (s.K_p * yt[2] + K * zpl_new) / C
+        beta1 = s.K_p * yt[3] / C
+        aT = a * T
+        e = jnp.exp(-aT)
+        # (1 - e^{-aT}) / a and (T - (1 - e^{-aT}) / a) / a without cancellation for small aT
+        small = aT < 1e-4
+        aT_safe = jnp.where(small, 1.0, aT)
+        phi1 = jnp.where(small, T * (1 - aT / 2 + aT * aT / 6), T * (1 - e) / aT_safe)
+        phi2 = jnp.where(small, T * T * (0.5 - aT / 6 + aT * aT / 24), T * T * (aT_safe - 1 + e) / (aT_safe * aT_safe))
+        zn_new = yt[4] * e + beta0 * phi1 + beta1 * phi2
+        return (z0, v0, zp, vp, zn_new, one)
+    dK = s.K(b_new) - s.K(branch)
+    dC = s.C(b_new) - s.C(branch)
+    ap = d_t["dvp"]
+    dv = -(dC * ap * T**2 / 2 + dK * ap * T**3 / 6) / s.M
+    dz = -(dC * ap * T**3 / 6 + dK * ap * T**4 / 24) / s.M
+    return (z0, v0, zp + dz, vp + dv, zn + dz, one)
+
+
 def _step_masked(s: System, options: Options, tables, pattern, r, n):
     y, contact, branch, delta, nsep, t_sep = _unpack(r)
     dt = options.dt
@@ -335,8 +395,7 @@ def _step_masked(s: System, options: Options, tables, pattern, r, n):
             hit = act & (a1 < -GAP_TOL) & (a1 < a0)
         else:
             hit = act & (a1 < 0)
-        th = hermite_root(jnp.maximum(a0, 0.0), r0 * dt, jnp.minimum(a1, -1e-300), r1 * dt)
-        th = jnp.where(a0 <= 0, 0.0, th)
+        th = _located(hit, a0, r0 * dt, a1, r1 * dt)
         thetas.append(_keep(jnp.where(hit, th, 2.0), one))
         hits.append(hit)
     th_force, th_stop, th_gap, th_rev = thetas
@@ -365,9 +424,11 @@ def _step_masked(s: System, options: Options, tables, pattern, r, n):
     i2 = jnp.where(is_uplift, -i2_c * dt * dt, jnp.where(is_gap, i2_g, 0.0))
     i1, i2 = _keep((i1, i2), one)
     y_ev = _impulse_shift(s, y1, i1, i2)
-    # reversal: eqs (6)/(7) at the node position interpolated at theta
+    # reversal: eqs (6)/(7) at the node position interpolated at theta, then the tail in the new branch
     zpl_new = reversal_offset(s, branch, yt[4], y[6])
-    y_ev = y_ev[:6] + (jnp.where(is_rev, zpl_new, y[6]),)
+    d_t = _keep(_rates(s, yt, contact, branch), one)
+    y_rev = _reversal_tail(s, y_ev, yt, d_t, contact, branch, zpl_new, tail)
+    y_ev = tuple(jnp.where(is_rev, a, b) for a, b in zip(y_rev, y_ev[:6])) + (jnp.where(is_rev, zpl_new, y[6]),)
 
     delta_sep = yt[0] - yt[2]
     contact_new = jnp.where(is_uplift, 0.0, jnp.where(is_gap, 1.0, contact))
@@ -410,7 +471,7 @@ def _step_smooth(s: System, options: Options, tables, pattern, r, n):
     r0 = _switching(s, y, d0, branch, delta)[3]
     r1 = _switching(s, y1, d1, branch, delta_new)[3]
     hit = jnp.asarray(not s.rigid) & (r1[0] < 0)
-    th = jnp.where(r0[0] <= 0, 0.0, hermite_root(jnp.maximum(r0[0], 0.0), r0[1] * dt, jnp.minimum(r1[0], -1e-300), r1[1] * dt))
+    th = _located(hit, r0[0], r0[1] * dt, r1[0], r1[1] * dt)
     znt = hermite_value(th, y[4], d0["dzn"] * dt, y1[4], d1["dzn"] * dt)
     zpl = jnp.where(hit, reversal_offset(s, branch, znt, y[6]), y[6])
     y_new = y1[:6] + (zpl,)
