@@ -26,31 +26,38 @@ EVALUATION_KEYS = (
 )
 
 
-def refined_max(x, dx, dt, valid=None):
+def refined_max(x, dx, dt, valid=None, samples=None):
     """Maximum of a sampled function from its samples x and rates dx (last axis is time), step dt [s].
 
     Inside each step where dx turns from positive to non-positive, the maximum of the cubic Hermite
-    interpolant is used. ``valid`` (same shape as x[..., 1:]) masks steps where the rate jumps.
+    interpolant is used. ``valid`` (shape of x[..., 1:]) masks steps where the rate jumps; ``samples``
+    (shape of x) masks samples that do not count. Masked entries are replaced before any arithmetic
+    ("double where"), so gradients stay finite.
     """
+    if samples is not None:
+        both = samples[..., 1:] & samples[..., :-1]
+        valid = both if valid is None else valid & both
     x0, x1 = x[..., :-1], x[..., 1:]
     d0, d1 = dx[..., :-1] * dt, dx[..., 1:] * dt
     turning = (d0 > 0) & (d1 <= 0)
     if valid is not None:
         turning = turning & valid
-    den = jnp.where(turning, d0 - d1, 1.0)
-    th = jnp.clip(jnp.where(turning, d0 / den, 0.5), 0.0, 1.0)
-    th = jax.lax.stop_gradient(th)  # at a maximum dp/dtheta = 0: the peak's gradient needs no d theta
-    x0s, x1s, d0s, d1s = (jax.lax.stop_gradient(v) for v in (x0, x1, d0, d1))
+    x0, x1 = jnp.where(turning, x0, 0.0), jnp.where(turning, x1, 0.0)
+    d0, d1 = jnp.where(turning, d0, 1.0), jnp.where(turning, d1, -1.0)
+    sg = jax.lax.stop_gradient  # at a maximum dp/dtheta = 0: the peak's gradient needs no d theta
+    x0s, x1s, d0s, d1s = sg(x0), sg(x1), sg(d0), sg(d1)
+    th = jnp.clip(d0s / (d0s - d1s), 0.0, 1.0)
     for _ in range(3):  # Newton on p'(theta) = 0
         t2 = th * th
         dp = (6 * t2 - 6 * th) * (x0s - x1s) + (3 * t2 - 4 * th + 1) * d0s + (3 * t2 - 2 * th) * d1s
         ddp = (12 * th - 6) * (x0s - x1s) + (6 * th - 4) * d0s + (6 * th - 2) * d1s
         step = dp / jnp.where(ddp < 0, ddp, -1.0)
-        th = jnp.clip(th - jnp.where(turning & (ddp < 0), step, 0.0), 0.0, 1.0)
+        th = jnp.clip(th - jnp.where(ddp < 0, step, 0.0), 0.0, 1.0)
     t2, t3 = th * th, th * th * th
     p = (2 * t3 - 3 * t2 + 1) * x0 + (t3 - 2 * t2 + th) * d0 + (3 * t2 - 2 * t3) * x1 + (t3 - t2) * d1
     interior = jnp.where(turning, p, -jnp.inf)
-    return jnp.maximum(jnp.max(x, axis=-1), jnp.max(interior, axis=-1))
+    on_grid = x if samples is None else jnp.where(samples, x, -jnp.inf)
+    return jnp.maximum(jnp.max(on_grid, axis=-1), jnp.max(interior, axis=-1))
 
 
 def evd(s_max, plate_radius, stress=EVD_STRESS):
@@ -58,21 +65,38 @@ def evd(s_max, plate_radius, stress=EVD_STRESS):
     return EVD_FACTOR * plate_radius * stress / s_max
 
 
+def first_impact_mask(event):
+    """True for the samples of the first impact: before the first re-contact of the weight (event 3).
+
+    The device evaluates the first loading only; a later landing of the weight is a new impact.
+    """
+    return jnp.cumsum(event == 3, axis=-1) == 0
+
+
 def evaluate_drops(series, info, dt, plate_radius):
-    """Per-drop evaluation from the series of :func:`lfwd_jax.solver.simulate_system` (leading axis: drop)."""
-    steady = series["event"][..., 1:] == 0  # steps without a switch: rates are continuous there
-    s_max = refined_max(series["zp"], series["vp"], dt)
-    v_max = refined_max(series["vp"], series["ap"], dt, valid=steady)
+    """Per-drop evaluation from the series of :func:`lfwd_jax.solver.simulate_system` (leading axis: drop).
+
+    Peaks (s_max, plate velocity, buffer and soil force, acceleration) are those of the first impact, i.e.
+    of the samples before the weight lands again (re-contact).
+    """
+    first = first_impact_mask(series["event"])
+    step_ok = first[..., 1:] & (series["event"][..., 1:] == 0)  # no switch in the step: rates continuous
+
+    def masked(x):
+        return jnp.where(first, x, -jnp.inf)
+
+    s_max = refined_max(series["zp"], series["vp"], dt, samples=first)
+    v_max = refined_max(series["vp"], series["ap"], dt, valid=step_ok, samples=first)
     in_contact = (series["contact"][..., 1:] > 0.5) & (series["contact"][..., :-1] > 0.5)
-    Fb_max = refined_max(series["Fb"], series["dFb"], dt, valid=steady & in_contact)
+    Fb_max = refined_max(series["Fb"], series["dFb"], dt, valid=step_ok & in_contact, samples=first)
     return {
         "s_max_mm": s_max * 1e3,
         "Evd_MN_m2": evd(s_max, plate_radius) / 1e6,
         "s_over_v_ms": s_max / v_max * 1e3,
         "plate_velocity_max_m_s": v_max,
         "buffer_force_max_N": Fb_max,
-        "soil_force_max_N": jnp.max(series["Fs"], axis=-1),
-        "plate_acceleration_max_m_s2": jnp.max(series["ap"], axis=-1),
+        "soil_force_max_N": jnp.max(masked(series["Fs"]), axis=-1),
+        "plate_acceleration_max_m_s2": jnp.max(masked(series["ap"]), axis=-1),
         "contact_duration_s": info["t_first_uplift"],
         "n_uplifts": info["n_uplifts"],
         "permanent_set_mm": info["permanent_set"] * 1e3,

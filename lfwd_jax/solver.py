@@ -51,12 +51,12 @@ GAP_TOL = 1e-13
 EVENTS = ("none", "uplift_force", "uplift_stop", "recontact", "reversal")
 
 #: Layout of the record packed at each grid point: the carried state, then what is observed there.
-CARRY_KEYS = ("z0", "v0", "zp", "vp", "zn", "one", "zpl", "contact", "branch", "delta", "nsep", "t_sep")
-OBS_KEYS = ("a0", "ap", "vn", "Fb", "dFb", "Fs", "event")
+CARRY_KEYS = ("z0", "v0", "zp", "vp", "zn", "one", "zpl", "contact", "branch", "delta", "nsep", "t_sep", "t_switch")
+OBS_KEYS = ("a0", "ap", "vn", "Fb", "dFb", "Fs", "event", "weight")
 RECORD = CARRY_KEYS + OBS_KEYS
 
 #: Everything a run can record at each grid point (see :func:`simulate_system`).
-SERIES = ("z0", "v0", "zp", "vp", "zn", "a0", "ap", "vn", "Fb", "dFb", "Fs", "contact", "branch", "zpl", "event")
+SERIES = ("z0", "v0", "zp", "vp", "zn", "a0", "ap", "vn", "Fb", "dFb", "Fs", "contact", "weight", "branch", "zpl", "event")
 
 
 @pytree_dataclass
@@ -67,7 +67,7 @@ class Options:
     duration [s]: length of each drop's record after its first impact.
     drops: number of drops in a row; the soil's plastic state carries from drop to drop.
     switching: "masked" (exact branch choice, switches located inside the step) or "smooth".
-    smooth_width [s]: width of the logistic switch in "smooth" mode (default 2 dt).
+    smooth_width [s]: width of the logistic contact weight in "smooth" mode (default 2 dt).
     catch: catch the weight after its first rebound (no re-contact), as operators do.
     squarings: scaling-and-squaring depth of the propagators (handles stiff near-field nodes).
     """
@@ -88,7 +88,7 @@ class Options:
         if self.switching not in SWITCHING:
             raise ParameterError("simulation.switching", f"must be one of {', '.join(SWITCHING)}, got {self.switching!r}")
         if self.smooth_width is not None:
-            check("simulation.smooth_width", self.smooth_width, gt=0, le=1e-2, unit="s")
+            check("simulation.smooth_width", self.smooth_width, gt=0, le=1e-3, unit="s")
         if not isinstance(self.catch, (bool, np.bool_)):
             raise ParameterError("simulation.catch", f"must be true or false, got {self.catch!r}")
         if isinstance(self.squarings, bool) or not isinstance(self.squarings, int) or not 0 <= self.squarings <= 40:
@@ -119,15 +119,21 @@ TAYLOR_ORDER = 12
 
 
 def expm_fixed(Abar, h, squarings: int):
-    """exp(Abar h) by a Taylor series of order 12 at h / 2^squarings, then squaring (fixed cost)."""
+    """exp(Abar h) by a Taylor series of order 12 at h / 2^squarings, then squaring (fixed cost).
+
+    The squaring works on E = exp(X) - I, E <- 2 E + E E, so that the small increments are not lost
+    against the identity (round-off then stays near machine precision instead of growing with the
+    number of squarings).
+    """
     X = Abar * (h / 2.0**squarings)
     eye = jnp.eye(Abar.shape[-1], dtype=X.dtype)
     P = eye
-    for kk in range(TAYLOR_ORDER, 0, -1):  # Horner: I + X (I + X/2 (I + X/3 (...)))
+    for kk in range(TAYLOR_ORDER, 1, -1):  # Horner for (exp(X) - I) X^-1 = I + X/2! + X^2/3! + ...
         P = eye + (X @ P) / kk
+    E = X @ P
     for _ in range(squarings):
-        P = P @ P
-    return P
+        E = 2.0 * E + E @ E
+    return eye + E
 
 
 def _modes():
@@ -317,17 +323,21 @@ def _keep(tree, one):
     return jax.tree.map(lambda x: x / one, tree)
 
 
-def _record(s: System, y, contact, branch, delta, nsep, t_sep, event):
-    """The packed record of one grid point: carried state followed by what is observed there."""
-    d = _keep(_rates(s, y, contact, branch), y[5])
-    obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=contact * d["dFb"], Fs=d["Fs"], event=event)
-    values = tuple(y) + (contact, branch, delta, nsep, t_sep) + tuple(obs[k] for k in OBS_KEYS)
+def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, weight):
+    """The packed record of one grid point: carried state followed by what is observed there.
+
+    ``weight`` is the contact weight the forces are computed with (the contact flag itself when masked).
+    """
+    d = _keep(_rates(s, y, weight, branch), y[5])
+    obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=weight * d["dFb"], Fs=d["Fs"], event=event,
+               weight=weight)
+    values = tuple(y) + (contact, branch, delta, nsep, t_sep, t_switch) + tuple(obs[k] for k in OBS_KEYS)
     return jnp.stack([jnp.asarray(v, jnp.float64) for v in values])
 
 
 def _unpack(r):
     y = tuple(r[i] for i in range(N_AUG))
-    return (y,) + tuple(r[N_AUG + i] for i in range(5))
+    return (y,) + tuple(r[N_AUG + i] for i in range(6))
 
 
 def _impulse_shift(s: System, y, i1, i2):
@@ -372,12 +382,48 @@ def _reversal_tail(s: System, y_end, yt, d_t, contact, branch, zpl_new, T):
     return (z0, v0, zp + dz, vp + dv, zn + dz, one)
 
 
-def _step_masked(s: System, options: Options, tables, pattern, r, n):
-    y, contact, branch, delta, nsep, t_sep = _unpack(r)
+def _time_to(value, rate):
+    """Estimated time [s] until ``value`` (>= 0, falling at ``rate``) reaches 0; 1e6 s when not falling."""
+    falling = rate < 0
+    return jnp.where(falling, jnp.maximum(value, 0.0) / jnp.where(falling, -rate, 1.0), 1e6)
+
+
+def _smooth_weight(s: System, options: Options, y, contact, delta, nsep, tau):
+    """Contact weight of smooth switching at time ``tau`` [s] after the last located contact change.
+
+    In contact it falls as a logistic of the estimated time to uplift (buffer force, eq 16, or the stop,
+    eq 17) and rises after a re-contact as a logistic of the time since; in flight the mirror image. Both
+    sides are 1/2 at the located event, so the buffer force is spread smoothly over ``smooth_width``
+    around it. The impact at t = 0 is not smoothed.
+    """
+    z0, v0, zp, vp = y[0], y[1], y[2], y[3]
+    width = options.width
+    d = vector_field(s, *y[:5], y[6], 1.0, 0.0)
+    force = s.k * (z0 - zp) + s.c * (v0 - vp)
+    dforce = s.k * (v0 - vp) + s.c * (d["dv0"] - d["dvp"])
+    t_up = jnp.minimum(_time_to(force, dforce), _time_to(z0 - zp - s.z0pre, v0 - vp))
+    w_contact = jax.nn.sigmoid(tau / width) * jax.nn.sigmoid(t_up / width)
+    t_touch = _time_to(zp + delta - z0, vp + _relax_rate(s, delta) - v0)
+    approach = jax.nn.sigmoid(-t_touch / width)
+    if options.catch:
+        approach = jnp.where(nsep > 0.5, 0.0, approach)
+    w_flight = jnp.minimum(jax.nn.sigmoid(-tau / width) + approach, 1.0)
+    return jnp.where(contact > 0.5, w_contact, w_flight)
+
+
+def _step(s: System, options: Options, tables, pattern, r, n):
+    """One step of the scan (masked or smooth switching); returns the next record."""
+    y, contact, branch, delta, nsep, t_sep, t_switch = _unpack(r)
     dt = options.dt
-    coef = _coefficients(tables, pattern, contact, branch)
+    smooth = options.switching == "smooth"
     one = y[5]
-    y1 = _keep(_propagate(coef, pattern, y), one)
+    if smooth:  # blend the contact and flight propagators with the contact weight at mid-step
+        w = _keep(_smooth_weight(s, options, y, contact, delta, nsep, (n + 0.5) * dt - t_switch), one)
+        yc = _propagate(_coefficients(tables, pattern, 1.0, branch), pattern, y)
+        yf = _propagate(_coefficients(tables, pattern, 0.0, branch), pattern, y)
+        y1 = _keep(tuple(w * a + (1.0 - w) * b for a, b in zip(yc, yf)), one)
+    else:
+        y1 = _keep(_propagate(_coefficients(tables, pattern, contact, branch), pattern, y), one)
     d0 = _keep(_rates(s, y, contact, branch), one)
     d1 = _keep(_rates(s, y1, contact, branch), one)
     in_contact = contact > 0.5
@@ -389,7 +435,7 @@ def _step_masked(s: System, options: Options, tables, pattern, r, n):
     if options.catch:
         can_recontact = can_recontact & (nsep < 0.5)
     active = (in_contact, in_contact, can_recontact, jnp.asarray(not s.rigid))
-    thetas, hits = [], []
+    thetas = []
     for q, ((a0, r0), (a1, r1), act) in enumerate(zip(sw0, sw1, active)):
         if q == 2:  # the gap opens only at second order after a zero-force uplift: ignore round-off
             hit = act & (a1 < -GAP_TOL) & (a1 < a0)
@@ -397,7 +443,6 @@ def _step_masked(s: System, options: Options, tables, pattern, r, n):
             hit = act & (a1 < 0)
         th = _located(hit, a0, r0 * dt, a1, r1 * dt)
         thetas.append(_keep(jnp.where(hit, th, 2.0), one))
-        hits.append(hit)
     th_force, th_stop, th_gap, th_rev = thetas
     theta = jnp.minimum(jnp.minimum(th_force, th_stop), jnp.minimum(th_gap, th_rev))
     any_hit = theta <= 1.0
@@ -408,76 +453,46 @@ def _step_masked(s: System, options: Options, tables, pattern, r, n):
     is_gap = any_hit & (th_gap == theta) & jnp.logical_not(is_uplift)
     is_rev = any_hit & jnp.logical_not(is_uplift | is_gap)
 
-    # buffer-force impulse over the tail (1 - theta) dt of the step
-    (f0, fr0), (f1, fr1) = sw0[0], sw1[0]
-    i1_c, i2_c = hermite_tail_moments(theta, f0, fr0 * dt, f1, fr1 * dt)  # what contact applied after theta
-    # state at theta (Hermite in time, from the old mode's rates); the contact force there and its rate
+    # state at theta (Hermite in time, from the old mode's rates)
     dkeys = ("dz0", "dv0", "dzp", "dvp", "dzn")
     yt = tuple(hermite_value(theta, y[i], d0[dkeys[i]] * dt, y1[i], d1[dkeys[i]] * dt) for i in range(N_STATE))
     yt = _keep(yt, one) + (y[5], y[6])
-    dt_c = _keep(_rates(s, yt, 1.0, branch), one)
-    Fg, dFg = dt_c["Fb"], dt_c["dFb"]  # re-contact: the contact force that flight omitted
     tail = (1.0 - theta) * dt
-    i1_g = Fg * tail + 0.5 * dFg * tail**2
-    i2_g = 0.5 * Fg * tail**2 + dFg * tail**3 / 6.0
-    i1 = jnp.where(is_uplift, -i1_c * dt, jnp.where(is_gap, i1_g, 0.0))
-    i2 = jnp.where(is_uplift, -i2_c * dt * dt, jnp.where(is_gap, i2_g, 0.0))
-    i1, i2 = _keep((i1, i2), one)
-    y_ev = _impulse_shift(s, y1, i1, i2)
+    if smooth:  # the smooth weight spreads the force change: no impulse correction
+        y_ev = y1
+    else:
+        # buffer-force impulse over the tail (1 - theta) dt that the old mode applied (uplift) or omitted
+        (f0, fr0), (f1, fr1) = sw0[0], sw1[0]
+        i1_c, i2_c = hermite_tail_moments(theta, f0, fr0 * dt, f1, fr1 * dt)
+        dt_c = _keep(_rates(s, yt, 1.0, branch), one)
+        Fg, dFg = dt_c["Fb"], dt_c["dFb"]  # re-contact: the contact force from theta on, linear in time
+        i1_g = Fg * tail + 0.5 * dFg * tail**2
+        i2_g = 0.5 * Fg * tail**2 + dFg * tail**3 / 6.0
+        i1 = jnp.where(is_uplift, -i1_c * dt, jnp.where(is_gap, i1_g, 0.0))
+        i2 = jnp.where(is_uplift, -i2_c * dt * dt, jnp.where(is_gap, i2_g, 0.0))
+        i1, i2 = _keep((i1, i2), one)
+        y_ev = _impulse_shift(s, y1, i1, i2)
     # reversal: eqs (6)/(7) at the node position interpolated at theta, then the tail in the new branch
     zpl_new = reversal_offset(s, branch, yt[4], y[6])
     d_t = _keep(_rates(s, yt, contact, branch), one)
     y_rev = _reversal_tail(s, y_ev, yt, d_t, contact, branch, zpl_new, tail)
     y_ev = tuple(jnp.where(is_rev, a, b) for a, b in zip(y_rev, y_ev[:6])) + (jnp.where(is_rev, zpl_new, y[6]),)
 
+    t_event = (n + theta) * dt
     delta_sep = yt[0] - yt[2]
     contact_new = jnp.where(is_uplift, 0.0, jnp.where(is_gap, 1.0, contact))
     branch_new = jnp.where(is_rev, 1.0 - branch, branch)
     delta_new = jnp.where(is_uplift, _relax(s, delta_sep, tail), delta1)
     nsep_new = nsep + is_uplift.astype(nsep.dtype)
-    t_sep_new = jnp.where(is_uplift & (nsep < 0.5), (n + theta) * dt, t_sep)
+    t_sep_new = jnp.where(is_uplift & (nsep < 0.5), t_event, t_sep)
+    t_switch_new = jnp.where(is_uplift | is_gap, t_event, t_switch)
     y_new = _keep(tuple(jnp.where(any_hit, a, b) for a, b in zip(y_ev, y1)), one)
     event = jnp.where(is_force, 1, jnp.where(is_stop, 2, jnp.where(is_gap, 3, jnp.where(is_rev, 4, 0))))
-    return _record(s, y_new, contact_new, branch_new, delta_new, nsep_new, t_sep_new, event)
-
-
-def _logistic(value, rate, width):
-    """Weight that ``value`` has crossed below 0: a logistic in time of width ``width`` [s]."""
-    return jax.nn.sigmoid(-value / (jnp.abs(rate) * width + 1e-30))
-
-
-def _step_smooth(s: System, options: Options, tables, pattern, r, n):
-    y, w, branch, delta, nsep, t_sep = _unpack(r)
-    dt = options.dt
-    yc = _propagate(_coefficients(tables, pattern, 1.0, branch), pattern, y)
-    yf = _propagate(_coefficients(tables, pattern, 0.0, branch), pattern, y)
-    y1 = tuple(w * a + (1.0 - w) * b for a, b in zip(yc, yf))
-    d0 = _rates(s, y, w, branch)
-    d1 = _rates(s, y1, w, branch)
-    delta_flight = _relax(s, delta, dt)
-    d1c = _rates(s, y1, 1.0, branch)
-    force, stop, _, _ = _switching(s, y1, d1c, branch, delta_flight)
-    p_sep = 1.0 - (1.0 - _logistic(*force, options.width)) * (1.0 - _logistic(*stop, options.width))
-    gap = _switching(s, y1, d1, branch, delta_flight)[2]
-    p_con = _logistic(*gap, options.width)
-    if options.catch:
-        p_con = jnp.where(nsep > 0.5, 0.0, p_con)
-    w_new = w * (1.0 - p_sep) + (1.0 - w) * p_con
-    delta_new = w * (y1[0] - y1[2]) + (1.0 - w) * delta_flight
-    sep = (w >= 0.5) & (w_new < 0.5)
-    nsep_new = nsep + sep.astype(nsep.dtype)
-    t_sep_new = jnp.where(sep & (nsep < 0.5), (n + 1) * dt, t_sep)
-    # saw-tooth reversal (force-continuous): located as in masked mode
-    r0 = _switching(s, y, d0, branch, delta)[3]
-    r1 = _switching(s, y1, d1, branch, delta_new)[3]
-    hit = jnp.asarray(not s.rigid) & (r1[0] < 0)
-    th = _located(hit, r0[0], r0[1] * dt, r1[0], r1[1] * dt)
-    znt = hermite_value(th, y[4], d0["dzn"] * dt, y1[4], d1["dzn"] * dt)
-    zpl = jnp.where(hit, reversal_offset(s, branch, znt, y[6]), y[6])
-    y_new = y1[:6] + (zpl,)
-    branch_new = jnp.where(hit, 1.0 - branch, branch)
-    event = jnp.where(hit, 4, jnp.where(sep, 1, 0))
-    return _record(s, y_new, w_new, branch_new, delta_new, nsep_new, t_sep_new, event)
+    if smooth:
+        weight = _smooth_weight(s, options, y_new, contact_new, delta_new, nsep_new, (n + 1) * dt - t_switch_new)
+    else:
+        weight = contact_new
+    return _record(s, y_new, contact_new, branch_new, delta_new, nsep_new, t_sep_new, t_switch_new, event, weight)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -488,7 +503,7 @@ def _initial(s: System, zp0, zpl0, branch0):
     """Record at a drop's first impact (t = 0): weight on the top plate at v1, plate at rest at zp0."""
     zero = 0.0 * zp0
     y = (zp0 + s.z0pre, s.v1 + zero, zp0, zero, zp0, 1.0 + zero, zpl0)
-    return _record(s, y, 1.0 + zero, branch0 + zero, s.z0pre + zero, zero, jnp.nan + zero, zero)
+    return _record(s, y, 1.0 + zero, branch0 + zero, s.z0pre + zero, zero, jnp.nan + zero, -1e6 + zero, zero, 1.0 + zero)
 
 
 def _run_drop(s: System, options: Options, tables, pattern, zp0, zpl0, branch0):
@@ -497,10 +512,8 @@ def _run_drop(s: System, options: Options, tables, pattern, zp0, zpl0, branch0):
     The scan emits the record it was given, not the one it computes: XLA's CPU fusion would otherwise
     recompute the whole step once for the carry and once for the output (measured: 2x to 8x the work).
     """
-    step = _step_smooth if options.switching == "smooth" else _step_masked
-
     def body(r, n):
-        return step(s, options, tables, pattern, r, n), r
+        return _step(s, options, tables, pattern, r, n), r
 
     last, records = jax.lax.scan(body, _initial(s, zp0, zpl0, branch0), jnp.arange(options.n_steps))
     return jnp.concatenate([records, last[None]])

@@ -1,0 +1,149 @@
+"""Shared helpers of the physics & numerics suite.
+
+Compilation dominates the run time (a few seconds per distinct soil type / Options / keep), so the options
+used by several tests are defined once here and the simulations and reference solutions are cached per
+session (keyed by the repr of the frozen dataclasses, which shows every parameter).
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+import lfwd_jax as lf
+
+sys.path.insert(0, os.path.dirname(__file__))
+from reference import reference_solution  # noqa: E402  (tests/reference.py, numpy/scipy only)
+
+G = 9.81
+
+#: Options shared across the modules (each distinct one costs a compile per soil type).
+OPT = lf.Options(dt=1e-5, duration=0.06, drops=1, switching="masked", catch=False)
+
+#: Event codes of the ``event`` series, and the reference's names for them.
+EVENT_CODE = {"uplift_force": 1, "uplift_stop": 2, "recontact": 3, "reversal_lu": 4, "reversal_ul": 4}
+
+#: The standard soils of the suite (cone-family moduli of a typical base course).
+E_L, E_U, K_P = 8e7, 1.6e8, 8e7
+
+
+def standard_soils():
+    """One instance of every soil model, by a test id."""
+    return {
+        "cone": lf.Cone(E_dyn=E_L),
+        "sawtooth": lf.SawTooth(E_dyn_l=E_L, E_dyn_u=E_U),
+        "nearfield": lf.NearField(E_dyn=E_L, K_p=K_P),
+        "sawtooth+nearfield": lf.SawToothNearField(E_dyn_l=E_L, E_dyn_u=E_U, K_p=K_P),
+        "lumped": lf.Lumped(K=2.0e7, C=3.0e4, dM=5.0),
+        "rigid": lf.Rigid(),
+    }
+
+
+def system_of(device, soil):
+    """(SoilCoefficients, System) of a device and soil."""
+    co = soil.coefficients(device.plate_radius)
+    return co, lf.assemble(device, co)
+
+
+def ref_params(device, soil) -> dict:
+    """The parameter dict of tests/reference.py for a device and soil model."""
+    co, s = system_of(device, soil)
+    f = float
+    return dict(
+        m=f(s.m), M=f(s.M), k=f(s.k), c=f(s.c), z0pre=f(s.z0pre), v1=f(s.v1), g=G,
+        K_l=f(s.K_l), K_u=f(s.K_u), C_l=f(s.C_l), C_u=f(s.C_u),
+        K_p=f(s.K_p) if co.nearfield else None, rigid=bool(co.rigid),
+    )
+
+
+def time_grid(options) -> np.ndarray:
+    return np.arange(options.n_steps + 1) * options.dt
+
+
+_SIM_CACHE: dict = {}
+_REF_CACHE: dict = {}
+
+
+def simulate(soil, device=None, options=OPT):
+    """lf.simulate, cached for the session (the Result is read-only by convention)."""
+    device = lf.Device() if device is None else device
+    key = (repr(soil), type(soil).__name__, repr(device), repr(options))
+    if key not in _SIM_CACHE:
+        _SIM_CACHE[key] = lf.simulate(soil, device, options)
+    return _SIM_CACHE[key]
+
+
+def reference(soil, device=None, options=OPT, stride=1):
+    """reference_solution on every ``stride``-th point of the grid of ``options`` (single drop), cached.
+
+    The reference's cost grows with the number of samples (one matrix exponential each), so long runs are
+    compared on a sub-grid; its scalars (s_max, Fb_max, events, ...) do not depend on the sampling.
+    """
+    device = lf.Device() if device is None else device
+    key = (repr(soil), type(soil).__name__, repr(device), options.dt, options.n_steps, options.catch, stride)
+    if key not in _REF_CACHE:
+        t_eval = time_grid(options)[::stride]
+        _REF_CACHE[key] = reference_solution(
+            ref_params(device, soil), t_eval, catch=options.catch, duration=options.n_steps * options.dt
+        )
+    return _REF_CACHE[key]
+
+
+def events_of(series_event, dt):
+    """[(t_sample, code)] of the nonzero entries of one drop's ``event`` series."""
+    ev = np.asarray(series_event)
+    idx = np.flatnonzero(ev)
+    return [(i * dt, int(round(ev[i]))) for i in idx]
+
+
+def rel_rms(x, x_ref):
+    """RMS(x - x_ref) / max|x_ref| over the samples where the reference is defined."""
+    x, x_ref = np.asarray(x), np.asarray(x_ref)
+    ok = np.isfinite(x_ref)
+    return float(np.sqrt(np.mean((x[ok] - x_ref[ok]) ** 2)) / np.max(np.abs(x_ref[ok])))
+
+
+def rel(a, b) -> float:
+    return abs(float(a) / float(b) - 1.0)
+
+
+# ------------------------------------------------------------------------------------------------------
+# cubic Hermite helpers (values and rates at both ends of a step, theta in [0, 1])
+
+
+def hermite(th, x0, d0, x1, d1):
+    """Cubic Hermite interpolant; d0, d1 are slopes per unit theta (rate * dt)."""
+    t2 = th * th
+    t3 = t2 * th
+    return (2 * t3 - 3 * t2 + 1) * x0 + (t3 - 2 * t2 + th) * d0 + (3 * t2 - 2 * t3) * x1 + (t3 - t2) * d1
+
+
+_GX, _GW = np.polynomial.legendre.leggauss(5)
+_GX = 0.5 * (_GX + 1.0)
+_GW = 0.5 * _GW
+
+
+def integral_of_square(v, a, dt, theta_end=None):
+    """Per-step integrals of (Hermite interpolant of v with rates a)^2 (5-point Gauss, exact for the cubic).
+
+    With ``theta_end`` (scalar) only the single step [v[0], v[1]] is integrated, over [0, theta_end].
+    """
+    v, a = np.asarray(v, float), np.asarray(a, float)
+    v0, v1, d0, d1 = v[:-1], v[1:], a[:-1] * dt, a[1:] * dt
+    span = 1.0 if theta_end is None else float(theta_end)
+    out = np.zeros(v0.shape)
+    for x, w in zip(_GX, _GW):
+        out = out + w * hermite(x * span, v0, d0, v1, d1) ** 2
+    return out * dt * span
+
+
+@pytest.fixture(scope="session")
+def device():
+    return lf.Device()
+
+
+@pytest.fixture(scope="session")
+def soils():
+    return standard_soils()
