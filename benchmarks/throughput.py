@@ -42,7 +42,7 @@ def main():
         t_compile = time.perf_counter() - t0
         t0 = time.perf_counter()
         for e in E[:10]:
-            f(e).block_until_ready()
+            f(float(e)).block_until_ready()  # a Python float: np.float64 would retrace
         t_single = (time.perf_counter() - t0) / 10
         fv = jax.jit(jax.vmap(lambda e: one(e, opt)))
         fv(jnp.asarray(E)).block_until_ready()
@@ -53,7 +53,7 @@ def main():
         g(8e7).block_until_ready()
         t0 = time.perf_counter()
         for e in E[:10]:
-            g(e).block_until_ready()
+            g(float(e)).block_until_ready()
         t_grad = (time.perf_counter() - t0) / 10
         rows.append((dt, t_compile, t_single, rate, t_grad / t_single))
 
