@@ -173,26 +173,28 @@ def _reachable(nearfield: bool, rigid: bool) -> np.ndarray:
     return reach
 
 
-def _coefficients(tables, pattern, contact, branch):
+def split_tables(tables, pattern):
+    """The nonzero propagator entries as separate scalars, {(i, j): (flight_l, flight_u, contact_l,
+    contact_u)}: split once outside the scan, so the step does no slicing."""
+    return {(i, j): tuple(tables[m, i, j] for m in range(4)) for i in range(N_STATE) for j in range(N_AUG) if pattern[i, j]}
+
+
+def _coefficients(split, contact, branch):
     """Entries of Phi for the mode (contact, branch), selected elementwise (no gather)."""
-    out = {}
-    for i in range(N_STATE):
-        for j in range(N_AUG):
-            if pattern[i, j]:
-                t = tables[:, i, j]
-                flight = jnp.where(branch > 0.5, t[1], t[0])
-                cont = jnp.where(branch > 0.5, t[3], t[2])
-                out[i, j] = jnp.where(contact > 0.5, cont, flight)
-    return out
+    unload, touch = branch > 0.5, contact > 0.5
+    return {
+        key: jnp.where(touch, jnp.where(unload, t[3], t[2]), jnp.where(unload, t[1], t[0]))
+        for key, t in split.items()
+    }
 
 
-def _propagate(coef, pattern, y):
+def _propagate(coef, y):
     """y -> Phi y with the selected coefficients (y is a tuple of 7 scalars)."""
     new = []
     for i in range(N_STATE):
         acc = 0.0
         for j in range(N_AUG):
-            if pattern[i, j]:
+            if (i, j) in coef:
                 acc = acc + coef[i, j] * y[j]
         new.append(acc)
     return tuple(new) + tuple(y[N_STATE:])
@@ -211,7 +213,7 @@ def _hermite_poly(th, s0, d0, s1, d1):
     return p, dp
 
 
-def hermite_root(s0, d0, s1, d1, iterations: int = 3):
+def hermite_root(s0, d0, s1, d1, iterations: int = 2):
     """Root theta in [0, 1] of the cubic Hermite interpolant with s(0) = s0 > 0 > s1 = s(1), slopes d0, d1
     (per unit theta).
 
@@ -328,11 +330,11 @@ def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, 
 
     ``weight`` is the contact weight the forces are computed with (the contact flag itself when masked).
     """
-    d = _keep(_rates(s, y, weight, branch), y[5])
+    d = _keep(_rates(s, y, weight, branch), jax.lax.stop_gradient(y[5]))
     obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=weight * d["dFb"], Fs=d["Fs"], event=event,
                weight=weight)
     values = tuple(y) + (contact, branch, delta, nsep, t_sep, t_switch) + tuple(obs[k] for k in OBS_KEYS)
-    return jnp.stack([jnp.asarray(v, jnp.float64) for v in values])
+    return tuple(jnp.asarray(v, jnp.float64) for v in values)
 
 
 def _unpack(r):
@@ -411,19 +413,19 @@ def _smooth_weight(s: System, options: Options, y, contact, delta, nsep, tau):
     return jnp.where(contact > 0.5, w_contact, w_flight)
 
 
-def _step(s: System, options: Options, tables, pattern, r, n):
+def _step(s: System, options: Options, split, r, n):
     """One step of the scan (masked or smooth switching); returns the next record."""
     y, contact, branch, delta, nsep, t_sep, t_switch = _unpack(r)
     dt = options.dt
     smooth = options.switching == "smooth"
-    one = y[5]
+    one = jax.lax.stop_gradient(y[5])  # exactly 1; no tangent, so _keep also materialises tangents
     if smooth:  # blend the contact and flight propagators with the contact weight at mid-step
         w = _keep(_smooth_weight(s, options, y, contact, delta, nsep, (n + 0.5) * dt - t_switch), one)
-        yc = _propagate(_coefficients(tables, pattern, 1.0, branch), pattern, y)
-        yf = _propagate(_coefficients(tables, pattern, 0.0, branch), pattern, y)
+        yc = _propagate(_coefficients(split, 1.0, branch), y)
+        yf = _propagate(_coefficients(split, 0.0, branch), y)
         y1 = _keep(tuple(w * a + (1.0 - w) * b for a, b in zip(yc, yf)), one)
     else:
-        y1 = _keep(_propagate(_coefficients(tables, pattern, contact, branch), pattern, y), one)
+        y1 = _keep(_propagate(_coefficients(split, contact, branch), y), one)
     d0 = _keep(_rates(s, y, contact, branch), one)
     d1 = _keep(_rates(s, y1, contact, branch), one)
     in_contact = contact > 0.5
@@ -506,17 +508,18 @@ def _initial(s: System, zp0, zpl0, branch0):
     return _record(s, y, 1.0 + zero, branch0 + zero, s.z0pre + zero, zero, jnp.nan + zero, -1e6 + zero, zero, 1.0 + zero)
 
 
-def _run_drop(s: System, options: Options, tables, pattern, zp0, zpl0, branch0):
-    """One drop: a (n_steps + 1, len(RECORD)) array of records.
+def _run_drop(s: System, options: Options, split, zp0, zpl0, branch0):
+    """One drop: a dict of (n_steps + 1,) arrays, one per entry of RECORD.
 
     The scan emits the record it was given, not the one it computes: XLA's CPU fusion would otherwise
-    recompute the whole step once for the carry and once for the output (measured: 2x to 8x the work).
+    recompute the step once for the carry and once more for the output.
     """
+
     def body(r, n):
-        return _step(s, options, tables, pattern, r, n), r
+        return _step(s, options, split, r, n), r
 
     last, records = jax.lax.scan(body, _initial(s, zp0, zpl0, branch0), jnp.arange(options.n_steps))
-    return jnp.concatenate([records, last[None]])
+    return {k: jnp.concatenate([a, b[None]]) for k, a, b in zip(RECORD, records, last)}
 
 
 def simulate_system(system: System, options: Options, keep: tuple = SERIES):
@@ -535,26 +538,20 @@ def simulate_system(system: System, options: Options, keep: tuple = SERIES):
     unknown = [k for k in keep if k not in SERIES]
     if unknown:
         raise ParameterError("keep", f"unknown series {unknown}; choose from {', '.join(SERIES)}")
-    tables = propagators(system, options)
-    pattern = _pattern(system)
-    col = {name: i for i, name in enumerate(RECORD)}
+    split = split_tables(propagators(system, options), _pattern(system))
 
     def drop(c, _):
         zp0, zpl0, branch0 = c
-        rec = _run_drop(system, options, tables, pattern, zp0, zpl0, branch0)
-        end = rec[-1]
-        zpl_end = end[col["zpl"]]
-        series = {}
-        for k in keep:
-            v = rec[:, col[k]]
-            series[k] = v - zp0 if k in ("z0", "zp", "zn", "zpl") else v
+        rec = _run_drop(system, options, split, zp0, zpl0, branch0)
+        zpl_end = rec["zpl"][-1]
+        series = {k: rec[k] - zp0 if k in ("z0", "zp", "zn", "zpl") else rec[k] for k in keep}
         info = dict(
-            t_first_uplift=end[col["t_sep"]],
-            n_uplifts=end[col["nsep"]],
+            t_first_uplift=rec["t_sep"][-1],
+            n_uplifts=rec["nsep"][-1],
             rest_position=zp0,
             permanent_set=zpl_end - zp0,
         )
-        return (zpl_end, zpl_end, end[col["branch"]]), (series, info)
+        return (zpl_end, zpl_end, rec["branch"][-1]), (series, info)
 
     zero = 0.0 * system.m
     _, (series, info) = jax.lax.scan(drop, (zero, zero, zero), None, length=options.drops)
