@@ -16,6 +16,7 @@ import numpy as np
 import lfwd_jax as lf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from conftest import ref_params  # noqa: E402
 from reference import reference_solution  # noqa: E402
 
 SOILS = {
@@ -26,14 +27,6 @@ SOILS = {
     "lumped": lf.Lumped(K=2e7, C=3e4, dM=1.0),
     "rigid": lf.Rigid(),
 }
-
-
-def ref_params(dev, soil):
-    co = soil.coefficients(dev.plate_radius)
-    s = lf.assemble(dev, co)
-    f = lambda x: float(np.asarray(x))  # noqa: E731
-    return dict(m=f(s.m), M=f(s.M), k=f(s.k), c=f(s.c), z0pre=f(s.z0pre), v1=f(s.v1), g=9.81, K_l=f(s.K_l),
-                K_u=f(s.K_u), C_l=f(s.C_l), C_u=f(s.C_u), K_p=f(s.K_p) if co.nearfield else None, rigid=co.rigid)
 
 
 def errors(dev, soil, dt, duration):

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from .constants import EVD_FACTOR, EVD_STRESS
+from .hermite import hermite_curvature, hermite_poly, hermite_value
 
 #: Keys of the per-drop evaluation, with units in the names.
 EVALUATION_KEYS = (
@@ -48,13 +49,11 @@ def refined_max(x, dx, dt, valid=None, samples=None):
     x0s, x1s, d0s, d1s = sg(x0), sg(x1), sg(d0), sg(d1)
     th = jnp.clip(d0s / (d0s - d1s), 0.0, 1.0)
     for _ in range(3):  # Newton on p'(theta) = 0
-        t2 = th * th
-        dp = (6 * t2 - 6 * th) * (x0s - x1s) + (3 * t2 - 4 * th + 1) * d0s + (3 * t2 - 2 * th) * d1s
-        ddp = (12 * th - 6) * (x0s - x1s) + (6 * th - 4) * d0s + (6 * th - 2) * d1s
+        dp = hermite_poly(th, x0s, d0s, x1s, d1s)[1]
+        ddp = hermite_curvature(th, x0s, d0s, x1s, d1s)
         step = dp / jnp.where(ddp < 0, ddp, -1.0)
         th = jnp.clip(th - jnp.where(ddp < 0, step, 0.0), 0.0, 1.0)
-    t2, t3 = th * th, th * th * th
-    p = (2 * t3 - 3 * t2 + 1) * x0 + (t3 - 2 * t2 + th) * d0 + (3 * t2 - 2 * t3) * x1 + (t3 - t2) * d1
+    p = hermite_value(th, x0, d0, x1, d1)
     interior = jnp.where(turning, p, -jnp.inf)
     on_grid = x if samples is None else jnp.where(samples, x, -jnp.inf)
     return jnp.maximum(jnp.max(on_grid, axis=-1), jnp.max(interior, axis=-1))

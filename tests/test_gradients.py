@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import lfwd_jax as lf
+from conftest import ref_params as _ref_params
 from reference import reference_solution
 
 DEVICE_FIELDS = ("drop_mass", "guide_rod_mass", "plate_mass", "plate_radius", "drop_height", "buffer_stiffness", "buffer_damping")
@@ -22,14 +23,6 @@ def _build(theta, names, base_dev, soil_cls, base_soil):
     for n, v in zip(names, theta):
         (dev if n in dev else soil)[n] = v
     return lf.Device(**dev), soil_cls(**soil)
-
-
-def _ref_params(dev, soil):
-    co = soil.coefficients(dev.plate_radius)
-    s = lf.assemble(dev, co)
-    f = lambda x: float(np.asarray(x))  # noqa: E731
-    return dict(m=f(s.m), M=f(s.M), k=f(s.k), c=f(s.c), z0pre=f(s.z0pre), v1=f(s.v1), g=9.81, K_l=f(s.K_l),
-                K_u=f(s.K_u), C_l=f(s.C_l), C_u=f(s.C_u), K_p=f(s.K_p) if co.nearfield else None, rigid=co.rigid)
 
 
 def _weights(n, seed=0):
