@@ -446,18 +446,20 @@ def _initial(s: System, zp0, zpl0, branch0):
     return _record(s, y, 1.0 + zero, branch0 + zero, s.z0pre + zero, zero, jnp.nan + zero, -1e6 + zero, zero, 1.0 + zero)
 
 
-def _run_drop(s: System, options: Options, split, zp0, zpl0, branch0):
-    """One drop: a dict of (n_steps + 1,) arrays, one per entry of RECORD.
+def _run_drop(s: System, options: Options, split, zp0, zpl0, branch0, keep):
+    """One drop: (final record, series) as dicts; series holds (n_steps + 1,) arrays for ``keep``.
 
-    The scan emits the record it was given, not the one it computes: XLA's CPU fusion would otherwise
-    recompute the step once for the carry and once more for the output.
+    The scan emits (part of) the record it was given, not the one it computes: XLA's CPU fusion would
+    otherwise recompute the step once for the carry and once more for the output.
     """
+    idx = [RECORD.index(k) for k in keep]
 
     def body(r, n):
-        return _step(s, options, split, r, n), r
+        return _step(s, options, split, r, n), tuple(r[i] for i in idx)
 
     last, records = jax.lax.scan(body, _initial(s, zp0, zpl0, branch0), jnp.arange(options.n_steps))
-    return {k: jnp.concatenate([a, b[None]]) for k, a, b in zip(RECORD, records, last)}
+    series = {k: jnp.concatenate([a, last[i][None]]) for k, a, i in zip(keep, records, idx)}
+    return dict(zip(RECORD, last)), series
 
 
 def simulate_system(system: System, options: Options, keep: tuple = SERIES):
@@ -480,16 +482,16 @@ def simulate_system(system: System, options: Options, keep: tuple = SERIES):
 
     def drop(c, _):
         zp0, zpl0, branch0 = c
-        rec = _run_drop(system, options, split, zp0, zpl0, branch0)
-        zpl_end = rec["zpl"][-1]
+        last, rec = _run_drop(system, options, split, zp0, zpl0, branch0, keep)
+        zpl_end = last["zpl"]
         series = {k: rec[k] - zp0 if k in ("z0", "zp", "zn", "zpl") else rec[k] for k in keep}
         info = dict(
-            t_first_uplift=rec["t_sep"][-1],
-            n_uplifts=rec["nsep"][-1],
+            t_first_uplift=last["t_sep"],
+            n_uplifts=last["nsep"],
             rest_position=zp0,
             permanent_set=zpl_end - zp0,
         )
-        return (zpl_end, zpl_end, rec["branch"][-1]), (series, info)
+        return (zpl_end, zpl_end, last["branch"]), (series, info)
 
     zero = 0.0 * system.m
     _, (series, info) = jax.lax.scan(drop, (zero, zero, zero), None, length=options.drops)
