@@ -18,13 +18,16 @@ with ``jnp.where`` and the step is corrected for the part (1 - theta) dt it spen
   moment from their displacements. Where the force jumps (re-contact, the stop of eq 17) this carries the
   event-time term of the gradient that plain masking drops (MODEL_NOTES item 8).
 - reversal: the plastic offset is set with the node position interpolated at theta, so eq (5) holds at the
-  located reversal, not at the end of the step.
+  located reversal, not at the end of the step, and the tail is redone in the new branch (the massless
+  node exactly, the plate on the cone by the integrated force difference).
 The remaining error is second order in dt at each event (docs/accuracy.md shows how it falls with dt).
 
-Smooth switching (``switching="smooth"``). The contact state is a weight w in [0, 1]; each step blends the
-contact and flight propagators, and w is updated with logistic weights of width ``smooth_width`` seconds
-(converted to each switching function through its rate). It tends to unlocated masking as the width
-goes to 0. Saw-tooth reversals, where the force is continuous, are handled as in masked mode.
+Smooth switching (``switching="smooth"``). The phase logic and the located events are the same, but
+the change of the buffer force at uplift and re-contact is spread over ``smooth_width`` seconds: each step
+blends the contact and flight propagators with a contact weight w, a logistic of the estimated time to
+the next located uplift/re-contact (or of the time since the last one), equal to 1/2 at the event. No
+impulse correction is applied. It tends to masked switching as the width goes to 0. Saw-tooth reversals,
+where the force is continuous, are handled as in masked mode.
 
 No Python loop runs over time steps and no host callback runs inside the scan, so ``jit``, ``vmap``,
 ``grad`` and ``jacfwd`` apply to :func:`simulate_system` and to everything built on it.
