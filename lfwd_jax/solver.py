@@ -168,8 +168,7 @@ def _reachable(nearfield: bool, rigid: bool) -> np.ndarray:
         nearfield=nearfield, rigid=rigid,
     )
     reach = np.zeros((N_STATE, N_AUG), bool)
-    for c, b in _modes():
-        A = np.abs(np.asarray(mode_matrix(probe, c, b))) > 0
+    for A in np.abs(np.asarray(_mode_matrices(probe))) > 0:
         R = np.eye(N_AUG, dtype=bool) | A
         for _ in range(N_AUG):
             R = R | ((R.astype(int) @ A.astype(int)) > 0)
@@ -505,15 +504,16 @@ def simulate_system(system: System, options: Options, keep: tuple = SERIES):
 # checks that need concrete numbers (run by the Python API before compiling)
 
 
+@jax.jit
+def _mode_matrices(system: System):
+    """The four 7 x 7 mode matrices, (4, 7, 7), compiled once (eager evaluation is slow)."""
+    return jnp.stack([mode_matrix(system, c, b) for c, b in _modes()])
+
+
 def mode_rates(system: System) -> tuple[float, float]:
     """(largest damped angular frequency |Im lambda| [rad/s], fastest rate |lambda| [1/s]) over the modes."""
-    omega, rate = 0.0, 0.0
-    for c, b in _modes():
-        A = np.asarray(mode_matrix(system, c, b))[:N_STATE, :N_STATE]
-        lam = np.linalg.eigvals(A)
-        omega = max(omega, float(np.max(np.abs(lam.imag))))
-        rate = max(rate, float(np.max(np.abs(lam))))
-    return omega, rate
+    lam = np.linalg.eigvals(np.asarray(_mode_matrices(system))[:, :N_STATE, :N_STATE])
+    return float(np.max(np.abs(lam.imag))), float(np.max(np.abs(lam)))
 
 
 def check_resolution(system: System, options: Options, samples_per_period: float = 20.0) -> None:
