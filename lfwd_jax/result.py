@@ -21,7 +21,7 @@ CSV_COLUMNS = (
     ("node_displacement_m", lambda s: s["zn"]),
     ("buffer_force_N", lambda s: s["Fb"]),
     ("soil_force_N", lambda s: s["Fs"]),
-    ("in_contact", lambda s: s["contact"]),
+    ("in_contact", lambda s: s["weight"]),  # the contact flag; with smooth switching its weight in [0, 1]
     ("loading_branch", lambda s: 1.0 - s["branch"]),  # 1 on the loading branch, 0 unloading
     ("plastic_offset_m", lambda s: s["zpl"]),
 )
@@ -118,13 +118,19 @@ class Result:
         return self.summary()
 
     def table(self) -> tuple[list[str], np.ndarray]:
-        """(column names, rows) of the CSV export; a ``drop`` column leads when drops > 1."""
-        names = ["time_s"] + [c[0] for c in CSV_COLUMNS]
+        """(column names, rows) of the CSV export; a ``drop`` column leads when drops > 1.
+
+        ``plate_displacement_m`` is measured from the plate's rest position at the start of each drop (what
+        the device records); ``plate_displacement_total_m`` from its rest position before the first drop,
+        i.e. with the permanent set of the earlier drops added.
+        """
+        names = ["time_s"] + [c[0] for c in CSV_COLUMNS] + ["plate_displacement_total_m"]
         t = self.time
         blocks = []
+        rest = np.concatenate([[0.0], np.cumsum(self.evaluation["permanent_set_mm"])[:-1] * 1e-3])
         for i in range(self.drops):
             one = {k: v[i] for k, v in self.series.items()}
-            cols = [t] + [f(one) for _, f in CSV_COLUMNS]
+            cols = [t] + [f(one) for _, f in CSV_COLUMNS] + [one["zp"] + rest[i]]
             block = np.column_stack(cols)
             if self.drops > 1:
                 block = np.column_stack([np.full(len(t), i + 1), block])
@@ -136,7 +142,7 @@ class Result:
     def to_csv(self, path) -> None:
         """Write the time series (atomically)."""
         names, rows = self.table()
-        int_cols = {"drop", "in_contact", "loading_branch"} if self.options.switching == "masked" else {"drop"}
+        int_cols = {"drop", "loading_branch"} | ({"in_contact"} if self.options.switching == "masked" else set())
         with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(names)
