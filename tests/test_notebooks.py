@@ -1,0 +1,52 @@
+"""Execute every examples/*.ipynb top to bottom; any cell error fails the test.
+
+The notebooks run in a ``python3`` kernel that must be the interpreter running pytest (so that it imports
+the lfwd_jax under test): ``JUPYTER_PREFER_ENV_PATH=1`` makes jupyter_client look for the kernelspec in
+``sys.prefix/share/jupyter/kernels`` (installed there by ipykernel) before any user-level one, the spec's
+``python`` is replaced by ``sys.executable``, and a first cell injected into the in-memory copy checks
+``sys.prefix``. The notebooks on disk are not modified.
+"""
+from __future__ import annotations
+
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("ipykernel")
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+NOTEBOOKS = sorted(EXAMPLES.glob("*.ipynb"))
+ANSI = re.compile(r"\x1b\[[0-9;]*m")  # colour codes of the kernel's traceback
+
+CHECK_KERNEL = (
+    "import sys as _sys\n"
+    f"assert _sys.prefix == {sys.prefix!r}, "
+    f"f'kernel runs {{_sys.executable}} (prefix {{_sys.prefix}}), tests run {sys.executable}'\n"
+    "del _sys"
+)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_runs(path, monkeypatch):
+    monkeypatch.setenv("JUPYTER_PREFER_ENV_PATH", "1")
+    monkeypatch.setenv("PYDEVD_DISABLE_FILE_VALIDATION", "1")  # quiet debugpy's frozen-modules warning
+    nb = nbformat.read(path, as_version=4)
+    nb.cells.insert(0, nbformat.v4.new_code_cell(CHECK_KERNEL))
+    client = nbclient.NotebookClient(
+        nb,
+        kernel_name="python3",
+        timeout=300,
+        allow_errors=False,
+        resources={"metadata": {"path": str(EXAMPLES)}},  # cwd of the kernel
+    )
+    error = None
+    try:
+        client.execute()
+    except nbclient.exceptions.CellExecutionError as exc:
+        error = ANSI.sub("", str(exc))
+    if error is not None:
+        pytest.fail(f"{path.name}: a cell failed\n{error}", pytrace=False)
