@@ -77,8 +77,23 @@ def _check_cone_params(nu, rho, damping):
         raise ParameterError("soil.damping", f"must be one of {', '.join(DAMPING_FORMULAS)}, got {damping!r}")
 
 
-def _cone_branch(E, nu, rho, r, damping):
-    return cone_stiffness(E, nu, r), cone_damping(E, nu, rho, r, damping)
+def _cone_soil(E_l, E_u, nu, rho, r, damping, K_p=None) -> SoilCoefficients:
+    """SoilCoefficients of a cone (eqs 1-4) with branch moduli E_l, E_u, optionally behind a near field."""
+    K_l, C_l = cone_stiffness(E_l, nu, r), cone_damping(E_l, nu, rho, r, damping)
+    K_u, C_u = cone_stiffness(E_u, nu, r), cone_damping(E_u, nu, rho, r, damping)
+    dM = trapped_mass(nu, rho, r)
+    if K_p is None:
+        return SoilCoefficients(K_l, K_u, C_l, C_u, dM, 0.0)
+    return SoilCoefficients(K_l, K_u, C_l, C_u, dM, K_p, nearfield=True)
+
+
+def _check_soil(soil, moduli):
+    """Validate the moduli (> 0 Pa), K_p (> 0 N/m) when present, and the cone's nu, rho and damping."""
+    for name in moduli:
+        check(f"soil.{name}", getattr(soil, name), gt=0, unit="Pa")
+    if hasattr(soil, "K_p"):
+        check("soil.K_p", soil.K_p, gt=0, unit="N/m")
+    _check_cone_params(soil.poisson, soil.density, soil.damping)
 
 
 @pytree_dataclass
@@ -96,13 +111,10 @@ class Cone:
     name = "cone"
 
     def __post_init__(self):
-        check("soil.E_dyn", self.E_dyn, gt=0, unit="Pa")
-        _check_cone_params(self.poisson, self.density, self.damping)
+        _check_soil(self, ("E_dyn",))
 
     def coefficients(self, r) -> SoilCoefficients:
-        K, C = _cone_branch(self.E_dyn, self.poisson, self.density, r, self.damping)
-        dM = trapped_mass(self.poisson, self.density, r)
-        return SoilCoefficients(K, K, C, C, dM, 0.0)
+        return _cone_soil(self.E_dyn, self.E_dyn, self.poisson, self.density, r, self.damping)
 
 
 @pytree_dataclass
@@ -121,14 +133,10 @@ class SawTooth:
     name = "sawtooth"
 
     def __post_init__(self):
-        check("soil.E_dyn_l", self.E_dyn_l, gt=0, unit="Pa")
-        check("soil.E_dyn_u", self.E_dyn_u, gt=0, unit="Pa")
-        _check_cone_params(self.poisson, self.density, self.damping)
+        _check_soil(self, ("E_dyn_l", "E_dyn_u"))
 
     def coefficients(self, r) -> SoilCoefficients:
-        K_l, C_l = _cone_branch(self.E_dyn_l, self.poisson, self.density, r, self.damping)
-        K_u, C_u = _cone_branch(self.E_dyn_u, self.poisson, self.density, r, self.damping)
-        return SoilCoefficients(K_l, K_u, C_l, C_u, trapped_mass(self.poisson, self.density, r), 0.0)
+        return _cone_soil(self.E_dyn_l, self.E_dyn_u, self.poisson, self.density, r, self.damping)
 
 
 @pytree_dataclass
@@ -143,14 +151,10 @@ class NearField:
     name = "nearfield"
 
     def __post_init__(self):
-        check("soil.E_dyn", self.E_dyn, gt=0, unit="Pa")
-        check("soil.K_p", self.K_p, gt=0, unit="N/m")
-        _check_cone_params(self.poisson, self.density, self.damping)
+        _check_soil(self, ("E_dyn",))
 
     def coefficients(self, r) -> SoilCoefficients:
-        K, C = _cone_branch(self.E_dyn, self.poisson, self.density, r, self.damping)
-        dM = trapped_mass(self.poisson, self.density, r)
-        return SoilCoefficients(K, K, C, C, dM, self.K_p, nearfield=True)
+        return _cone_soil(self.E_dyn, self.E_dyn, self.poisson, self.density, r, self.damping, self.K_p)
 
 
 @pytree_dataclass
@@ -166,16 +170,10 @@ class SawToothNearField:
     name = "sawtooth+nearfield"
 
     def __post_init__(self):
-        check("soil.E_dyn_l", self.E_dyn_l, gt=0, unit="Pa")
-        check("soil.E_dyn_u", self.E_dyn_u, gt=0, unit="Pa")
-        check("soil.K_p", self.K_p, gt=0, unit="N/m")
-        _check_cone_params(self.poisson, self.density, self.damping)
+        _check_soil(self, ("E_dyn_l", "E_dyn_u"))
 
     def coefficients(self, r) -> SoilCoefficients:
-        K_l, C_l = _cone_branch(self.E_dyn_l, self.poisson, self.density, r, self.damping)
-        K_u, C_u = _cone_branch(self.E_dyn_u, self.poisson, self.density, r, self.damping)
-        dM = trapped_mass(self.poisson, self.density, r)
-        return SoilCoefficients(K_l, K_u, C_l, C_u, dM, self.K_p, nearfield=True)
+        return _cone_soil(self.E_dyn_l, self.E_dyn_u, self.poisson, self.density, r, self.damping, self.K_p)
 
 
 @pytree_dataclass
