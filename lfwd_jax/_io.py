@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import os
 import tempfile
-from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -37,29 +36,10 @@ def missing_parents(path) -> list[Path]:
     return missing[::-1]
 
 
-@contextmanager
-def atomic_path(path):
-    """Yield a temporary path next to ``path``; on success rename it to ``path``, on error delete it."""
-    path = Path(path)
-    tmp = _stage(path)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def write_text(path, text: str) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
-
-
-def commit_outputs(writers) -> None:
+def commit_outputs(writers, make_parents: bool = True) -> None:
     """Write several files all-or-nothing: ``writers`` is a list of (path, fn(tmp_path)).
 
-    Missing parent directories are created. Every file is written to a temporary name first; only when all
+    Missing parent directories are created (unless ``make_parents`` is false). Every file is written to a temporary name first; only when all
     succeeded are they renamed into place. On failure the temporary files and the directories this call
     created are removed again.
     """
@@ -68,7 +48,7 @@ def commit_outputs(writers) -> None:
     try:
         for path, fn in writers:
             path = Path(path)
-            for d in missing_parents(path):
+            for d in missing_parents(path) if make_parents else ():
                 d.mkdir()
                 created.append(d)
             tmp = _stage(path)
@@ -87,3 +67,8 @@ def commit_outputs(writers) -> None:
                     d.rmdir()
                 except OSError:
                     pass
+
+
+def write_atomic(path, fn) -> None:
+    """Write one file atomically with ``fn(tmp_path)``; the directory must exist."""
+    commit_outputs([(path, fn)], make_parents=False)

@@ -7,7 +7,6 @@ directories of the outputs are created once the simulation has succeeded.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -47,15 +46,13 @@ def cmd_simulate(args) -> int:
     _check_output("--plot", args.plot, (".png", ".pdf", ".svg"))
     scen = sc.load(args.scenario)
     result = scen.simulate()
-    writers = [(args.output, result.to_csv)]
+    writers = [(args.output, result.write_csv_to)]
     if args.json:
-        writers.append((args.json, lambda p: p.write_text(json.dumps(result.summary_dict(), indent=2) + "\n")))
+        writers.append((args.json, result.write_json_to))
     if args.plot:
-        from .plotting import plot_result
+        from .plotting import figure_writer, plot_result
 
-        fig = plot_result(result)
-        fmt = Path(args.plot).suffix.lstrip(".").lower()
-        writers.append((args.plot, lambda p: fig.savefig(p, dpi=130, bbox_inches="tight", format=fmt)))
+        writers.append((args.plot, figure_writer(plot_result(result), args.plot)))
     commit_outputs(writers)
     if not args.quiet:
         print(result.summary())

@@ -6,15 +6,20 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from ._io import atomic_path  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from ._io import write_atomic  # noqa: E402
+
+
+def figure_writer(fig, path):
+    """fn(tmp_path) that saves ``fig`` in the format of the final ``path`` (png, pdf, svg)."""
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    return lambda tmp: fig.savefig(tmp, dpi=130, bbox_inches="tight", format=fmt)
 
 
 def save(fig, path) -> None:
     """Save a figure atomically (format from the file name)."""
-    from pathlib import Path
-
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=130, bbox_inches="tight", format=Path(path).suffix.lstrip(".") or "png")
+    write_atomic(path, figure_writer(fig, path))
 
 
 def plot_result(result, path=None, drop: int = 0):

@@ -5,10 +5,11 @@ import csv
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_path, write_text
+from ._io import write_atomic
 from .evaluate import EVALUATION_KEYS, evd
 
 #: CSV columns after time_s: (column name, function of the series of one drop).
@@ -139,20 +140,28 @@ class Result:
             names = ["drop"] + names
         return names, np.vstack(blocks)
 
-    def to_csv(self, path) -> None:
-        """Write the time series (atomically)."""
+    def write_csv_to(self, path) -> None:
+        """Write the time series to ``path`` as it is (see :meth:`to_csv` for the atomic write)."""
         names, rows = self.table()
         int_cols = {"drop", "loading_branch"} | ({"in_contact"} if self.options.switching == "masked" else set())
-        with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
+        with open(path, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(names)
             fmt = [(lambda v: str(int(round(v)))) if n in int_cols else (lambda v: repr(float(v))) for n in names]
             for row in rows:
                 w.writerow([f(v) for f, v in zip(fmt, row)])
 
+    def write_json_to(self, path) -> None:
+        """Write :meth:`summary_dict` to ``path`` as it is (see :meth:`to_json` for the atomic write)."""
+        Path(path).write_text(json.dumps(self.summary_dict(), indent=2) + "\n")
+
+    def to_csv(self, path) -> None:
+        """Write the time series (atomically)."""
+        write_atomic(path, self.write_csv_to)
+
     def to_json(self, path) -> None:
         """Write :meth:`summary_dict` (atomically)."""
-        write_text(path, json.dumps(self.summary_dict(), indent=2) + "\n")
+        write_atomic(path, self.write_json_to)
 
     def plot(self, path=None, drop: int = 0):
         """Waveforms and the soil's force-displacement loop; saved to ``path`` if given. Returns the figure."""

@@ -429,7 +429,9 @@ def _step(s: System, options: Options, split, r, n):
     t_sep_new = jnp.where(is_uplift & (nsep < 0.5), t_event, t_sep)
     t_switch_new = jnp.where(is_uplift | is_gap, t_event, t_switch)
     y_new = _keep(tuple(jnp.where(any_hit, a, b) for a, b in zip(y_ev, y1)), one)
-    event = jnp.where(is_force, 1, jnp.where(is_stop, 2, jnp.where(is_gap, 3, jnp.where(is_rev, 4, 0))))
+    code = {name: float(i) for i, name in enumerate(EVENTS)}
+    event = jnp.where(is_force, code["uplift_force"], jnp.where(is_stop, code["uplift_stop"], code["none"]))
+    event = jnp.where(is_gap, code["recontact"], jnp.where(is_rev, code["reversal"], event))
     if smooth:
         weight = _smooth_weight(s, options, y_new, contact_new, delta_new, nsep_new, (n + 1) * dt - t_switch_new)
     else:

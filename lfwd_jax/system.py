@@ -28,7 +28,6 @@ from .constants import GRAVITY
 from .device import Device
 from .soil import SoilCoefficients
 
-STATE = ("z0", "v0", "zp", "vp", "zn")  # dynamic states
 N_STATE = 5
 N_AUG = 7  # augmented state [z0, v0, zp, vp, zn, 1, zpl]
 
