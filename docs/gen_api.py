@@ -19,6 +19,8 @@ SECTIONS = (
     ("Device", ("Device", "STANDARD_DEVICE")),
     ("Soil models", ("Cone", "SawTooth", "NearField", "SawToothNearField", "Lumped", "Rigid", "SoilCoefficients", "SOIL_MODELS")),
     ("Scenarios", ("Scenario", "load", "from_dict")),
+    ("Back-calculation", ("fit", "fit_many", "FitResult", "BatchResult", "synthetic_record")),
+    ("Records", ("Record", "read_record", "write_record", "RecordError")),
     ("Equations and evaluation", ("System", "assemble", "evaluate_drops", "evd", "EVALUATION_KEYS", "SERIES")),
     ("Errors", ("LFWDError", "ParameterError", "ScenarioError")),
 )

@@ -14,17 +14,21 @@ from .api import check_inputs, run, simulate  # noqa: E402
 from .device import STANDARD_DEVICE, Device  # noqa: E402
 from .errors import LFWDError, ParameterError, ScenarioError  # noqa: E402
 from .evaluate import EVALUATION_KEYS, evaluate_drops, evd  # noqa: E402
+from .inverse import BatchResult, FitResult, fit, fit_many  # noqa: E402
+from .records import Record, RecordError, read_record, write_record  # noqa: E402
 from .result import Result  # noqa: E402
 from .scenario import Scenario, from_dict, load  # noqa: E402
 from .soil import SOIL_MODELS, Cone, Lumped, NearField, Rigid, SawTooth, SawToothNearField, SoilCoefficients  # noqa: E402
 from .solver import SERIES, Options  # noqa: E402
+from .synthetic import synthetic_record  # noqa: E402
 from .system import System, assemble  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Cone", "Device", "EVALUATION_KEYS", "LFWDError", "Lumped", "NearField", "Options", "ParameterError", "Result",
-    "Rigid", "SERIES", "SOIL_MODELS", "STANDARD_DEVICE", "SawTooth", "SawToothNearField", "Scenario", "ScenarioError",
-    "SoilCoefficients", "System", "assemble", "check_inputs", "evaluate_drops", "evd", "from_dict", "load", "run",
-    "simulate",
+    "BatchResult", "Cone", "Device", "EVALUATION_KEYS", "FitResult", "LFWDError", "Lumped", "NearField", "Options",
+    "ParameterError", "Record", "RecordError", "Result", "Rigid", "SERIES", "SOIL_MODELS", "STANDARD_DEVICE", "SawTooth",
+    "SawToothNearField", "Scenario", "ScenarioError", "SoilCoefficients", "System", "assemble", "check_inputs",
+    "evaluate_drops", "evd", "fit", "fit_many", "from_dict", "load", "read_record", "run", "simulate",
+    "synthetic_record", "write_record",
 ]

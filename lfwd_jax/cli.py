@@ -1,4 +1,5 @@
-"""Command line: ``lfwd simulate SCENARIO.toml -o OUT.csv [--json SUMMARY.json] [--plot FIG.png]``.
+"""Command line: ``lfwd simulate SCENARIO.toml -o OUT.csv [--json SUMMARY.json] [--plot FIG.png]`` and
+``lfwd fit RECORD.csv [RECORD2.csv ...] --scenario SCENARIO.toml --fit E_dyn_l,E_dyn_u,K_p [--json OUT.json] [--plot FIG.png]``.
 
 A thin shell over the Python API. Bad input prints one line ``lfwd: error: <field>: <problem>`` to stderr
 and exits with status 2, without a traceback and without writing any output file. Missing parent
@@ -13,6 +14,7 @@ from pathlib import Path
 from .errors import LFWDError, ParameterError
 
 EXIT_INPUT = 2
+EXIT_FAILED = 3  # a fit that did not converge, or records of a batch that failed
 
 
 class _Parser(argparse.ArgumentParser):
@@ -59,6 +61,116 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _fit_kwargs(args) -> dict:
+    from .errors import ParameterError
+
+    kw = dict(parameters=args.fit, channel=args.channel, joint=args.joint, window=args.window, starts=args.starts)
+    if args.drop is not None:
+        kw["drop"] = args.drop
+    if args.no_band_limit:
+        kw["band_limit"] = None
+    elif args.band_limit is not None:
+        parts = args.band_limit.split(",")
+        try:
+            kw["band_limit"] = tuple(float(x) for x in parts)
+        except ValueError:
+            raise ParameterError("--band-limit", f"must be LOW,HIGH in Hz, e.g. 8,100; got {args.band_limit!r}") from None
+        if len(parts) != 2:
+            raise ParameterError("--band-limit", f"must be LOW,HIGH in Hz, e.g. 8,100; got {args.band_limit!r}")
+    if args.scenario is None:
+        kw["soil"] = args.model
+    return kw
+
+
+def cmd_fit(args) -> int:
+    from . import inverse
+    from . import scenario as sc
+    from ._io import commit_outputs
+
+    _check_output("--json", args.json, (".json",))
+    _check_output("--plot", args.plot, (".png", ".pdf", ".svg"))
+    _check_output("--summary", args.summary, (".csv",))
+    if args.out_dir is not None and Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
+        raise ParameterError("--out-dir", f"exists and is not a directory: {args.out_dir}")
+    if args.plot and len(args.records) > 1:
+        raise ParameterError("--plot", "needs a single record (use --out-dir for one figure per record)")
+    scen = sc.load(args.scenario) if args.scenario else None
+    kw = _fit_kwargs(args)
+    if len(args.records) == 1:
+        res = inverse.fit(args.records[0], scen, **kw)
+        writers = []
+        if args.json:
+            writers.append((args.json, res.write_json_to))
+        if args.plot:
+            from .plotting import figure_writer
+
+            writers.append((args.plot, figure_writer(res.plot(), args.plot)))
+        batch = inverse.BatchResult([res.record], [res], [None])
+        if args.summary:
+            writers.append((args.summary, batch.write_csv_to))
+        if args.out_dir:
+            writers += _per_record_writers(args.out_dir, batch)
+        commit_outputs(writers)
+        if not args.quiet:
+            print(res.summary())
+        if not res.converged:
+            sys.stderr.write(f"lfwd: error: {res.record}: the fit did not converge ({res.message})\n")
+            return EXIT_FAILED
+        return 0
+    batch = inverse.fit_many(args.records, scen, progress=not args.quiet and sys.stderr.isatty(), **kw)
+    writers = []
+    if args.json:
+        writers.append((args.json, lambda tmp: _write_json_list(tmp, batch)))
+    if args.summary:
+        writers.append((args.summary, batch.write_csv_to))
+    if args.out_dir:
+        writers += _per_record_writers(args.out_dir, batch)
+    commit_outputs(writers)
+    if not args.quiet:
+        print(batch.summary())
+    failed = [n for n, r in zip(batch.names, batch.results) if r is None or not r.converged]
+    if failed:
+        sys.stderr.write(f"lfwd: error: {len(failed)} of {len(batch.names)} records failed (see the summary)\n")
+        return EXIT_FAILED
+    return 0
+
+
+def _record_doc(name, res, err) -> dict:
+    if res is None:
+        return {"record": name, "error": err, "converged": False}
+    return {**res.summary_dict(), "record": name, "error": None}
+
+
+def _write_json_list(tmp, batch) -> None:
+    import json
+
+    docs = [_record_doc(n, r, e) for n, r, e in zip(batch.names, batch.results, batch.errors)]
+    with open(tmp, "w") as fh:
+        json.dump(docs, fh, indent=2)
+        fh.write("\n")
+
+
+def _per_record_writers(out_dir, batch) -> list:
+    import json
+
+    writers = [(Path(out_dir) / "summary.csv", batch.write_csv_to)]
+    used = set()
+    for n, r, e in zip(batch.names, batch.results, batch.errors):
+        stem = Path(n).stem
+        while stem in used:
+            stem += "_"
+        used.add(stem)
+        doc = _record_doc(n, r, e)
+
+        def write(tmp, doc=doc):
+            with open(tmp, "w") as fh:
+                json.dump(doc, fh, indent=2)
+                fh.write("\n")
+
+        writers.append((Path(out_dir) / f"{stem}.json", write))
+    return writers
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="lfwd", description="Simulate the dynamic load plate test (Light Falling Weight Device).")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
@@ -69,6 +181,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", help="write a figure (.png, .pdf or .svg)")
     s.add_argument("-q", "--quiet", action="store_true", help="do not print the summary table")
     s.set_defaults(func=cmd_simulate)
+
+    f = sub.add_parser("fit", help="back-calculate soil parameters from record CSV files (plate acceleration etc.)")
+    f.add_argument("records", nargs="+", help="record CSV file(s): time_s and a channel column (docs/records.md)")
+    f.add_argument("--scenario", help="scenario TOML: soil model, starting values and device (else --model)")
+    f.add_argument("--model", default="sawtooth+nearfield", help="soil model without a scenario; starting values from the record")
+    f.add_argument("--fit", help="comma-separated parameters to fit (default for sawtooth+nearfield: E_dyn_l,E_dyn_u,K_p)")
+    f.add_argument("--channel", help="record column to fit (default plate_acceleration_m_s2)")
+    f.add_argument("--drop", type=int, help="which drop of a multi-drop record (0-based; default 0)")
+    f.add_argument("--joint", action="store_true", help="fit all drops of the record together")
+    f.add_argument("--band-limit", help="LOW,HIGH [Hz]: apply the device's band-limiting filter to the model (default: as the record's metadata says)")
+    f.add_argument("--no-band-limit", action="store_true", help="do not filter the model, whatever the record says")
+    f.add_argument("--window", type=float, default=0.04, help="seconds fitted after the impact onset (default 0.04; 10 ms before it are kept)")
+    f.add_argument("--starts", type=int, default=24, help="size of the multi-start design (default 24)")
+    f.add_argument("--json", help="write the result as JSON (several records: a list)")
+    f.add_argument("--plot", help="write the fit figure (.png, .pdf or .svg; one record)")
+    f.add_argument("--summary", help="write a summary CSV, one row per record")
+    f.add_argument("--out-dir", help="write one JSON per record and summary.csv into this directory")
+    f.add_argument("-q", "--quiet", action="store_true", help="do not print the result")
+    f.set_defaults(func=cmd_fit)
     return p
 
 

@@ -8,6 +8,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from pathlib import Path  # noqa: E402
 
+import numpy as np  # noqa: E402
+
 from ._io import write_atomic  # noqa: E402
 
 
@@ -44,6 +46,48 @@ def plot_result(result, path=None, drop: int = 0):
         f"{result.soil.name}, drop {drop + 1}: s_max = {e['s_max_mm']:.3f} mm, Evd = {e['Evd_MN_m2']:.1f} MN/m², "
         f"s/v = {e['s_over_v_ms']:.2f} ms"
     )
+    for a in ax.flat:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    if path is not None:
+        save(fig, path)
+    return fig
+
+
+def plot_fit(res, path=None, drop: int = 0):
+    """Four panels of a fit: measured vs fitted signal, residuals, plate displacement, soil force loop."""
+    from .api import run
+    from .solver import Options
+
+    t = res.time[drop]
+    m = res.mask[drop]
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7.5))
+    unit = res.unit
+    ax[0, 0].plot(t[m] * 1e3, res.measured[drop][m], ".", ms=2.5, color="0.45", label="measured")
+    ax[0, 0].plot(t[m] * 1e3, res.fitted[drop][m], color="C3", lw=1.4, label="fitted model")
+    ax[0, 0].axvline(res.impact_time_s[drop] * 1e3, color="C0", ls=":", lw=1, label="fitted impact time")
+    ax[0, 0].set(xlabel="record time [ms]", ylabel=f"{res.channel.replace('_', ' ')} [{unit}]",
+                 title="Measured and fitted (down +)")
+    ax[0, 0].legend()
+    resid = res.measured[drop][m] - res.fitted[drop][m]
+    ax[0, 1].plot(t[m] * 1e3, resid, ".", ms=2.5, color="C1")
+    ax[0, 1].axhline(0, color="k", lw=0.8)
+    for k in (-2, 2):
+        ax[0, 1].axhline(k * res.noise_std, color="k", lw=0.6, ls="--")
+    ax[0, 1].set(xlabel="record time [ms]", ylabel=f"residual [{unit}]",
+                 title=f"Residuals (RMS {res.rms_residual:.3g} {unit}, R² = {res.r_squared:.4f}; ±2σ dashed)")
+    duration = max(float(t[m][-1] - res.impact_time_s[drop]), 0.01)
+    series, _ = run(res.device, res.soil, Options(dt=1e-5, duration=duration), keep=("zp", "Fs"))
+    ts = res.impact_time_s[drop] + np.arange(series["zp"].shape[-1]) * 1e-5
+    zp, Fs = np.asarray(series["zp"][0]), np.asarray(series["Fs"][0])
+    ax[1, 0].plot(ts * 1e3, zp * 1e3, color="C2")
+    ax[1, 0].set(xlabel="record time [ms]", ylabel="plate displacement [mm] (down +)",
+                 title="Plate displacement of the fitted model")
+    ax[1, 1].plot(zp * 1e3, Fs / 1e3, color="C4")
+    ax[1, 1].set(xlabel="plate displacement [mm]", ylabel="soil force [kN]", title="Soil force-displacement loop (fitted)")
+    est = ", ".join(f"{k} = {v:.4g}" for k, v in res.parameters.items())
+    status = "" if res.converged else "  [NOT CONVERGED]"
+    fig.suptitle(f"{res.record}: {est}{status}")
     for a in ax.flat:
         a.grid(alpha=0.3)
     fig.tight_layout()

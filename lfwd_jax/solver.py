@@ -451,7 +451,12 @@ def _initial(s: System, zp0, zpl0, branch0):
 
 
 def _run_drop(s: System, options: Options, split, zp0, zpl0, branch0, keep):
-    """One drop: (final record, series) as dicts; series holds (n_steps + 1,) arrays for ``keep``.
+    """One drop: (final record, series) as dicts; series holds (n_steps + 1,) arrays for ``keep``."""
+    return _scan_from(s, options, split, _initial(s, zp0, zpl0, branch0), keep)
+
+
+def _scan_from(s: System, options: Options, split, r0, keep):
+    """``options.n_steps`` steps from the record r0: (final record, series) as dicts.
 
     The scan emits (part of) the record it was given, not the one it computes: XLA's CPU fusion would
     otherwise recompute the step once for the carry and once more for the output.
@@ -461,9 +466,28 @@ def _run_drop(s: System, options: Options, split, zp0, zpl0, branch0, keep):
     def body(r, n):
         return _step(s, options, split, r, n), tuple(r[i] for i in idx)
 
-    last, records = jax.lax.scan(body, _initial(s, zp0, zpl0, branch0), jnp.arange(options.n_steps))
+    last, records = jax.lax.scan(body, r0, jnp.arange(options.n_steps))
     series = {k: jnp.concatenate([a, last[i][None]]) for k, a, i in zip(keep, records, idx)}
     return dict(zip(RECORD, last)), series
+
+
+def simulate_shifted(system: System, options: Options, tau, keep: tuple = ("ap",)):
+    """One drop sampled at t = tau + j dt after its first impact, j = 0 .. n_steps (for fitting records).
+
+    A record's samples fall at an arbitrary fraction of a step after the impact. The first tau seconds
+    (0 <= tau, shorter than the first contact's loading phase: no switch may fall in it) are propagated
+    exactly in the contact-loading mode with exp(Abar tau), differentiably in tau; the scan then runs on
+    the grid as usual. Returns a dict of (n_steps + 1,) arrays for ``keep``.
+    """
+    keep = tuple(keep)
+    split = split_tables(propagators(system, options), _pattern(system))
+    zero = 0.0 * system.m
+    y0 = _unpack(_initial(system, zero, zero, zero))[0]
+    phi = expm_fixed(mode_matrix(system, 1.0, 0.0), tau, options.squarings)
+    y = tuple(sum(phi[i, j] * y0[j] for j in range(N_AUG)) for i in range(N_STATE)) + tuple(y0[N_STATE:])
+    r0 = _record(system, y, 1.0 + zero, zero, y[0] - y[2], zero, jnp.nan + zero, -1e6 + zero, zero, 1.0 + zero)
+    _, series = _scan_from(system, options, split, r0, keep)
+    return series
 
 
 def simulate_system(system: System, options: Options, keep: tuple = SERIES):

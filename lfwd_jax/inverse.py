@@ -1,0 +1,1011 @@
+"""Back-calculation: fit soil (and device) parameters to a measured record, with honest uncertainty.
+
+The model of a record
+---------------------
+A record samples a channel (plate acceleration by default) at t_k = t_start + k T. The impact happens at
+an unknown time t_imp after the first sample; before it the plate is at rest. With k0 the first sample at
+or after the impact and tau = t_start + k0 T - t_imp in [0, T), the simulation is started at the impact,
+propagated exactly over tau in the contact-loading mode, then stepped with dt = T / q (q substeps per
+sample, dt <= ``dt_max``) by the same scan as every simulation (:func:`lfwd_jax.solver.simulate_shifted`).
+So the simulated channel falls exactly on the record's samples, and it is differentiable in t_imp. The
+sensor adds a constant offset, fitted too, and, where the record or the user says so, the device's
+band-limiting filter (:mod:`lfwd_jax.sensor`) is applied to the simulated signal before comparison.
+Several drops of one record can be fitted jointly: shared soil parameters, one impact time and offset per
+drop. The linear saw-tooth model is translation invariant, so a drop that starts from the plastic state
+the previous one left behaves as one from rest shifted by the permanent set, which the per-drop offset
+absorbs (for the acceleration, velocity and force channels there is no shift at all).
+
+The fit
+-------
+Unknowns u: positive parameters by their logarithm, Poisson's ratio by the logit of nu / 0.5, the impact
+time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
+1. Global stage: a scrambled Halton design of ``starts`` soil vectors around the starting values (from the
+   scenario, else from the record), all simulated at once with ``jax.vmap``; the offset is profiled out.
+2. Local stage: Levenberg-Marquardt from the ``refine`` best starts, vmapped, with Jacobians from
+   ``jax.jacfwd`` through the simulation. The least-cost converged chain wins. Several independent chains
+   from different basins guard against the traps a single local fit falls into (e.g. a near-field
+   stiffness K_p several times too large).
+3. Uncertainty: Gauss-Newton covariance sigma^2 (J^T J)^-1 in u, with sigma^2 = SSR / (n - p) estimated
+   from the residuals. 95 % intervals are u +- 1.96 sd mapped back (so they stay positive), the correlation
+   matrix is that of u.
+Stopping (MINPACK-like, per chain): relative cost decrease < ``ftol``, largest scaled step < ``xtol``
+(1e-8 in log units for parameters, in samples for impact times), or scaled gradient < ``gtol``: converged;
+``max_iter`` reached or the damping grew without bound: not converged, reported as a failure.
+An optional first-order stage with any optax optimiser (``first_order=optax.adam(1e-2)``, ``first_order_steps``) runs
+before Levenberg-Marquardt, for users who prefer it on badly scaled problems.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .api import check_inputs
+from .device import Device
+from .errors import ParameterError
+from .records import CHANNELS, Record, RecordError, detect_drops, read_record
+from .soil import SOIL_MODELS, cone_stiffness
+from .solver import Options, check_resolution, simulate_shifted
+from .system import assemble
+
+#: Default fitted parameters per soil model.
+DEFAULT_FIT = {
+    "cone": ("E_dyn",),
+    "sawtooth": ("E_dyn_l", "E_dyn_u"),
+    "nearfield": ("E_dyn", "K_p"),
+    "sawtooth+nearfield": ("E_dyn_l", "E_dyn_u", "K_p"),
+    "lumped": ("K", "C"),
+}
+
+#: Default bounds [SI] by parameter name (others: start / 1e3 .. start * 1e3).
+BOUNDS = {
+    "E_dyn": (1e6, 1e11), "E_dyn_l": (1e6, 1e11), "E_dyn_u": (1e6, 1e11),
+    "K_p": (1e5, 1e12), "K": (1e5, 1e12), "C": (1e1, 1e8),
+    "poisson": (1e-3, 0.499), "density": (500.0, 5000.0),
+}
+
+#: Half-width of the multi-start design box, as a factor on the start (log-uniform), by name.
+DESIGN_FACTOR = {"E_dyn": 4.0, "E_dyn_l": 4.0, "E_dyn_u": 4.0, "K_p": 6.0, "K": 4.0, "C": 3.0}
+
+#: JSON keys of a fit result (other tools rely on them).
+RESULT_KEYS = ("parameters", "ci95", "correlation", "rms_residual_m_s2", "r_squared", "impact_time_s", "converged",
+               "iterations", "warnings")
+
+STOP_REASONS = ("running", "ftol: relative cost decrease below tolerance", "xtol: step below tolerance",
+                "gtol: gradient below tolerance", "max_iter: iteration limit reached",
+                "stalled: no step reduces the cost", "non-finite model output")
+_CONVERGED_CODES = (1, 2, 3)
+
+Z95 = 1.959963984540054
+
+#: Seconds of the record kept before the impact onset when a window is set (they pin down the offset).
+PRE_WINDOW_S = 0.01
+
+#: Seconds simulated beyond the window after the onset (the impact may precede the detected onset).
+SIM_MARGIN_S = 0.003
+
+
+# ----------------------------------------------------------------------------------------------------------
+# parameters
+
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    """One fitted parameter: ``section`` ("soil" or "device"), field ``name``, transform, bounds."""
+
+    section: str
+    name: str
+    transform: str  # "log" or "logit_half"
+    low: float
+    high: float
+
+    @property
+    def label(self) -> str:
+        return self.name
+
+    def encode(self, x):
+        x = np.asarray(x, float)
+        if self.transform == "logit_half":
+            p = x / 0.5
+            return np.log(p / (1 - p))
+        return np.log(x)
+
+    def decode(self, u):
+        if self.transform == "logit_half":
+            return 0.5 * jax.nn.sigmoid(u)
+        return jnp.exp(u)
+
+
+def _numeric_fields(obj) -> tuple:
+    return tuple(n for n in type(obj)._data_fields)
+
+
+def resolve_parameters(names, soil, device, bounds: dict | None = None) -> tuple:
+    """Param specs for ``names`` ("E_dyn_l", "soil.K_p", "device.drop_height"), validated against the models."""
+    bounds = dict(bounds or {})
+    if isinstance(names, str):
+        names = [n for n in names.split(",")]
+    names = [n.strip() for n in names]
+    if not names or any(not n for n in names):
+        raise ParameterError("--fit", "must be a comma-separated list of parameter names, e.g. E_dyn_l,E_dyn_u,K_p")
+    soil_fields, dev_fields = _numeric_fields(soil), _numeric_fields(device)
+    out, seen = [], set()
+    for raw in names:
+        section, _, name = raw.rpartition(".")
+        if section and section not in ("soil", "device"):
+            raise ParameterError("--fit", f"unknown section in {raw!r}; use soil.<name> or device.<name>")
+        if not section:
+            section = "soil" if name in soil_fields else "device" if name in dev_fields else ""
+        if section == "soil" and name not in soil_fields or section == "" and name in _all_soil_fields():
+            raise ParameterError(
+                "--fit", f"soil model {soil.name!r} has no parameter {name!r} (it has: {', '.join(soil_fields) or 'none'})")
+        if section == "device" and name not in dev_fields or not section:
+            allowed = ", ".join(soil_fields + dev_fields)
+            raise ParameterError("--fit", f"unknown parameter {raw!r}; allowed: {allowed}")
+        if (section, name) in seen:
+            raise ParameterError("--fit", f"parameter {name!r} is listed twice")
+        seen.add((section, name))
+        start = float(getattr(soil if section == "soil" else device, name))
+        transform = "logit_half" if name == "poisson" else "log"
+        lo, hi = BOUNDS.get(name, (start / 1e3, start * 1e3))
+        if name in bounds:
+            lo, hi = bounds.pop(name)
+        if transform == "log" and start <= 0:
+            raise ParameterError(f"{section}.{name}", f"cannot be fitted from the start value {start:g}: give a positive start")
+        if not (lo < hi) or (transform == "log" and lo <= 0) or (transform == "logit_half" and not 0 < lo < hi < 0.5):
+            raise ParameterError(f"fit.bounds.{name}", f"must be low < high (positive; Poisson's ratio in (0, 0.5)), got {lo!r}, {hi!r}")
+        if not lo <= start <= hi:
+            raise ParameterError(f"{section}.{name}", f"start value {start:g} lies outside the bounds [{lo:g}, {hi:g}]")
+        out.append(Param(section, name, transform, float(lo), float(hi)))
+    if bounds:
+        raise ParameterError("fit.bounds", f"names parameters that are not fitted: {', '.join(bounds)}")
+    return tuple(out)
+
+
+def _all_soil_fields():
+    return sorted({f for cls in SOIL_MODELS.values() for f in cls._data_fields})
+
+
+def _with_values(obj, changes: dict):
+    """A copy of a pytree dataclass with some leaves replaced (no validation: values may be traced)."""
+    leaves = {n: getattr(obj, n) for n in type(obj)._data_fields}
+    leaves.update(changes)
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(obj), [leaves[n] for n in type(obj)._data_fields])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the model of a record
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """Everything static about a fit (shapes, channel, filter, settings): the jit cache key."""
+
+    params: tuple
+    n: int  # samples per drop segment (padded)
+    sim_len: int  # samples simulated after the impact (the window's pre-impact part needs none)
+    drops: int
+    T: float  # sampling interval [s]
+    q: int  # substeps per sample
+    band: tuple | None
+    band_order: int
+    starts: int
+    refine: int
+    first_order: object = None
+    first_order_steps: int = 0
+
+    @property
+    def n_theta(self) -> int:
+        return len(self.params)
+
+    @property
+    def n_u(self) -> int:
+        return self.n_theta + 2 * self.drops
+
+    def options(self) -> Options:
+        return Options(dt=self.T / self.q, duration=(self.sim_len - 1) * self.T)
+
+
+def _models(spec: Spec, theta, soil, device):
+    soil_ch, dev_ch = {}, {}
+    for p, u in zip(spec.params, theta):
+        (soil_ch if p.section == "soil" else dev_ch)[p.name] = p.decode(u)
+    return _with_values(soil, soil_ch), _with_values(device, dev_ch)
+
+
+#: Simulated series of the channels, in the order of the traced channel index (one compiled fit serves all).
+SIM_SERIES = ("ap", "vp", "zp", "Fb")
+
+
+def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan):
+    """Simulated channel ``SIM_SERIES[chan]`` at the record's samples, (drops, n), without offset."""
+    soil, device = _models(spec, theta, soil, device)
+    system = assemble(device, soil.coefficients(device.plate_radius))
+    opts = spec.options()
+    T = spec.T
+
+    def one(t):
+        # first sample strictly after the impact: tau in (0, T], so d tau / d t_imp = -1 everywhere
+        k0 = jnp.maximum(jnp.floor(jax.lax.stop_gradient(t) / T) + 1.0, 0.0)
+        tau = k0 * T - t
+        out = simulate_shifted(system, opts, tau, keep=SIM_SERIES)
+        sim = jnp.stack([out[k] for k in SIM_SERIES])[chan][:: spec.q]
+        j = jnp.arange(spec.n) - k0.astype(jnp.int32)
+        # after the simulated span the plate is at rest: hold the last value
+        pred = jnp.where(j >= 0, sim[jnp.clip(j, 0, spec.sim_len - 1)], 0.0)
+        if spec.band is not None:
+            from .sensor import BandLimit, band_limit
+
+            pred = band_limit(pred, 1.0 / T, BandLimit(low_hz=spec.band[0], high_hz=spec.band[1], order=spec.band_order))
+        return pred
+
+    return jax.vmap(one)(t_imp)
+
+
+def _split_u(spec: Spec, u):
+    P, D = spec.n_theta, spec.drops
+    return u[:P], u[P:P + D], u[P + D:]
+
+
+def _residual(spec: Spec, u, obs, soil, device):
+    """Masked residual (model - data) over all drops, flattened; ``obs`` holds data, mask, chan, tol."""
+    theta, t_imp, off = _split_u(spec, u)
+    pred = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"]) + off[:, None]
+    return (jnp.where(obs["mask"], pred - obs["data"], 0.0)).ravel()
+
+
+def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
+    """r (m,) and J (m, n_u): forward mode over the parameters and impact times; the offset columns are exact.
+
+    This is ``jax.jacfwd`` with the primal batched along with the tangents (each of the P + D tangent lanes
+    recomputes the primal): every operation of the step then has the same batched shape and XLA fuses the
+    tangent program as well as the forward one. The plain jacfwd (unbatched primal, batched tangents) costs
+    several times more on the CPU, where the scan's small kernels dominate (same numbers either way).
+    """
+    P, D = spec.n_theta, spec.drops
+    k = P + D
+
+    def f(v):
+        return _residual(spec, jnp.concatenate([v, u[k:]]), obs, soil, device)
+
+    lanes = jnp.broadcast_to(u[:k], (k, k))
+    r_lanes, J_lanes = jax.vmap(lambda v, e: jax.jvp(f, (v,), (e,)))(lanes, jnp.eye(k, dtype=u.dtype))
+    r, J1 = r_lanes[0], J_lanes.T
+    ones = (obs["mask"][:, :, None] * jnp.eye(D)[:, None, :]).reshape(-1, D).astype(r.dtype)
+    return r, jnp.concatenate([J1, ones], axis=1)
+
+
+def _clip(spec: Spec, u, lo, hi):
+    return jnp.clip(u, lo, hi)
+
+
+def _levenberg_marquardt(spec: Spec, u0, obs, soil, device, lo, hi):
+    """One LM chain (vmapped over chains by the caller). Returns a dict of its final state."""
+    m_valid = jnp.sum(obs["mask"])
+    scale = jnp.concatenate([jnp.ones(spec.n_theta), jnp.full(spec.drops, spec.T), jnp.ones(spec.drops)])
+
+    def evaluate(u):
+        r, J = _residual_and_jacobian(spec, u, obs, soil, device)
+        cost = 0.5 * jnp.sum(r * r)
+        ok = jnp.isfinite(cost) & jnp.all(jnp.isfinite(J))
+        return jnp.where(ok, cost, jnp.inf), jnp.where(ok, J, 0.0), jnp.where(ok, r, 0.0)
+
+    cost0, J0, r0 = evaluate(u0)
+    state0 = dict(u=u0, cost=cost0, J=J0, r=r0, lam=jnp.asarray(1e-3), it=jnp.asarray(0), code=jnp.asarray(0),
+                  nu=jnp.asarray(2.0))
+    state0["code"] = jnp.where(jnp.isfinite(cost0), 0, 6)
+
+    def cond(st):
+        return st["code"] == 0
+
+    def body(st):
+        J, r, u = st["J"], st["r"], st["u"]
+        g = J.T @ r
+        H = J.T @ J
+        dH = jnp.maximum(jnp.diag(H), 1e-300)
+        A = H + st["lam"] * jnp.diag(dH)
+        delta = -jnp.linalg.solve(A, g)
+        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+        u_new = _clip(spec, u + delta, lo, hi)
+        step = u_new - u
+        cost_new, J_new, r_new = evaluate(u_new)
+        predicted = -(g @ step + 0.5 * step @ (H @ step))
+        actual = st["cost"] - cost_new
+        rho = actual / jnp.where(predicted > 0, predicted, 1e-300)
+        accept = (actual > 0) & jnp.isfinite(cost_new)
+        lam_acc = st["lam"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        lam = jnp.where(accept, lam_acc, st["lam"] * st["nu"])
+        nu = jnp.where(accept, 2.0, st["nu"] * 2.0)
+        it = st["it"] + 1
+        ftol, xtol, gtol, max_iter = obs["tol"][0], obs["tol"][1], obs["tol"][2], obs["tol"][3]
+        small_f = accept & (actual <= ftol * cost_new)
+        small_x = jnp.max(jnp.abs(step) / scale) <= xtol
+        gnorm = jnp.max(jnp.abs(g) / jnp.sqrt(dH)) / jnp.sqrt(jnp.maximum(2.0 * st["cost"], 1e-300))
+        small_g = gnorm <= gtol
+        code = jnp.where(small_g, 3, jnp.where(small_x & (accept | (lam > 1e10)), 2, jnp.where(small_f, 1, 0)))
+        code = jnp.where((code == 0) & (lam > 1e16), 5, code)
+        code = jnp.where((code == 0) & (it >= max_iter), 4, code)
+        return dict(
+            u=jnp.where(accept, u_new, u), cost=jnp.where(accept, cost_new, st["cost"]),
+            J=jnp.where(accept, J_new, J), r=jnp.where(accept, r_new, r), lam=lam, it=it, code=code, nu=nu,
+        )
+
+    st = jax.lax.while_loop(cond, body, state0)
+    return dict(u=st["u"], cost=st["cost"], J=st["J"], r=st["r"], iterations=st["it"], code=st["code"], m=m_valid)
+
+
+def _first_order(spec: Spec, u0, obs, soil, device, lo, hi):
+    """Optional optax stage: ``first_order_steps`` updates of ``spec.first_order`` on the scaled cost."""
+    import optax
+
+    opt = spec.first_order
+    scale = jnp.concatenate([jnp.ones(spec.n_theta), jnp.full(spec.drops, spec.T), jnp.ones(spec.drops)])
+    c0 = 0.5 * jnp.sum(_residual(spec, u0, obs, soil, device) ** 2)
+
+    def loss(x):
+        r = _residual(spec, x * scale, obs, soil, device)
+        return 0.5 * jnp.sum(r * r) / jnp.maximum(c0, 1e-300)
+
+    def step(carry, _):
+        x, s = carry
+        g = jax.jacfwd(loss)(x)  # forward mode: cheaper to compile than reverse mode through the scan
+        g = jnp.where(jnp.isfinite(g), g, 0.0)
+        upd, s = opt.update(g, s, x)
+        x = jnp.clip(optax.apply_updates(x, upd), lo / scale, hi / scale)
+        return (x, s), None
+
+    x0 = u0 / scale
+    (x, _), _ = jax.lax.scan(step, (x0, opt.init(x0)), None, length=spec.first_order_steps)
+    return x * scale
+
+
+def _halton(n: int, d: int) -> np.ndarray:
+    """First n points of the d-dimensional Halton sequence in (0, 1) (deterministic design)."""
+    primes = [2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47][:d]
+    out = np.empty((n, d))
+    for j, b in enumerate(primes):
+        for i in range(n):
+            f, r, k = 1.0, 0.0, i + 1
+            while k > 0:
+                f /= b
+                r += f * (k % b)
+                k //= b
+            out[i, j] = r
+    return out
+
+
+@partial(jax.jit, static_argnames=("spec",))
+def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
+    """The whole fit of one record (jit; vmap over records for batches). See the module docstring."""
+    D = spec.drops
+
+    def profiled_cost(theta):
+        pred = _predict_drops(spec, theta, t_imp0, soil, device, obs["chan"])
+        data, mask = obs["data"], obs["mask"]
+        w = mask.astype(pred.dtype)
+        off = jnp.sum(w * (data - pred), axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
+        r = w * (pred + off[:, None] - data)
+        c = 0.5 * jnp.sum(r * r)
+        return jnp.where(jnp.isfinite(c), c, jnp.inf), off
+
+    costs, offs = jax.vmap(profiled_cost)(theta_starts)
+    order = jnp.argsort(costs)[: spec.refine]
+    u_starts = jnp.concatenate(
+        [theta_starts[order], jnp.broadcast_to(t_imp0, (spec.refine, D)), offs[order]], axis=1)
+    u_starts = jnp.clip(u_starts, lo, hi)
+    if spec.first_order is not None and spec.first_order_steps > 0:
+        u_starts = jax.vmap(lambda u: _first_order(spec, u, obs, soil, device, lo, hi))(u_starts)
+    chains = jax.vmap(lambda u: _levenberg_marquardt(spec, u, obs, soil, device, lo, hi))(u_starts)
+    converged = jnp.isin(chains["code"], jnp.asarray(_CONVERGED_CODES))
+    key = jnp.where(converged, chains["cost"], jnp.inf)
+    best = jnp.where(jnp.any(converged), jnp.argmin(key), jnp.argmin(chains["cost"]))
+    pick = jax.tree.map(lambda x: x[best], chains)
+    pick["chain_costs"] = chains["cost"]
+    pick["chain_codes"] = chains["code"]
+    pick["chain_u"] = chains["u"]
+    pick["start_costs"] = costs
+    return pick
+
+
+# ----------------------------------------------------------------------------------------------------------
+# starting values from a record
+
+
+def _onset(x, fs: float, level: float = 0.1):
+    """(baseline, index of the first sample beyond ``level`` x peak, peak index) of a drop segment."""
+    x = np.asarray(x, float)
+    n_base = max(3, min(len(x) // 10, int(0.002 * fs)))
+    base = np.median(x[:n_base])
+    dev = np.abs(x - base)
+    k_peak = int(np.argmax(dev))
+    above = np.flatnonzero(dev >= level * dev[k_peak])
+    return base, int(above[0]), k_peak
+
+
+def _record_start_soil(soil, device, x, fs, series):
+    """Starting moduli estimated from the record when the scenario does not give them (see fit())."""
+    if series != "ap":
+        return soil
+    base, k1, _ = _onset(x, fs)
+    a = np.asarray(x[k1:], float) - base
+    v = np.cumsum(a) / fs
+    z = np.cumsum(v) / fs
+    s_est = max(float(np.max(z[: int(0.03 * fs)])), 1e-5)
+    K_eff = 7.07e3 / s_est  # the standard's reference force over the estimated settlement
+    nu = float(getattr(soil, "poisson", 0.3))
+    E = K_eff / cone_stiffness(1.0, nu, float(device.plate_radius))
+    guess = {"E_dyn": E, "E_dyn_l": E, "E_dyn_u": 2 * E, "K_p": 2 * K_eff}
+    return _with_values(soil, {k: float(v) for k, v in guess.items() if k in type(soil)._data_fields})
+
+
+# ----------------------------------------------------------------------------------------------------------
+# what users call
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """The outcome of :func:`fit`: estimates, intervals, correlation, quality and diagnostics.
+
+    ``parameters``/``ci95``/``std`` map names to values in SI units. ``converged`` false means the fit
+    failed: its numbers must not be used (``message`` says why). ``warnings`` lists identifiability and
+    quality problems. ``time``, ``measured``, ``fitted`` (drops, n) hold the compared signals.
+    """
+
+    record: str
+    channel: str
+    parameters: dict
+    ci95: dict
+    std: dict
+    correlation: dict
+    rms_residual: float
+    r_squared: float
+    impact_time_s: list
+    impact_time_ci95: list
+    offset: list
+    offset_std: list
+    converged: bool
+    iterations: int
+    message: str
+    warnings: list
+    n_samples: int
+    noise_std: float
+    soil: object = None
+    device: object = None
+    time: np.ndarray = None
+    measured: np.ndarray = None
+    fitted: np.ndarray = None
+    mask: np.ndarray = None
+    chains: dict = None
+    band: tuple | None = None
+
+    @property
+    def unit(self) -> str:
+        return CHANNEL_UNITS[self.channel]
+
+    def summary_dict(self) -> dict:
+        """The JSON document (keys in RESULT_KEYS plus details); only finite numbers, None otherwise."""
+        f = _finite
+        rms_key = f"rms_residual_{_unit_key(self.channel)}"
+        d = {
+            "record": self.record,
+            "channel": self.channel,
+            "parameters": {k: f(v) for k, v in self.parameters.items()},
+            "ci95": {k: [f(a), f(b)] for k, (a, b) in self.ci95.items()},
+            "std": {k: f(v) for k, v in self.std.items()},
+            "correlation": {k: {kk: f(vv) for kk, vv in row.items()} for k, row in self.correlation.items()},
+            rms_key: f(self.rms_residual),
+            "r_squared": f(self.r_squared),
+            "impact_time_s": f(self.impact_time_s[0]) if len(self.impact_time_s) == 1 else [f(t) for t in self.impact_time_s],
+            "impact_time_ci95": [[f(a), f(b)] for a, b in self.impact_time_ci95],
+            "offset": [f(o) for o in self.offset],
+            "offset_std": [f(o) for o in self.offset_std],
+            "converged": bool(self.converged),
+            "iterations": int(self.iterations),
+            "message": self.message,
+            "warnings": list(self.warnings),
+            "n_samples": int(self.n_samples),
+            "noise_std": f(self.noise_std),
+            "soil_model": getattr(self.soil, "name", None),
+            "band_limit_hz": list(self.band) if self.band else None,
+        }
+        if rms_key != "rms_residual_m_s2":
+            d["rms_residual_m_s2"] = None  # the key tools rely on; this channel is not an acceleration
+        return d
+
+    def summary(self) -> str:
+        """A readable table of the estimates with their intervals, and the fit's quality and warnings."""
+        lines = [f"Fit of {self.record} ({self.channel}, {self.n_samples} samples, model {getattr(self.soil, 'name', '?')})"]
+        status = "converged" if self.converged else "FAILED"
+        lines.append(f"  {status} after {self.iterations} iterations: {self.message}")
+        lines.append(f"  {'parameter':<14}{'estimate':>13}{'95% interval':>30}{'rel. sd':>10}")
+        for k, v in self.parameters.items():
+            lo, hi = self.ci95[k]
+            rel = self.std[k] / abs(v) if v else float("nan")
+            lines.append(f"  {k:<14}{v:>13.5g}   [{lo:>11.5g}, {hi:>11.5g}]{rel:>10.2%}")
+        for i, (t, (a, b)) in enumerate(zip(self.impact_time_s, self.impact_time_ci95)):
+            label = "impact time" + (f" {i + 1}" if len(self.impact_time_s) > 1 else "")
+            lines.append(f"  {label:<14}{t * 1e3:>10.4f} ms   [{a * 1e3:>8.4f}, {b * 1e3:>8.4f}] ms")
+        lines.append(f"  RMS residual {self.rms_residual:.4g} {self.unit}, R^2 = {self.r_squared:.6f}")
+        names = list(self.parameters)
+        if len(names) > 1:
+            lines.append("  correlation: " + ", ".join(
+                f"{a}/{b} {self.correlation[a][b]:+.2f}" for i, a in enumerate(names) for b in names[i + 1:]))
+        for w in self.warnings:
+            lines.append(f"  warning: {w}")
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.summary()
+
+    def write_json_to(self, path) -> None:
+        import json
+
+        with open(path, "w") as fh:
+            json.dump(self.summary_dict(), fh, indent=2)
+            fh.write("\n")
+
+    def to_json(self, path) -> None:
+        from ._io import write_atomic
+
+        write_atomic(path, self.write_json_to)
+
+    def plot(self, path=None):
+        """Measured against fitted signal, residuals, plate displacement and the soil's force-displacement loop."""
+        from .plotting import plot_fit
+
+        return plot_fit(self, path)
+
+    def simulate(self, **overrides):
+        """Simulate the fitted soil and device (a :class:`~lfwd_jax.result.Result`)."""
+        from .api import simulate
+
+        return simulate(self.soil, self.device, **overrides)
+
+
+CHANNEL_UNITS = {"plate_acceleration_m_s2": "m/s²", "plate_velocity_m_s": "m/s", "plate_displacement_m": "m",
+                 "buffer_force_N": "N"}
+
+
+def _unit_key(channel: str) -> str:
+    return {"plate_acceleration_m_s2": "m_s2", "plate_velocity_m_s": "m_s", "plate_displacement_m": "m",
+            "buffer_force_N": "N"}[channel]
+
+
+def _finite(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _resolve_band(band_limit, record: Record):
+    if band_limit is None or band_limit is False:
+        return None
+    if band_limit == "record":
+        return record.band_limit
+    if band_limit is True:
+        return record.band_limit or (8.0, 100.0)
+    try:
+        lo, hi = (float(b) for b in band_limit)
+    except (TypeError, ValueError):
+        raise ParameterError("--band-limit", f"must be 'low,high' in Hz, got {band_limit!r}") from None
+    if not (0 < lo < hi < 0.5 / record.dt):
+        raise ParameterError("--band-limit", f"must satisfy 0 < low < high < fs/2 = {0.5 / record.dt:g} Hz, got {lo:g}, {hi:g}")
+    return (lo, hi)
+
+
+def _segments(record: Record, column: str, drop, joint: bool, window: float | None):
+    x = record.channel(column)
+    fs = record.fs
+    ranges = detect_drops(x, fs)
+    if not ranges:
+        raise RecordError(f"record {record.name}", f"column {column} holds no impact (the signal is constant)")
+    if joint:
+        chosen = list(range(len(ranges)))
+    elif drop is None:
+        if len(ranges) > 1:
+            chosen = [0]
+        else:
+            chosen = [0]
+    else:
+        if not isinstance(drop, int) or not 0 <= drop < len(ranges):
+            raise ParameterError("--drop", f"must be an integer in [0, {len(ranges) - 1}] (the record holds {len(ranges)} drop(s)), got {drop!r}")
+        chosen = [drop]
+    segs = []
+    for i in chosen:
+        a, b = ranges[i]
+        seg = x[a:b]
+        base, k1, kp = _onset(seg, fs)
+        if kp >= len(seg) - int(0.005 * fs):
+            raise RecordError(f"record {record.name}", f"drop {i} is cut off: its peak lies within 5 ms of the segment's end")
+        start = a if window is None else max(a, a + k1 - int(round(PRE_WINDOW_S * fs)))
+        stop = b if window is None else min(b, a + k1 + int(round(window * fs)))
+        k1 -= start - a
+        if (stop - start) / fs < 0.01:
+            raise RecordError(f"record {record.name}", f"drop {i} is too short to fit: {(stop - start) / fs * 1e3:.1f} ms after its start")
+        segs.append((i, start, stop, k1))
+    return segs
+
+
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """A record made ready for the fit core: padded data, mask, starts and bounds (one batch entry)."""
+
+    record: Record
+    channel: str
+    spec: "Spec"
+    data: np.ndarray
+    mask: np.ndarray
+    design: np.ndarray
+    t_imp0: np.ndarray
+    t_start: list
+    lo: np.ndarray
+    hi: np.ndarray
+    soil: object
+    device: object
+    band: tuple | None
+    tol: tuple = (1e-8, 1e-6, 1e-6, 60)  # ftol, xtol, gtol, max_iter (traced: no recompilation)
+
+
+def _settings(starts, refine, max_iter, window, dt_max):
+    for name, val, lo, hi in (("starts", starts, 1, 4096), ("refine", refine, 1, 64), ("max_iter", max_iter, 1, 10000)):
+        if isinstance(val, bool) or not isinstance(val, int) or not lo <= val <= hi:
+            raise ParameterError(f"fit.{name}", f"must be an integer in [{lo}, {hi}], got {val!r}")
+    if window is not None and not (isinstance(window, (int, float)) and 0.01 <= window <= 10.0):
+        raise ParameterError("fit.window_s", f"must be in [0.01, 10] s, got {window!r}")
+    if not (isinstance(dt_max, (int, float)) and 1e-6 <= dt_max <= 1e-3):
+        raise ParameterError("fit.dt_max", f"must be in [1e-6, 1e-3] s, got {dt_max!r}")
+
+
+def _model_setup(scenario, soil, device):
+    from .scenario import Scenario
+
+    if isinstance(scenario, Scenario):
+        soil = scenario.soil if soil is None else soil
+        device = scenario.device if device is None else device
+    elif scenario is not None:
+        raise ParameterError("scenario", f"must be a lfwd_jax.Scenario (lf.load(...)), got {type(scenario).__name__}")
+    device = Device() if device is None else device
+    if soil is None:
+        raise ParameterError("soil", "give a scenario or a soil model (object or name)")
+    from_record = isinstance(soil, str)
+    if from_record:
+        if soil not in DEFAULT_FIT:
+            raise ParameterError("soil", f"must be one of {', '.join(DEFAULT_FIT)} to be fitted, got {soil!r}")
+        cls = SOIL_MODELS[soil]
+        soil = cls(**{k: 1e8 for k in cls._data_fields if k not in ("poisson", "density", "dM")})
+    if getattr(soil, "name", None) not in DEFAULT_FIT:
+        raise ParameterError("soil.model", f"{getattr(soil, 'name', soil)!r} has no parameters to fit; use one of {', '.join(DEFAULT_FIT)}")
+    return soil, device, from_record
+
+
+def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, channel: str | None = None,
+            drop: int | None = None, joint: bool = False, band_limit="record", band_order: int = 2,
+            window: float | None = 0.04, dt_max: float = 1e-4, starts: int = 24, refine: int = 2,
+            max_iter: int = 60, ftol: float = 1e-8, xtol: float = 1e-6, gtol: float = 1e-6, bounds: dict | None = None,
+            first_order=None, first_order_steps: int = 0) -> Prepared:
+    """Read and validate one record and set up its fit (see :func:`fit` for the arguments)."""
+    _settings(starts, refine, max_iter, window, dt_max)
+    soil, device, from_record = _model_setup(scenario, soil, device)
+    rec = record if isinstance(record, Record) else read_record(record, require=None)
+    if channel is None:
+        channel = "plate_acceleration_m_s2" if "plate_acceleration_m_s2" in rec.channels else next(iter(rec.channels))
+    if channel not in CHANNELS:
+        raise ParameterError("--channel", f"must be one of {', '.join(CHANNELS)}, got {channel!r}")
+    x = rec.channel(channel)
+    fs, T = rec.fs, rec.dt
+    refine = min(refine, starts)
+    band = _resolve_band(band_limit, rec)
+    segs = _segments(rec, channel, drop, joint, window)
+    if from_record:
+        a0, b0 = segs[0][1], segs[0][2]
+        soil = _record_start_soil(soil, device, x[a0:b0], fs, CHANNELS[channel])
+    params = resolve_parameters(DEFAULT_FIT[soil.name] if parameters is None else parameters, soil, device, bounds)
+    q = max(1, int(math.ceil(T / dt_max - 1e-9)))
+    check_inputs(device, soil, Options(dt=T / q, duration=0.04))
+
+    D = len(segs)
+    n = max(b - a for _, a, b, _ in segs)
+    sim_len = n
+    if window is not None:  # a fixed length, so that records of one rate share one compiled fit
+        n = max(n, int(round(PRE_WINDOW_S * fs)) + int(round(window * fs)))
+        sim_len = int(round((window + SIM_MARGIN_S) * fs))
+    data = np.zeros((D, n))
+    mask = np.zeros((D, n), bool)
+    t_imp0, t_start = [], []
+    for d, (_, a, b, k1) in enumerate(segs):
+        data[d, : b - a] = x[a:b]
+        mask[d, : b - a] = True
+        t_imp0.append(max((k1 - 0.5) * T - 3e-4, 0.0))  # the 10 % crossing lies a few tenths of a ms after impact
+        t_start.append(float(rec.time[a]))
+    spec = Spec(params=params, n=n, sim_len=min(sim_len, n), drops=D, T=T, q=q, band=band, band_order=band_order,
+                starts=starts, refine=refine,
+                first_order=first_order, first_order_steps=first_order_steps if first_order is not None else 0)
+    theta0 = np.array([p.encode(getattr(soil if p.section == "soil" else device, p.name)) for p in params])
+    design = _design(params, theta0, starts)
+    lo = np.concatenate([[p.encode(p.low) for p in params], np.zeros(D), np.full(D, -np.inf)])
+    hi = np.concatenate([[p.encode(p.high) for p in params], np.full(D, (n - 20) * T), np.full(D, np.inf)])
+    return Prepared(rec, channel, spec, data, mask, design, np.asarray(t_imp0), t_start, lo, hi, soil, device, band,
+                    (float(ftol), float(xtol), float(gtol), float(max_iter)))
+
+
+def _pad(p: Prepared, n: int) -> Prepared:
+    """The same fit with its segments padded (masked) to n samples, so records of one rate batch together."""
+    if n == p.spec.n:
+        return p
+    D = p.spec.drops
+    data = np.zeros((D, n))
+    mask = np.zeros((D, n), bool)
+    data[:, : p.spec.n], mask[:, : p.spec.n] = p.data, p.mask
+    hi = p.hi.copy()
+    hi[p.spec.n_theta:p.spec.n_theta + D] = (p.spec.n - 20) * p.spec.T
+    return dataclasses.replace(p, spec=dataclasses.replace(p.spec, n=n), data=data, mask=mask, hi=hi)
+
+
+def _run_batch(items: list) -> list:
+    """Fit Prepared items that share one Spec, vmapped; returns their FitResults."""
+    spec = items[0].spec
+    stack = lambda name: jnp.asarray(np.stack([getattr(p, name) for p in items]))  # noqa: E731
+    soil, device = items[0].soil, items[0].device
+    if len(items) == 1:
+        p = items[0]
+        out = _fit_core(spec, _obs(p), soil, device, jnp.asarray(p.design),
+                        jnp.asarray(p.t_imp0), jnp.asarray(p.lo), jnp.asarray(p.hi))
+        outs = [jax.tree.map(np.asarray, out)]
+    else:
+        obs = jax.tree.map(lambda *x: jnp.stack(x), *[_obs(p) for p in items])
+        out = _fit_batch(spec, obs, soil, device, stack("design"), stack("t_imp0"),
+                         stack("lo"), stack("hi"))
+        out = jax.tree.map(np.asarray, out)
+        outs = [jax.tree.map(lambda x: x[i], out) for i in range(len(items))]
+    return [_report(p.record, p.channel, p.spec, o, p.data, p.mask, p.soil, p.device, p.t_start, p.band)
+            for p, o in zip(items, outs)]
+
+
+@partial(jax.jit, static_argnames=("spec",))
+def _fit_batch(spec, obs, soil, device, design, t_imp0, lo, hi):
+    return jax.vmap(lambda o, *a: _fit_core(spec, o, soil, device, *a))(obs, design, t_imp0, lo, hi)
+
+
+def _obs(p: "Prepared") -> dict:
+    """The traced part of a prepared fit: data, mask, channel index and stopping tolerances."""
+    return dict(data=jnp.asarray(p.data), mask=jnp.asarray(p.mask), chan=jnp.asarray(SIM_SERIES.index(CHANNELS[p.channel])),
+                tol=jnp.asarray(p.tol, dtype=jnp.float64))
+
+
+def fit(record, scenario=None, **kwargs) -> FitResult:
+    """Fit soil (and device) parameters to a record; see the module docstring for the method.
+
+    record: a path or a :class:`~lfwd_jax.records.Record`. scenario: a :class:`~lfwd_jax.scenario.Scenario`
+    (or give ``soil`` and ``device``): its soil model and values are the model and the starting values; a
+    soil model *name* (``soil="sawtooth+nearfield"``) takes its starting moduli from the record instead.
+    parameters: names to fit (default per model: E_dyn_l, E_dyn_u, K_p for sawtooth+nearfield; also
+    poisson, density and device fields such as device.drop_height).
+    channel: the record column to fit (default: plate acceleration, else the first channel present).
+    drop: which drop of a multi-drop record (default the first); ``joint=True`` fits all drops together.
+    band_limit: "record" (apply the filter the record's metadata names), a (low, high) pair in Hz, True
+    (the paper's 8-100 Hz unless the record names one) or None. window [s]: fitted span after the impact
+    onset (None: the whole segment). dt_max [s]: largest simulation step (q = ceil(T / dt_max) substeps).
+    starts / refine: size of the global design and number of Levenberg-Marquardt chains; max_iter, ftol,
+    xtol, gtol: stopping criteria; bounds: {name: (low, high)}; first_order: an optax optimiser run for
+    first_order_steps before Levenberg-Marquardt.
+
+    Returns a :class:`FitResult`; raises RecordError/ParameterError (one line) for bad input.
+
+    >>> res = lf.fit("record.csv", lf.load("scenario.toml"))  # doctest: +SKIP
+    >>> print(res.summary())  # doctest: +SKIP
+    """
+    return _run_batch([prepare(record, scenario, **kwargs)])[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchResult:
+    """Fits of many records: ``results`` (FitResult or None) and ``errors`` (message or None) per record."""
+
+    names: list
+    results: list
+    errors: list
+
+    def rows(self) -> list:
+        """One dict per record: name, status, estimates with intervals, quality (the summary CSV's rows)."""
+        rows = []
+        for name, res, err in zip(self.names, self.results, self.errors):
+            row = {"record": name}
+            if res is None:
+                row.update(status="error", error=err)
+            else:
+                row.update(status="ok" if res.converged else "not converged", error="" if res.converged else res.message)
+                for k, v in res.parameters.items():
+                    row[k] = v
+                    row[f"{k}_ci95_low"], row[f"{k}_ci95_high"] = res.ci95[k]
+                row["impact_time_s"] = res.impact_time_s[0]
+                row["rms_residual"] = res.rms_residual
+                row["r_squared"] = res.r_squared
+                row["iterations"] = res.iterations
+                row["warnings"] = " | ".join(res.warnings)
+            rows.append(row)
+        return rows
+
+    def write_csv_to(self, path) -> None:
+        import csv
+
+        rows = self.rows()
+        cols = list(dict.fromkeys(k for r in rows for k in r))
+        with open(path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=cols)
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: (_csv_value(r.get(k))) for k in cols})
+
+    def summary(self) -> str:
+        ok = sum(1 for r in self.results if r is not None and r.converged)
+        lines = [f"{len(self.names)} records: {ok} fitted, {len(self.names) - ok} failed"]
+        for row in self.rows():
+            if row["status"] == "error":
+                lines.append(f"  {row['record']}: ERROR {row['error']}")
+            else:
+                est = ", ".join(f"{k} = {row[k]:.4g}" for k in self.results[self.names.index(row['record'])].parameters)
+                lines.append(f"  {row['record']}: {row['status']}, {est}, R^2 = {row['r_squared']:.4f}")
+        return "\n".join(lines)
+
+
+def _csv_value(v):
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ""
+    return "" if v is None else v
+
+
+def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, **kwargs) -> BatchResult:
+    """Fit many records (a site survey): vmapped in chunks of ``chunk`` records of the same sampling rate.
+
+    A record that cannot be read or fitted gets its error in the result; every other record is still fitted.
+    A progress bar (tqdm) is shown when ``progress`` and the output is a terminal.
+    """
+    from tqdm.auto import tqdm
+
+    names = [r.name if isinstance(r, Record) else str(r) for r in records]
+    results, errors = [None] * len(names), [None] * len(names)
+    # settings that do not depend on a record are checked once: a bad one is not a bad record
+    _settings(*(kwargs.get(k, d) for k, d in (("starts", 24), ("refine", 2), ("max_iter", 60), ("window", 0.04), ("dt_max", 1e-4))))
+    soil, device, from_record = _model_setup(scenario, kwargs.get("soil"), kwargs.get("device"))
+    if not from_record:
+        names = kwargs.get("parameters")
+        resolve_parameters(DEFAULT_FIT[soil.name] if names is None else names, soil, device, kwargs.get("bounds"))
+    if kwargs.get("channel") is not None and kwargs["channel"] not in CHANNELS:
+        raise ParameterError("--channel", f"must be one of {', '.join(CHANNELS)}, got {kwargs['channel']!r}")
+    prepared = {}
+    for i, r in enumerate(records):
+        try:
+            prepared[i] = prepare(r, scenario, **kwargs)
+        except ParameterError as e:
+            errors[i] = str(e)
+    groups = {}
+    for i, p in prepared.items():
+        key = dataclasses.replace(p.spec, n=0)
+        groups.setdefault(key, []).append(i)
+    bar = tqdm(total=len(prepared), desc="fitting", unit="record", disable=not progress)
+    for idx in groups.values():
+        n = max(prepared[i].spec.n for i in idx)
+        for c in range(0, len(idx), chunk):
+            part = idx[c:c + chunk]
+            items = [_pad(prepared[i], n) for i in part]
+            if len(items) < chunk and len(idx) > chunk:  # keep one compiled shape: pad the last chunk
+                items = items + [items[-1]] * (chunk - len(items))
+            for i, res in zip(part, _run_batch(items)):
+                results[i] = res
+            bar.update(len(part))
+    bar.close()
+    return BatchResult(names=names, results=results, errors=errors)
+
+
+def _design(params, theta0, starts: int) -> np.ndarray:
+    """Multi-start design: the start itself, then a Halton design in the box around it (clipped to bounds)."""
+    P = len(params)
+    pts = _halton(max(starts - 1, 0), P) if starts > 1 else np.zeros((0, P))
+    rows = [theta0]
+    for h in pts:
+        row = []
+        for p, c, hj in zip(params, theta0, h):
+            if p.transform == "logit_half":
+                val = p.encode(0.05 + 0.44 * hj)
+            else:
+                f = DESIGN_FACTOR.get(p.name, 2.0)
+                val = c + (2 * hj - 1) * math.log(f)
+            row.append(np.clip(val, p.encode(p.low), p.encode(p.high)))
+        rows.append(np.array(row))
+    return np.array(rows[:starts])
+
+
+def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band) -> FitResult:
+    P, D = spec.n_theta, spec.drops
+    code = int(out["code"])
+    converged = code in _CONVERGED_CODES
+    r, J, u = out["r"], out["J"], out["u"]
+    m = int(mask.sum())
+    p_all = spec.n_u
+    dof = max(m - p_all, 1)
+    ssr = float(r @ r)
+    sigma2 = ssr / dof
+    warnings = []
+    JtJ = J.T @ J
+    dscale = np.sqrt(np.maximum(np.diag(JtJ), 1e-300))
+    Hs = JtJ / np.outer(dscale, dscale)
+    try:
+        cond = float(np.linalg.cond(Hs))
+        cov = np.linalg.pinv(Hs, rcond=1e-15) / np.outer(dscale, dscale) * sigma2
+    except np.linalg.LinAlgError:
+        cond, cov = float("inf"), np.full((p_all, p_all), np.nan)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    names = [p.name for p in spec.params]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr_u = cov / np.outer(sd, sd)
+    params, ci, std = {}, {}, {}
+    for i, p in enumerate(spec.params):
+        val = float(p.decode(u[i]))
+        params[p.name] = val
+        ci[p.name] = (float(p.decode(u[i] - Z95 * sd[i])), float(p.decode(u[i] + Z95 * sd[i])))
+        deriv = val if p.transform == "log" else val * (1 - val / 0.5)
+        std[p.name] = float(abs(deriv) * sd[i])
+    corr = {a: {b: float(corr_u[i, j]) for j, b in enumerate(names)} for i, a in enumerate(names)}
+    t_imp = [float(t_start[d] + u[P + d]) for d in range(D)]
+    t_ci = [(t_imp[d] - Z95 * sd[P + d], t_imp[d] + Z95 * sd[P + d]) for d in range(D)]
+    offset = [float(u[P + D + d]) for d in range(D)]
+    offset_std = [float(sd[P + D + d]) for d in range(D)]
+    mean = np.sum(data * mask) / m
+    sst = float(np.sum(((data - mean) * mask) ** 2))
+    r2 = 1.0 - ssr / sst if sst > 0 else float("nan")
+    rms = math.sqrt(ssr / m)
+    message = STOP_REASONS[code]
+    # identifiability and quality
+    if cond > 1e12:
+        warnings.append(f"the Jacobian is near-singular (condition number {cond:.2g} of the scaled J^T J): "
+                        "some parameters are not identifiable from this record")
+    for i in range(P):
+        for j in range(i + 1, P):
+            c = corr_u[i, j]
+            if np.isfinite(c) and abs(c) > 0.95:
+                warnings.append(f"{names[i]} and {names[j]} are strongly correlated (r = {c:+.3f}): "
+                                "not separately identifiable from this record")
+    for i, p in enumerate(spec.params):
+        if sd[i] > 0.5:
+            warnings.append(f"{p.name} is poorly determined (relative sd {sd[i]:.0%})")
+        if abs(u[i] - p.encode(p.low)) < 1e-6 or abs(u[i] - p.encode(p.high)) < 1e-6:
+            warnings.append(f"{p.name} ended at a bound ({params[p.name]:g}); the interval is not reliable")
+    if not converged:
+        warnings.append(f"the fit did not converge ({message}); do not use its numbers")
+    if not np.isfinite(out["cost"]):
+        converged = False
+    if converged and np.isfinite(r2) and r2 < 0.9:
+        warnings.append(f"poor fit (R^2 = {r2:.3f}): the model or the channel/filter settings may not match the record")
+    ccodes = out["chain_codes"]
+    ccost = out["chain_costs"]
+    ok_chains = [i for i in range(len(ccodes)) if ccodes[i] in _CONVERGED_CODES]
+    if converged and len(ok_chains) > 1:
+        best = float(out["cost"])
+        others = [i for i in ok_chains if ccost[i] > best * (1 + 1e-6)]
+        if others:
+            du = np.max(np.abs(out["chain_u"][others][:, :P] - u[:P]), axis=1)
+            if np.any((ccost[others] < best * 1.05) & (du > 0.1)):
+                warnings.append("another local minimum with nearly the same cost exists: the solution may not be unique")
+    # a resolution check at the estimate (the fit steps at T / q)
+    est_soil, est_dev = _models(spec, u[:P], soil, device)
+    try:
+        est_soil = jax.tree.map(float, est_soil)
+        est_dev = jax.tree.map(float, est_dev)
+        check_resolution(assemble(est_dev, est_soil.coefficients(est_dev.plate_radius)), spec.options())
+    except ParameterError as e:
+        warnings.append(f"the fitted soil is too stiff for the fit's time step ({e.message}); lower dt_max")
+    fitted = data + r.reshape(D, -1)
+    times = np.array([t_start[d] + np.arange(spec.n) * spec.T for d in range(D)])
+    for d in range(D):
+        pass
+    return FitResult(
+        record=rec.name, channel=channel, parameters=params, ci95=ci, std=std, correlation=corr,
+        rms_residual=rms, r_squared=r2, impact_time_s=t_imp, impact_time_ci95=t_ci, offset=offset, offset_std=offset_std,
+        converged=bool(converged), iterations=int(out["iterations"]), message=message, warnings=warnings,
+        n_samples=m, noise_std=math.sqrt(sigma2), soil=est_soil, device=est_dev, time=times,
+        measured=np.where(mask, data, np.nan), fitted=np.where(mask, fitted, np.nan), mask=mask,
+        chains=dict(costs=ccost, codes=ccodes, start_costs=out["start_costs"]), band=band,
+    )

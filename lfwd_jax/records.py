@@ -1,0 +1,230 @@
+"""Field records: reading, validating and writing plate-acceleration (and other channel) CSV files.
+
+Format (docs/records.md): a CSV file with ``#`` comment lines anywhere before the data, one header row,
+then one row per sample. Required: ``time_s`` (uniform, increasing, any rate from 2 kHz up, t = 0 at the
+device's trigger) and at least one channel column (SI units, positive downward):
+
+================================  ==========  ======================================
+column                            series      instrument
+================================  ==========  ======================================
+``plate_acceleration_m_s2``       ap          accelerometer in the plate (standard)
+``plate_velocity_m_s``            vp          geophone
+``plate_displacement_m``          zp          displacement transducer
+``buffer_force_N``                Fb          load cell under the buffer (ASTM E2583)
+================================  ==========  ======================================
+
+Other columns are allowed and ignored. Comment lines of the form ``# key = value`` are kept as metadata;
+``# band_limit_hz = 8, 100`` says that the channel went through the device's band-limiting filter.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ._io import write_atomic
+from .errors import ParameterError
+
+#: Channel column -> name of the simulated series it measures.
+CHANNELS = {
+    "plate_acceleration_m_s2": "ap",
+    "plate_velocity_m_s": "vp",
+    "plate_displacement_m": "zp",
+    "buffer_force_N": "Fb",
+}
+
+#: Lowest sampling rate accepted [Hz].
+MIN_RATE_HZ = 2000.0
+
+#: Shortest record accepted [s]: the contact pulse alone lasts ~15-20 ms.
+MIN_DURATION_S = 0.02
+
+#: Allowed relative jitter of the sampling interval.
+UNIFORM_TOL = 1e-3
+
+
+class RecordError(ParameterError):
+    """A record file is missing, unreadable or malformed; ``field`` is ``record <name>`` or a column."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Record:
+    """A validated record: uniform time [s], channels (column -> array), rate [Hz], metadata, name."""
+
+    time: np.ndarray
+    channels: dict
+    name: str = "record"
+    metadata: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def fs(self) -> float:
+        """Sampling rate [Hz]."""
+        return 1.0 / self.dt
+
+    @property
+    def dt(self) -> float:
+        """Sampling interval [s] (mean over the record)."""
+        return float((self.time[-1] - self.time[0]) / (len(self.time) - 1))
+
+    @property
+    def band_limit(self):
+        """(low_hz, high_hz) if the metadata says the channels are band-limited, else None."""
+        v = self.metadata.get("band_limit_hz")
+        if v is None:
+            return None
+        return _parse_band(v, f"record {self.name}: band_limit_hz")
+
+    def channel(self, column: str) -> np.ndarray:
+        if column not in self.channels:
+            have = ", ".join(self.channels) or "none"
+            raise RecordError(f"record {self.name}", f"has no column {column!r} (channel columns present: {have})")
+        return self.channels[column]
+
+    def segment(self, start: int, stop: int, name: str | None = None) -> "Record":
+        """Samples [start, stop) as a new Record (times kept)."""
+        return Record(self.time[start:stop], {k: v[start:stop] for k, v in self.channels.items()},
+                      name or self.name, dict(self.metadata))
+
+    def write(self, path, comments: dict | None = None) -> None:
+        """Write the record as CSV (atomically), with ``# key = value`` metadata lines."""
+        write_record(path, self.time, self.channels, {**self.metadata, **(comments or {})})
+
+
+def _parse_band(value, field: str):
+    try:
+        parts = [float(x) for x in str(value).replace(";", ",").split(",")]
+    except ValueError:
+        raise RecordError(field, f"must be 'low, high' in Hz, got {value!r}") from None
+    if len(parts) != 2 or not (0 < parts[0] < parts[1]) or not all(math.isfinite(p) for p in parts):
+        raise RecordError(field, f"must be 'low, high' in Hz with 0 < low < high, got {value!r}")
+    return parts[0], parts[1]
+
+
+def read_record(path, require: str | None = "plate_acceleration_m_s2") -> Record:
+    """Read and validate a record CSV; ``require`` names a channel column that must be present.
+
+    Raises RecordError (one line, naming the file and the problem) for: a missing or empty file, no
+    header, a missing ``time_s`` or channel column, non-numeric, NaN or inf values, a time column that
+    is not increasing or not uniform, a rate below 2 kHz, or a record shorter than 20 ms.
+    """
+    path = Path(path)
+    name = path.name
+    where = f"record {name}"
+    if not path.exists():
+        raise RecordError(where, f"file not found: {path}")
+    if path.is_dir():
+        raise RecordError(where, f"is a directory, not a CSV file: {path}")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise RecordError(where, f"cannot read {path}: {e}") from None
+    return parse_record(text, name, require)
+
+
+def parse_record(text: str, name: str = "record", require: str | None = "plate_acceleration_m_s2") -> Record:
+    """Parse the CSV text of a record (see :func:`read_record`)."""
+    where = f"record {name}"
+    metadata, rows = {}, []
+    for line in text.splitlines():
+        stripped = line.strip()
+        if not stripped:
+            continue
+        if stripped.startswith("#"):
+            body = stripped.lstrip("#").strip()
+            if "=" in body:
+                key, _, value = body.partition("=")
+                metadata[key.strip()] = value.strip()
+            continue
+        rows.append(line)
+    if not rows:
+        raise RecordError(where, "is empty (no header row and no samples)")
+    reader = csv.reader(io.StringIO("\n".join(rows)))
+    header = [h.strip() for h in next(reader)]
+    if "time_s" not in header:
+        raise RecordError(where, f"has no 'time_s' column (header: {', '.join(header)})")
+    present = [c for c in header if c in CHANNELS]
+    if not present:
+        raise RecordError(where, f"has no channel column; expected one of: {', '.join(CHANNELS)}")
+    if require is not None and require not in header:
+        raise RecordError(where, f"has no column {require!r} (channel columns present: {', '.join(present)})")
+    cols = {h: i for i, h in enumerate(header)}
+    data = {c: [] for c in ["time_s"] + present}
+    for lineno, row in enumerate(reader, start=2):
+        if len(row) != len(header):
+            raise RecordError(where, f"data row {lineno} has {len(row)} fields, the header has {len(header)}")
+        for c in data:
+            cell = row[cols[c]].strip()
+            try:
+                data[c].append(float(cell))
+            except ValueError:
+                raise RecordError(f"{where}: {c}", f"row {lineno} is not a number: {cell!r}") from None
+    arrays = {c: np.asarray(v, dtype=np.float64) for c, v in data.items()}
+    t = arrays.pop("time_s")
+    for c, a in [("time_s", t)] + list(arrays.items()):
+        bad = ~np.isfinite(a)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise RecordError(f"{where}: {c}", f"holds NaN or inf values (first at sample {k}, t = {t[k]!r})")
+    if len(t) < 3:
+        raise RecordError(where, f"is too short: {len(t)} samples")
+    steps = np.diff(t)
+    if np.any(steps <= 0):
+        k = int(np.argmax(steps <= 0))
+        raise RecordError(f"{where}: time_s", f"must increase; it does not after sample {k} (t = {t[k]:g} s)")
+    dt = (t[-1] - t[0]) / (len(t) - 1)
+    jitter = np.max(np.abs(steps - dt)) / dt
+    if jitter > UNIFORM_TOL:
+        raise RecordError(f"{where}: time_s", f"must be uniformly sampled (interval varies by {jitter:.1%}, allowed {UNIFORM_TOL:.1%})")
+    if 1.0 / dt < MIN_RATE_HZ * (1 - 1e-9):
+        raise RecordError(f"{where}: time_s", f"sampling rate {1 / dt:.0f} Hz is below the {MIN_RATE_HZ:.0f} Hz minimum")
+    if t[-1] - t[0] < MIN_DURATION_S:
+        raise RecordError(where, f"is too short to hold an impact: {(t[-1] - t[0]) * 1e3:.1f} ms, needs >= {MIN_DURATION_S * 1e3:.0f} ms")
+    return Record(time=t, channels=arrays, name=name, metadata=metadata)
+
+
+def write_record(path, time, channels: dict, comments: dict | None = None) -> None:
+    """Write a record CSV atomically: ``# key = value`` lines, header, rows with 17 significant digits."""
+    unknown = [c for c in channels if c not in CHANNELS]
+    if unknown:
+        raise ParameterError("channels", f"unknown channel columns {unknown}; allowed: {', '.join(CHANNELS)}")
+    cols = ["time_s"] + list(channels)
+    data = np.column_stack([np.asarray(time, float)] + [np.asarray(channels[c], float) for c in channels])
+
+    def write(tmp):
+        with open(tmp, "w", newline="") as f:
+            for k, v in (comments or {}).items():
+                f.write(f"# {k} = {v}\n")
+            f.write(",".join(cols) + "\n")
+            np.savetxt(f, data, delimiter=",", fmt="%.17g")
+
+    write_atomic(path, write)
+
+
+def detect_drops(signal, fs: float, min_gap_s: float = 0.2, level: float = 0.5) -> list[tuple[int, int]]:
+    """Sample ranges [start, stop) of the drops in a record holding one or several.
+
+    A drop is a group of samples whose deviation from the record's median exceeds ``level`` times the
+    largest deviation; groups closer than ``min_gap_s`` belong to the same drop. Each range runs from
+    halfway to the previous drop (or the start) to halfway to the next (or the end).
+    """
+    x = np.abs(np.asarray(signal, float) - np.median(signal))
+    peak = x.max()
+    if not np.isfinite(peak) or peak <= 0:
+        return []
+    idx = np.flatnonzero(x >= level * peak)
+    gap = max(1, int(round(min_gap_s * fs)))
+    groups = [[idx[0], idx[0]]]
+    for i in idx[1:]:
+        if i - groups[-1][1] > gap:
+            groups.append([i, i])
+        else:
+            groups[-1][1] = i
+    bounds = [0] + [(a[1] + b[0]) // 2 for a, b in zip(groups[:-1], groups[1:])] + [len(x)]
+    return [(bounds[i], bounds[i + 1]) for i in range(len(groups))]
+
+
+__all__ = ["CHANNELS", "Record", "RecordError", "detect_drops", "parse_record", "read_record", "write_record"]

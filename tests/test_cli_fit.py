@@ -1,0 +1,141 @@
+"""The ``lfwd fit`` command line: outputs, JSON keys, batches, and one-line errors for bad input.
+
+Runs go through ``lfwd_jax.cli.main`` in-process (so compiled fits are shared with test_fit.py), and one
+bad record through a real subprocess to check that no traceback reaches the user.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import lfwd_jax as lf
+from lfwd_jax.cli import main
+from records_ref import reference_record
+
+SCENARIO = Path(__file__).resolve().parents[1] / "examples" / "standard_test.toml"
+TRUTH = lf.SawToothNearField(E_dyn_l=6e7, E_dyn_u=1.4e8, K_p=1.0e8)
+JSON_KEYS = ("parameters", "ci95", "correlation", "rms_residual_m_s2", "r_squared", "impact_time_s", "converged",
+             "iterations", "warnings")
+
+
+@pytest.fixture(scope="module")
+def records(tmp_path_factory):
+    d = tmp_path_factory.mktemp("records")
+    for i in range(3):
+        reference_record(TRUTH, fs=5_000, impact_time=2.7e-3 + 0.4e-3 * i, seed=40 + i).write(d / f"site{i}.csv")
+    return d
+
+
+def _run(argv, capsys):
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_fit_one_record_writes_json_and_plot(records, tmp_path, capsys):
+    js, fig = tmp_path / "out" / "fit.json", tmp_path / "out" / "fit.png"
+    rc, out, err = _run(["fit", str(records / "site0.csv"), "--scenario", str(SCENARIO), "--fit", "E_dyn_l,E_dyn_u,K_p",
+                         "--json", str(js), "--plot", str(fig)], capsys)
+    assert rc == 0, err
+    doc = json.loads(js.read_text())
+    for k in JSON_KEYS:
+        assert k in doc
+    assert doc["converged"] is True
+    assert set(doc["parameters"]) == {"E_dyn_l", "E_dyn_u", "K_p"}
+    for k, (lo, hi) in doc["ci95"].items():
+        assert lo < doc["parameters"][k] < hi
+    assert abs(doc["parameters"]["E_dyn_l"] / TRUTH.E_dyn_l - 1) < 0.01
+    assert doc["correlation"]["E_dyn_l"]["E_dyn_l"] == pytest.approx(1.0)
+    assert fig.stat().st_size > 10_000
+    assert "E_dyn_l" in out and "95% interval" in out
+
+
+def test_fit_batch_writes_a_list_a_table_and_one_json_per_record(records, tmp_path, capsys):
+    (records / "broken.csv").write_text("time_s,plate_velocity_m_s\n0,1\n1e-4,2\n")
+    files = [str(records / n) for n in ("site0.csv", "site1.csv", "site2.csv", "broken.csv")]
+    js, table, outdir = tmp_path / "all.json", tmp_path / "summary.csv", tmp_path / "per_record"
+    rc, out, err = _run(["fit", *files, "--scenario", str(SCENARIO), "--json", str(js), "--summary", str(table),
+                         "--out-dir", str(outdir), "-q"], capsys)
+    assert rc == 3  # one record failed; the others are still fitted
+    assert "1 of 4 records failed" in err
+    docs = json.loads(js.read_text())
+    assert [d["converged"] for d in docs] == [True, True, True, False]
+    assert "too short" in docs[3]["error"]
+    assert sorted(p.name for p in outdir.iterdir()) == ["broken.json", "site0.json", "site1.json", "site2.json", "summary.csv"]
+    rows = table.read_text().splitlines()
+    assert rows[0].startswith("record,status") and len(rows) == 5
+
+
+BAD_RECORDS = {
+    "missing_column": ("time_s,acc\n" + "".join(f"{k * 1e-4},0\n" for k in range(400)), "no channel column"),
+    "misnamed_column": ("time_s,plate_acceleration\n" + "".join(f"{k * 1e-4},0\n" for k in range(400)), "no channel column"),
+    "nan": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-4},{'nan' if k == 50 else 0}\n" for k in range(400)), "NaN"),
+    "inf": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-4},{'inf' if k == 50 else 0}\n" for k in range(400)), "NaN or inf"),
+    "not_increasing": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{(k if k != 30 else 28) * 1e-4},0\n" for k in range(400)), "must increase"),
+    "not_uniform": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{(k + (0.3 if k > 200 else 0)) * 1e-4},0\n" for k in range(400)), "uniformly sampled"),
+    "too_short": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-4},{k}\n" for k in range(100)), "too short"),
+    "empty": ("", "empty"),
+    "comments_only": ("# just a comment\n", "empty"),
+    "rate_too_low": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-3},0\n" for k in range(100)), "below the 2000 Hz"),
+    "not_a_number": ("time_s,plate_acceleration_m_s2\n0,1\n1e-4,abc\n", "not a number"),
+    "flat": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-4},0\n" for k in range(400)), "no impact"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_RECORDS))
+def test_bad_record_is_one_line_error_and_no_output(case, tmp_path, capsys):
+    text, expect = BAD_RECORDS[case]
+    rec = tmp_path / f"{case}.csv"
+    rec.write_text(text)
+    js = tmp_path / "out.json"
+    rc, out, err = _run(["fit", str(rec), "--scenario", str(SCENARIO), "--json", str(js)], capsys)
+    assert rc == 2
+    assert len(err.strip().splitlines()) == 1 and err.startswith("lfwd: error: "), err
+    assert expect in err, err
+    assert f"{case}.csv" in err
+    assert not js.exists()
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["--fit", "E_dyn_l,E_dyn_x"], "unknown parameter 'E_dyn_x'"),
+    (["--fit", "K_p"], "soil model 'sawtooth' has no parameter 'K_p'"),
+    (["--fit", ""], "--fit"),
+    (["--channel", "plate_jerk"], "--channel: must be one of"),
+    (["--band-limit", "100,8"], "--band-limit"),
+    (["--band-limit", "8"], "--band-limit"),
+    (["--drop", "4"], "--drop"),
+    (["--window", "0.001"], "fit.window_s"),
+])
+def test_bad_arguments_are_one_line_errors(argv, expect, records, tmp_path, capsys):
+    scen = tmp_path / "sawtooth.toml"
+    scen.write_text('[soil]\nmodel = "sawtooth"\nE_dyn_l = 8e7\nE_dyn_u = 1.6e8\n')
+    js = tmp_path / "out.json"
+    rc, out, err = _run(["fit", str(records / "site0.csv"), "--scenario", str(scen), "--json", str(js), *argv], capsys)
+    assert rc == 2, err
+    assert len(err.strip().splitlines()) == 1 and expect in err, err
+    assert not js.exists()
+
+
+def test_no_traceback_in_a_real_process(tmp_path):
+    rec = tmp_path / "r.csv"
+    rec.write_text("time_s,plate_acceleration_m_s2\n0,1\n0.0001,nan\n")
+    p = subprocess.run([sys.executable, "-m", "lfwd_jax.cli", "fit", str(rec), "--scenario", str(SCENARIO)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert "Traceback" not in p.stderr and p.stderr.count("\n") == 1, p.stderr
+    assert "NaN" in p.stderr
+
+
+def test_record_round_trip(tmp_path):
+    rec = lf.Record(time=np.arange(300) / 10_000.0, channels={"plate_acceleration_m_s2": np.sin(np.arange(300.0))},
+                    metadata={"band_limit_hz": "8, 100"})
+    rec.write(tmp_path / "r.csv")
+    back = lf.read_record(tmp_path / "r.csv")
+    np.testing.assert_array_equal(back.channels["plate_acceleration_m_s2"], rec.channels["plate_acceleration_m_s2"])
+    assert back.fs == pytest.approx(10_000.0)
+    assert back.band_limit == (8.0, 100.0)

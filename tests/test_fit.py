@@ -1,0 +1,207 @@
+"""Back-calculation: recovery from reference-solver records, interval coverage, gradients, failures.
+
+The records are made by tests/reference.py (expm + brentq, numpy/scipy), never by the scan that is fitted.
+They carry noise (1 % of peak), an offset and an impact time the fit is not told. One compiled fit serves
+every record of a sampling rate (records are padded to one length), so the records of a rate are fitted
+in one ``fit_many`` call.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lfwd_jax as lf
+from lfwd_jax import inverse
+from records_ref import reference_record
+
+DEVICE = lf.Device()
+#: A spread of soils: soft, medium and stiff base courses, with different E_u/E_l and near fields.
+SOILS = {
+    "soft": lf.SawToothNearField(E_dyn_l=4.0e7, E_dyn_u=1.0e8, K_p=6.0e7),
+    "medium": lf.SawToothNearField(E_dyn_l=8.0e7, E_dyn_u=1.6e8, K_p=1.2e8),
+    "stiff": lf.SawToothNearField(E_dyn_l=1.6e8, E_dyn_u=2.4e8, K_p=3.0e8),
+}
+#: The scenario's starting values (deliberately off for every soil).
+START = lf.SawToothNearField(E_dyn_l=1.0e8, E_dyn_u=2.0e8, K_p=1.0e8)
+TOL = {"E_dyn_l": 0.01, "E_dyn_u": 0.02, "K_p": 0.03}
+N_COVERAGE = 45
+
+
+def _impact(seed):
+    return 2.0e-3 + 0.37e-3 * (seed % 7) + 1e-5 * seed  # unknown, off the sample grid
+
+
+_BATCHES: dict = {}
+
+
+def _batch(fs):
+    """Fits of the reference records at one rate: the three soils, plus the coverage seeds at 10 kHz."""
+    if fs not in _BATCHES:
+        recs = [reference_record(s, fs=fs, impact_time=_impact(i), seed=100 + i, offset=0.3 * (i - 1), name=k)
+                for i, (k, s) in enumerate(SOILS.items())]
+        if fs == 10_000:
+            recs += [reference_record(SOILS["medium"], fs=fs, impact_time=_impact(i % 5), seed=i, offset=0.4,
+                                      name=f"cov{i}") for i in range(N_COVERAGE)]
+        _BATCHES[fs] = (recs, lf.fit_many(recs, soil=START, progress=False, chunk=len(recs)))
+    return _BATCHES[fs]
+
+
+@pytest.mark.parametrize("fs", [5_000, 10_000, 20_000])
+def test_recovers_the_soil_from_reference_records(fs):
+    recs, batch = _batch(fs)
+    for i, (name, truth) in enumerate(SOILS.items()):
+        res = batch.results[i]
+        assert res is not None and res.converged, (name, res and res.message)
+        for k, tol in TOL.items():
+            err = res.parameters[k] / getattr(truth, k) - 1
+            assert abs(err) < tol, (fs, name, k, err)
+        assert abs(res.impact_time_s[0] - _impact(i)) < 0.1 / fs
+        assert abs(res.offset[0] - 0.3 * (i - 1)) < 4 * res.offset_std[0]
+        assert res.r_squared > 0.99
+        assert all(math.isfinite(v) for v in res.summary_dict()["parameters"].values())
+
+
+def test_95_percent_intervals_cover_the_truth_at_the_nominal_rate():
+    _, batch = _batch(10_000)
+    truth = SOILS["medium"]
+    fits = batch.results[len(SOILS):]
+    assert all(r.converged for r in fits)
+    for k in TOL:
+        inside = [r.ci95[k][0] <= getattr(truth, k) <= r.ci95[k][1] for r in fits]
+        rate = np.mean(inside)
+        # binomial(45, 0.95): mean 42.75, sd 1.46; [0.84, 1] is about 3 sd below the mean
+        assert 0.84 <= rate <= 1.0, (k, rate)
+    # the noise estimate from the residuals matches the noise put in (1 % of the peak)
+    peak = np.max(np.abs(reference_record(truth, noise=0.0, offset=0.0).channels["plate_acceleration_m_s2"]))
+    est = np.median([r.noise_std for r in fits])
+    assert est == pytest.approx(0.01 * peak, rel=0.05)
+    # the spread of the estimates over seeds agrees with the reported standard deviations
+    for k in TOL:
+        vals = np.array([r.parameters[k] for r in fits])
+        sd = np.median([r.std[k] for r in fits])
+        assert 0.6 < np.std(vals) / sd < 1.5, k
+
+
+def test_loss_gradient_matches_finite_differences():
+    rec = reference_record(SOILS["medium"], fs=5_000, impact_time=_impact(3), seed=7)
+    p = inverse.prepare(rec, soil=START)
+    spec, obs = p.spec, inverse._obs(p)
+
+    def loss(u):
+        r = inverse._residual(spec, u, obs, p.soil, p.device)
+        return 0.5 * jnp.sum(r * r)
+
+    u = jnp.asarray(np.concatenate([np.log([7e7, 1.5e8, 1.1e8]), [p.t_imp0[0] + 1e-4], [0.2]]))
+    g = jax.jit(jax.jacfwd(loss))(u)
+    f = jax.jit(loss)
+    steps = np.array([1e-5, 1e-5, 1e-5, 1e-8, 1e-4])
+    for i, h in enumerate(steps):
+        e = np.zeros(len(u))
+        e[i] = h
+        fd = (f(u + e) - f(u - e)) / (2 * h)
+        assert float(g[i]) == pytest.approx(float(fd), rel=2e-4, abs=1e-6 * abs(float(fd)) + 1e-9), i
+
+
+def test_poor_start_does_not_fall_into_the_near_field_trap():
+    """From K_p five times too large and E_dyn_l off by 2, the multi-start fit still finds the soil."""
+    truth = SOILS["medium"]
+    rec = reference_record(truth, fs=5_000, impact_time=_impact(2), seed=11, name="trap")
+    bad = lf.SawToothNearField(E_dyn_l=2 * truth.E_dyn_l, E_dyn_u=truth.E_dyn_u, K_p=5 * truth.K_p)
+    batch = lf.fit_many([rec, rec, rec], soil=bad, progress=False, chunk=3)
+    res = batch.results[0]
+    assert res.converged
+    for k, tol in TOL.items():
+        assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
+
+
+def test_several_drops_by_index_and_jointly():
+    truth = SOILS["soft"]
+    rec = reference_record(truth, fs=5_000, impact_time=2.4e-3, drops=3, spacing=0.25, seed=5, name="three")
+    one = lf.fit(rec, soil=START, drop=2)
+    assert one.converged and one.impact_time_s[0] == pytest.approx(0.5024, abs=1e-4)
+    joint = lf.fit(rec, soil=START, joint=True)
+    assert joint.converged and len(joint.impact_time_s) == 3
+    for k, tol in TOL.items():
+        assert abs(joint.parameters[k] / getattr(truth, k) - 1) < tol, k
+        assert joint.std[k] < one.std[k]  # three drops determine the soil better than one
+    with pytest.raises(lf.ParameterError, match="--drop"):
+        lf.fit(rec, soil=START, drop=3)
+
+
+@pytest.mark.parametrize("channel", ["plate_velocity_m_s", "plate_displacement_m", "buffer_force_N"])
+def test_other_channels(channel):
+    truth = SOILS["medium"]
+    rec = reference_record(truth, fs=5_000, impact_time=_impact(4), seed=3, channels=(channel,), name=channel)
+    res = lf.fit(rec, soil=START, channel=channel)
+    assert res.converged, res.message
+    assert abs(res.parameters["E_dyn_l"] / truth.E_dyn_l - 1) < 0.02
+    assert res.r_squared > 0.99
+
+
+def test_non_convergence_is_reported_as_failure_without_nan():
+    rec = reference_record(SOILS["stiff"], fs=5_000, seed=1)
+    res = lf.fit(rec, soil=START, max_iter=1)
+    assert not res.converged
+    assert "max_iter" in res.message
+    assert any("did not converge" in w for w in res.warnings)
+    doc = res.summary_dict()
+    assert doc["converged"] is False
+
+    def finite(x):
+        if isinstance(x, dict):
+            return all(finite(v) for v in x.values())
+        if isinstance(x, (list, tuple)):
+            return all(finite(v) for v in x)
+        return not (isinstance(x, float) and not math.isfinite(x))
+
+    assert finite(doc)
+
+
+def test_unidentifiable_parameter_is_flagged():
+    """A near field far stiffer than the cone cannot be told from an infinitely stiff one."""
+    truth = lf.NearField(E_dyn=8e7, K_p=5e10)
+    rec = reference_record(truth, fs=5_000, seed=2, name="stiff_nearfield")
+    res = lf.fit(rec, soil=lf.NearField(E_dyn=1e8, K_p=1e10), bounds={"K_p": (1e7, 1e11)})
+    assert abs(res.parameters["E_dyn"] / 8e7 - 1) < 0.01
+    assert any("K_p" in w and ("poorly determined" in w or "bound" in w or "correlated" in w) for w in res.warnings)
+
+
+def test_starting_values_from_the_record_alone():
+    truth = SOILS["stiff"]
+    rec = reference_record(truth, fs=5_000, impact_time=_impact(5), seed=9, name="no_scenario")
+    res = lf.fit(rec, soil="sawtooth+nearfield")
+    assert res.converged
+    for k, tol in TOL.items():
+        assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
+
+
+def test_optax_first_order_stage():
+    import optax
+
+    truth = SOILS["medium"]
+    rec = reference_record(truth, fs=5_000, impact_time=_impact(1), seed=4, name="optax")
+    res = lf.fit(rec, soil=START, first_order=optax.adam(2e-2), first_order_steps=20)
+    assert res.converged
+    assert abs(res.parameters["E_dyn_l"] / truth.E_dyn_l - 1) < 0.01
+
+
+def test_batch_keeps_going_past_broken_records(tmp_path):
+    good = reference_record(SOILS["soft"], fs=5_000, seed=21, name="good.csv")
+    good.write(tmp_path / "good.csv")
+    (tmp_path / "bad.csv").write_text("time_s,plate_acceleration_m_s2\n0,1\n0.0002,nan\n")
+    flat = lf.Record(time=np.arange(400) / 5000.0, channels={"plate_acceleration_m_s2": np.zeros(400)}, name="flat.csv")
+    flat.write(tmp_path / "flat.csv")
+    files = [tmp_path / n for n in ("good.csv", "bad.csv", "flat.csv", "missing.csv")]
+    batch = lf.fit_many(files, soil=START, progress=False)
+    assert batch.results[0] is not None and batch.results[0].converged
+    assert batch.results[1] is None and "NaN" in batch.errors[1]
+    assert batch.results[2] is None and "no impact" in batch.errors[2]
+    assert batch.results[3] is None and "not found" in batch.errors[3]
+    rows = batch.rows()
+    assert [r["status"] for r in rows] == ["ok", "error", "error", "error"]
+    with pytest.raises(lf.ParameterError, match="--fit"):
+        lf.fit_many(files, soil=START, parameters="E_dyn_l,nonsense", progress=False)
