@@ -16,6 +16,7 @@ from .errors import LFWDError, ParameterError, ScenarioError  # noqa: E402
 from .evaluate import EVALUATION_KEYS, evaluate_drops, evd  # noqa: E402
 from .result import Result  # noqa: E402
 from .scenario import Scenario, from_dict, load  # noqa: E402
+from .sensor import BandLimit, band_limit, displayed_s_max, displayed_settlement, integrate  # noqa: E402
 from .soil import SOIL_MODELS, Cone, Lumped, NearField, Rigid, SawTooth, SawToothNearField, SoilCoefficients  # noqa: E402
 from .solver import SERIES, Options  # noqa: E402
 from .system import System, assemble  # noqa: E402
@@ -23,8 +24,8 @@ from .system import System, assemble  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
-    "Cone", "Device", "EVALUATION_KEYS", "LFWDError", "Lumped", "NearField", "Options", "ParameterError", "Result",
+    "BandLimit", "Cone", "Device", "EVALUATION_KEYS", "LFWDError", "Lumped", "NearField", "Options", "ParameterError", "Result",
     "Rigid", "SERIES", "SOIL_MODELS", "STANDARD_DEVICE", "SawTooth", "SawToothNearField", "Scenario", "ScenarioError",
-    "SoilCoefficients", "System", "assemble", "check_inputs", "evaluate_drops", "evd", "from_dict", "load", "run",
-    "simulate",
+    "SoilCoefficients", "System", "assemble", "band_limit", "check_inputs", "displayed_s_max", "displayed_settlement", "evaluate_drops", "evd",
+    "from_dict", "integrate", "load", "run", "simulate",
 ]

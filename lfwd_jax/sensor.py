@@ -1,0 +1,235 @@
+"""The measuring chain of the device: band limit, double integration and the displayed settlement.
+
+What the paper says. The device section of the paper lists the measuring instruments of the standard
+LFWD (German provisions, ref. [4]): "Frequency range 8 - 100 Hz, displacement amplitude 0.2 - 1.0 mm:
+accuracy 0.02 mm, 1.0 - 2.0 mm: accuracy 2%" (MODEL_NOTES, last item).
+
+What real devices do. A light falling weight device does not measure the settlement directly: an
+accelerometer on the load plate records the plate's acceleration, and the electronics band-limit it
+(anti-aliasing low-pass, and a high-pass that removes the sensor's offset and slow thermal drift) and
+integrate it twice to obtain the displacement history whose maximum is displayed as s_max (and from which
+Evd = 1.5 r sigma / s_max). An offset of the acceleration grows quadratically under double integration, so
+the chain must remove the lowest frequencies before each integration: the 8 Hz lower corner of the
+paper's frequency range is that high-pass. The 100 Hz upper corner smooths the ~16 ms pulse (its
+fundamental is ~30 Hz). Both lower the displayed peak below the plate's true peak settlement.
+
+What this module does (a model of such a chain, not of one manufacturer's firmware):
+
+- :func:`band_limit` applies a causal digital Butterworth band-pass: a high-pass of ``order`` at
+  ``low_hz`` in cascade with a low-pass of ``order`` at ``high_hz`` (each designed from the analog
+  prototype by the bilinear transform with the corner pre-warped, 2 fs tan(pi f / fs), so the digital -3 dB
+  points are exactly at the corners). The filter is a cascade of second-order sections run with
+  ``jax.lax.scan`` along the time axis from rest (zero initial state: before the impact the record is ~0).
+  The sections are designed in ``jax.numpy``, so the output is differentiable with respect to the input
+  and to the corner frequencies; everything vmaps.
+- :func:`integrate` is the cumulative trapezoid from 0.
+- :func:`displayed_settlement`: acceleration -> band limit -> integrate (velocity) -> the band's
+  high-pass again (against drift: a residual offset of the velocity would grow linearly in the
+  displacement) -> integrate (displacement). ``highpass_velocity=False`` leaves out the second high-pass. With ``BandLimit(None, None)`` it is the plain double integral of the acceleration.
+- :func:`displayed_s_max` is the maximum of the displayed settlement.
+
+Units: acceleration [m/s^2], fs [Hz], velocity [m/s], settlement [m] (positive downward).
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import check, concrete, pytree_dataclass, static_field
+from .errors import ParameterError
+
+#: Corner frequencies of the standard measuring chain [Hz] (the paper's frequency range 8 - 100 Hz).
+STANDARD_BAND = (8.0, 100.0)
+
+
+@pytree_dataclass
+class BandLimit:
+    """Band limit of the measuring chain: Butterworth high-pass at ``low_hz`` and low-pass at ``high_hz``.
+
+    low_hz [Hz]: lower corner (-3 dB) of the high-pass; ``None``: no high-pass.
+    high_hz [Hz]: upper corner (-3 dB) of the low-pass; ``None``: no low-pass.
+    order: Butterworth order of each of the two parts (1..8; static). The default 8 - 100 Hz is the
+    frequency range of the paper's device section. The corners are pytree leaves (vmap, grad); ``None``
+    is an empty subtree, so a missing part is fixed at trace time.
+    """
+
+    low_hz: float | None = STANDARD_BAND[0]
+    high_hz: float | None = STANDARD_BAND[1]
+    order: int = static_field(default=2)
+
+    def __post_init__(self):
+        if isinstance(self.order, bool) or not isinstance(self.order, (int, np.integer)) or not 1 <= self.order <= 8:
+            raise ParameterError("sensor.order", f"must be an integer in [1, 8], got {self.order!r}")
+        if self.low_hz is not None:
+            check("sensor.low_hz", self.low_hz, gt=0, unit="Hz")
+        if self.high_hz is not None:
+            check("sensor.high_hz", self.high_hz, gt=0, unit="Hz")
+        if self.low_hz is not None and self.high_hz is not None:
+            lo, hi = concrete(self.low_hz), concrete(self.high_hz)
+            if lo is not None and hi is not None and not np.all(lo < hi):
+                raise ParameterError(
+                    "sensor.low_hz", f"must be < sensor.high_hz ({float(np.min(hi)):g} Hz), got {float(np.max(lo)):g} Hz"
+                )
+
+    def check_rate(self, fs: float) -> None:
+        """Raise ParameterError unless the corners lie below the Nyquist frequency fs / 2 [Hz]."""
+        check_fs(fs)
+        for name, f in (("sensor.low_hz", self.low_hz), ("sensor.high_hz", self.high_hz)):
+            if f is not None:
+                check(name, f, gt=0, lt=fs / 2.0, unit=f"Hz (below the Nyquist frequency fs / 2 of fs = {fs:g} Hz)")
+
+
+def check_fs(fs) -> None:
+    """Raise ParameterError unless ``fs`` is a positive, finite Python number [Hz]."""
+    if isinstance(fs, bool) or not isinstance(fs, (int, float, np.integer, np.floating)):
+        raise ParameterError("sensor.fs", f"must be a number in Hz, got {type(fs).__name__}")
+    check("sensor.fs", float(fs), gt=0, unit="Hz")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# design: second-order sections (b0, b1, b2, a1, a2), a0 = 1
+
+
+def _damping_ratios(order: int):
+    """zeta_k of the conjugate pole pairs of the analog Butterworth prototype, and whether a real pole
+    remains: the poles are exp(i pi (2k + N - 1) / (2N)), k = 1..N, so a pair has s^2 + 2 zeta s + 1 with
+    zeta = sin(pi (2k - 1) / (2N))."""
+    return [math.sin(math.pi * (2 * k - 1) / (2 * order)) for k in range(1, order // 2 + 1)], order % 2 == 1
+
+
+def butterworth_sections(corner_hz, fs: float, order: int, kind: str):
+    """Second-order sections of a digital Butterworth ``kind`` ("lowpass" or "highpass") filter.
+
+    Bilinear transform s = 2 fs (1 - 1/z) / (1 + 1/z) of the analog filter with its corner pre-warped to
+    Omega = tan(pi f / fs) (so |H| = 1/sqrt(2) exactly at f). A pole pair s^2 + 2 zeta W s + W^2 becomes
+    the denominator (1 + 2 zeta O + O^2, 2 (O^2 - 1), 1 - 2 zeta O + O^2); numerators O^2 (1, 2, 1)
+    (low-pass) or (1, -2, 1) (high-pass). Odd orders add the first-order section of the real pole.
+    Returns a list of 5-tuples (b0, b1, b2, a1, a2) normalised to a0 = 1 (jax arrays; differentiable in
+    ``corner_hz``). Unit gain at DC (low-pass) or at Nyquist (high-pass).
+    """
+    if kind not in ("lowpass", "highpass"):
+        raise ParameterError("sensor.kind", f"must be lowpass or highpass, got {kind!r}")
+    om = jnp.tan(jnp.pi * jnp.asarray(corner_hz, jnp.float64) / fs)
+    om2 = om * om
+    zetas, real_pole = _damping_ratios(order)
+    sections = []
+    for zeta in zetas:
+        a0 = 1.0 + 2.0 * zeta * om + om2
+        a1 = 2.0 * (om2 - 1.0) / a0
+        a2 = (1.0 - 2.0 * zeta * om + om2) / a0
+        if kind == "lowpass":
+            g = om2 / a0
+            sections.append((g, 2.0 * g, g, a1, a2))
+        else:
+            g = 1.0 / a0
+            sections.append((g, -2.0 * g, g, a1, a2))
+    if real_pole:  # s + W -> (1 + O) + (O - 1) / z
+        a0 = 1.0 + om
+        a1 = (om - 1.0) / a0
+        zero = 0.0 * om
+        if kind == "lowpass":
+            g = om / a0
+            sections.append((g, g, zero, a1, zero))
+        else:
+            g = 1.0 / a0
+            sections.append((g, -g, zero, a1, zero))
+    return sections
+
+
+def band_sections(fs: float, band: BandLimit, part: str = "both"):
+    """The sections of ``band`` at sampling rate fs [Hz]: high-pass then low-pass (``part``: "both",
+    "highpass" or "lowpass")."""
+    sections = []
+    if band.low_hz is not None and part in ("both", "highpass"):
+        sections += butterworth_sections(band.low_hz, fs, band.order, "highpass")
+    if band.high_hz is not None and part in ("both", "lowpass"):
+        sections += butterworth_sections(band.high_hz, fs, band.order, "lowpass")
+    return sections
+
+
+def sos_array(fs: float, band: BandLimit = BandLimit()):
+    """The sections as an (n, 6) array in scipy's layout [b0, b1, b2, 1, a1, a2] (for inspection/tests)."""
+    rows = [jnp.stack([b0, b1, b2, 1.0 + 0.0 * b0, a1, a2]) for b0, b1, b2, a1, a2 in band_sections(fs, band)]
+    return jnp.stack(rows) if rows else jnp.zeros((0, 6))
+
+
+def frequency_response(f_hz, fs: float, band: BandLimit = BandLimit()):
+    """Complex response H(exp(i 2 pi f / fs)) of the band limit at frequencies f_hz [Hz]."""
+    zi = jnp.exp(-2j * jnp.pi * jnp.asarray(f_hz, jnp.float64) / fs)  # 1/z
+    h = jnp.ones_like(zi)
+    for b0, b1, b2, a1, a2 in band_sections(fs, band):
+        h = h * (b0 + b1 * zi + b2 * zi * zi) / (1.0 + a1 * zi + a2 * zi * zi)
+    return h
+
+
+# ----------------------------------------------------------------------------------------------------------
+# filtering
+
+
+def _sosfilt(sections, x, axis: int):
+    """Run the cascade of sections (direct form II transposed) along ``axis`` from zero state."""
+    if not sections:
+        return x
+    xt = jnp.moveaxis(x, axis, 0)
+    zero = jnp.zeros(xt.shape[1:], xt.dtype)
+    state0 = tuple((zero, zero) for _ in sections)
+
+    def body(state, u):
+        new = []
+        for (b0, b1, b2, a1, a2), (w1, w2) in zip(sections, state):
+            y = b0 * u + w1
+            new.append((b1 * u - a1 * y + w2, b2 * u - a2 * y))
+            u = y
+        return tuple(new), u
+
+    _, y = jax.lax.scan(body, state0, xt)
+    return jnp.moveaxis(y, 0, axis)
+
+
+def band_limit(x, fs: float, band: BandLimit = BandLimit(), axis: int = -1, part: str = "both"):
+    """Band-limit a sampled signal ``x`` (any unit) at sampling rate ``fs`` [Hz, Python float] along ``axis``.
+
+    Causal digital Butterworth high-pass (``band.low_hz``) and low-pass (``band.high_hz``) of order
+    ``band.order`` each, as cascaded second-order sections run from rest with ``jax.lax.scan``. Pure and
+    differentiable (x and the corners), vmappable, float64. The corners must lie below fs / 2
+    (``band.check_rate(fs)`` checks that for concrete values). ``part`` selects "highpass" or "lowpass" only.
+    """
+    x = jnp.asarray(x, jnp.float64)
+    return _sosfilt(band_sections(float(fs), band, part), x, axis)
+
+
+def integrate(x, fs: float, axis: int = -1):
+    """Cumulative trapezoid of ``x`` sampled at ``fs`` [Hz] along ``axis``, starting from 0 at the first sample."""
+    x = jnp.moveaxis(jnp.asarray(x, jnp.float64), axis, -1)
+    inc = 0.5 * (x[..., 1:] + x[..., :-1]) / fs
+    out = jnp.concatenate([jnp.zeros(x.shape[:-1] + (1,), x.dtype), jnp.cumsum(inc, axis=-1)], axis=-1)
+    return jnp.moveaxis(out, -1, axis)
+
+
+def displayed_velocity(acc, fs: float, band: BandLimit = BandLimit(), axis: int = -1):
+    """Plate velocity [m/s] as the chain sees it: the band-limited acceleration [m/s^2] integrated once."""
+    return integrate(band_limit(acc, fs, band, axis), fs, axis)
+
+
+def displayed_settlement(acc, fs: float, band: BandLimit = BandLimit(), axis: int = -1, highpass_velocity: bool = True):
+    """Device-style displacement history [m] from the plate acceleration ``acc`` [m/s^2] sampled at fs [Hz].
+
+    acc -> band limit (high-pass and low-pass) -> integrate -> high-pass again (``highpass_velocity``,
+    static: removes the drift a residual offset would leave in the velocity) -> integrate. The record
+    must start at rest (before or at the impact). With ``BandLimit(None, None)`` this is the plain double
+    integral. Drift: a constant offset a0 of the acceleration becomes a0 t^2 / 2 under plain double
+    integration; behind a high-pass of order N >= 2 the displacement tends to a constant instead (the
+    filter's H(s) / s^2 is finite at s = 0), and the second high-pass brings it back to zero.
+    """
+    v = displayed_velocity(acc, fs, band, axis)
+    if highpass_velocity:
+        v = band_limit(v, fs, band, axis, part="highpass")
+    return integrate(v, fs, axis)
+
+
+def displayed_s_max(acc, fs: float, band: BandLimit = BandLimit(), axis: int = -1, highpass_velocity: bool = True):
+    """Maximum [m] of :func:`displayed_settlement` (the settlement amplitude the device displays)."""
+    return jnp.max(displayed_settlement(acc, fs, band, axis, highpass_velocity), axis=axis)

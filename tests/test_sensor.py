@@ -1,0 +1,161 @@
+"""The measuring chain (lfwd_jax.sensor) against scipy's Butterworth design, the analytic magnitude,
+closed-form integrals and finite differences; the displayed settlement of a simulated standard test."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.signal as ss
+
+import lfwd_jax as lf
+from lfwd_jax import sensor
+from conftest import E_L, E_U, K_P, simulate
+
+RNG = np.random.default_rng(20261213)
+NOISE = RNG.standard_normal(2000)
+
+
+def scipy_sos(fs, band):
+    parts = []
+    if band.low_hz is not None:
+        parts.append(ss.butter(band.order, band.low_hz, "highpass", fs=fs, output="sos"))
+    if band.high_hz is not None:
+        parts.append(ss.butter(band.order, band.high_hz, "lowpass", fs=fs, output="sos"))
+    return np.vstack(parts)
+
+
+@pytest.mark.parametrize("fs", [1e3, 2e4, 1e5])
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+def test_band_limit_matches_scipy_sosfilt(fs, order):
+    band = sensor.BandLimit(8.0, 100.0, order)
+    y = np.asarray(lf.band_limit(NOISE, fs, band))
+    y_ref = ss.sosfilt(scipy_sos(fs, band), NOISE)
+    # at fs = 1e5 the 8 Hz poles lie 2.5e-4 from z = 1 and the recursion's round-off grows ~1/Omega^2: both
+    # implementations are then ~5e-11 (relative) off their own long-double run (measured), so allow 4e-10
+    tol = 1e-10 if fs <= 2e4 else 4e-10
+    assert np.max(np.abs(y - y_ref)) <= tol * np.max(np.abs(y_ref))
+
+
+@pytest.mark.parametrize("band", [sensor.BandLimit(None, 100.0, 3), sensor.BandLimit(8.0, None, 2), sensor.BandLimit(None, None)])
+def test_one_sided_and_open_bands(band):
+    fs = 5e3
+    y = np.asarray(lf.band_limit(NOISE, fs, band))
+    y_ref = NOISE if band.low_hz is None and band.high_hz is None else ss.sosfilt(scipy_sos(fs, band), NOISE)
+    np.testing.assert_allclose(y, y_ref, rtol=0, atol=1e-12 * np.max(np.abs(y_ref)))
+
+
+def test_frequency_response_is_butterworth():
+    """|H| of each digital part is 1 / sqrt(1 + (tan(pi f / fs) / tan(pi fc / fs))^(+-2N)) (bilinear with
+    pre-warping maps the analog Butterworth magnitude onto the warped frequency), -3 dB at the corners,
+    and close to the analog magnitude 1 / sqrt(1 + (f / fc)^(+-2N)) where f << fs."""
+    fs, order = 2e4, 2
+    band = sensor.BandLimit(8.0, 100.0, order)
+    f = np.array([1.0, 4.0, 8.0, 20.0, 50.0, 100.0, 300.0, 1000.0])
+    w = np.tan(np.pi * f / fs)
+    wl, wh = np.tan(np.pi * 8.0 / fs), np.tan(np.pi * 100.0 / fs)
+    mag = 1 / np.sqrt(1 + (wl / w) ** (2 * order)) / np.sqrt(1 + (w / wh) ** (2 * order))
+    h = np.asarray(sensor.frequency_response(f, fs, band))
+    # the section polynomials cancel near z = 1 (numerator and denominator ~ (2 pi f / fs)^2 ~ 1e-5 at 8 Hz),
+    # which costs ~5 digits in either evaluation
+    np.testing.assert_allclose(np.abs(h), mag, rtol=1e-8)
+    _, h_sc = ss.sosfreqz(scipy_sos(fs, band), worN=f, fs=fs)
+    np.testing.assert_allclose(h, h_sc, rtol=1e-8, atol=1e-14)
+    analog = 1 / np.sqrt(1 + (8.0 / f) ** (2 * order)) / np.sqrt(1 + (f / 100.0) ** (2 * order))
+    low = f <= 300.0  # warping tan(pi f / fs) ~ pi f / fs (1 + (pi f / fs)^2 / 3) is small there
+    np.testing.assert_allclose(np.abs(h[low]), analog[low], rtol=2e-3)
+    # a sine well inside the pass band passes with the magnitude of the response (steady state)
+    t = np.arange(8000) / fs
+    x = np.sin(2 * np.pi * 30.0 * t)
+    y = np.asarray(lf.band_limit(x, fs, band))
+    amp = np.max(np.abs(y[-2000:]))
+    assert abs(amp / np.abs(sensor.frequency_response(30.0, fs, band)) - 1) < 1e-3
+
+
+def test_band_limit_gradients_match_finite_differences():
+    fs = 2e3
+    x = jnp.asarray(NOISE[:400])
+
+    def out(p, xx):
+        return lf.band_limit(xx, fs, sensor.BandLimit(p[0], p[1], 2))[::37]
+
+    p = jnp.array([8.0, 100.0])
+    J = np.asarray(jax.jacfwd(out)(p, x))
+    for i in range(2):
+        h = 1e-5 * float(p[i])
+        e = jnp.zeros(2).at[i].set(h)
+        fd = (np.asarray(out(p + e, x)) - np.asarray(out(p - e, x))) / (2 * h)
+        np.testing.assert_allclose(J[:, i], fd, rtol=1e-6, atol=1e-8 * np.max(np.abs(fd)))
+    # linear in x: the Jacobian applied to a direction is the filtered direction
+    d = jnp.asarray(RNG.standard_normal(400))
+    _, jv = jax.jvp(lambda xx: out(p, xx), (x,), (d,))
+    ref = np.asarray(out(p, d))
+    np.testing.assert_allclose(np.asarray(jv), ref, rtol=0, atol=1e-12 * np.max(np.abs(ref)))
+    g = jax.grad(lambda pp: jnp.sum(out(pp, x) ** 2))(p)
+    np.testing.assert_allclose(np.asarray(g), 2 * np.asarray(out(p, x)) @ J, rtol=1e-8)
+
+
+def test_band_limit_vmaps_over_signals_and_corners():
+    fs = 2e3
+    X = jnp.asarray(NOISE[:1200].reshape(3, 400))
+    band = sensor.BandLimit()
+    Y = jax.vmap(lambda x: lf.band_limit(x, fs, band))(X)
+    np.testing.assert_allclose(np.asarray(Y), np.asarray(lf.band_limit(X, fs, band, axis=-1)), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(lf.band_limit(X.T, fs, band, axis=0)).T, np.asarray(Y), rtol=1e-13, atol=1e-15
+    )
+    lows = jnp.array([2.0, 8.0, 20.0])
+    Yc = jax.vmap(lambda lo: lf.band_limit(X[0], fs, sensor.BandLimit(lo, 100.0)))(lows)
+    for i, lo in enumerate(np.asarray(lows)):
+        ref = ss.sosfilt(scipy_sos(fs, sensor.BandLimit(float(lo), 100.0)), np.asarray(X[0]))
+        np.testing.assert_allclose(np.asarray(Yc[i]), ref, rtol=0, atol=1e-11)
+
+
+def test_integrate_closed_forms():
+    fs = 1e3
+    t = np.arange(501) / fs
+    np.testing.assert_allclose(np.asarray(lf.integrate(2 * t + 1, fs)), t**2 + t, rtol=0, atol=1e-13)
+    w = 2 * np.pi * 7.0
+    got = np.asarray(lf.integrate(np.cos(w * t), fs))
+    # trapezoid error of a cosine: relative (h w)^2 / 12
+    np.testing.assert_allclose(got, np.sin(w * t) / w, rtol=0, atol=(w / fs) ** 2 / 12 / w * 1.01)
+    # on a 2-D array along axis 0
+    two = np.stack([t, 3 * t], axis=1)
+    np.testing.assert_allclose(np.asarray(lf.integrate(two, fs, axis=0)), np.stack([t**2 / 2, 1.5 * t**2], 1), atol=1e-13)
+
+
+def test_band_limit_validation():
+    with pytest.raises(lf.ParameterError, match="sensor.low_hz"):
+        sensor.BandLimit(low_hz=-1.0)
+    with pytest.raises(lf.ParameterError, match="sensor.low_hz"):
+        sensor.BandLimit(low_hz=200.0, high_hz=100.0)
+    with pytest.raises(lf.ParameterError, match="sensor.high_hz"):
+        sensor.BandLimit(high_hz=float("inf"))
+    with pytest.raises(lf.ParameterError, match="sensor.order"):
+        sensor.BandLimit(order=9)
+    with pytest.raises(lf.ParameterError, match="sensor.high_hz"):
+        sensor.BandLimit().check_rate(150.0)
+    with pytest.raises(lf.ParameterError, match="sensor.fs"):
+        sensor.BandLimit().check_rate(-1.0)
+
+
+@pytest.fixture(scope="module")
+def standard_record():
+    soil = lf.SawToothNearField(E_dyn_l=E_L, E_dyn_u=E_U, K_p=K_P)
+    res = simulate(soil)
+    fs = 1.0 / res.options.dt
+    return res.series["ap"][0], fs, float(res.evaluation["s_max_mm"][0]) * 1e-3
+
+
+def test_displayed_settlement_of_a_standard_test(standard_record):
+    ap, fs, s_true = standard_record
+    # the open chain is the plain double integral: trapezoid error only
+    s_open = float(lf.displayed_s_max(ap, fs, sensor.BandLimit(None, None)))
+    assert abs(s_open / s_true - 1) < 1e-4
+    bands = [sensor.BandLimit(8.0, 100.0), sensor.BandLimit(2.0, 400.0), sensor.BandLimit(0.5, 2e3),
+             sensor.BandLimit(0.05, 2e4)]
+    ratios = np.array([float(lf.displayed_s_max(ap, fs, b)) / s_true for b in bands])
+    assert ratios[0] < 0.9  # the standard chain shows clearly less than the true peak
+    assert np.all(np.diff(ratios) > 0) and np.all(ratios < 1)
+    assert ratios[-1] > 0.99
+    # decimated to a device-like 10 kHz the standard chain shows about the same
+    s10 = float(lf.displayed_s_max(ap[::10], fs / 10, sensor.BandLimit()))
+    assert abs(s10 / (ratios[0] * s_true) - 1) < 0.02
