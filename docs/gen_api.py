@@ -20,6 +20,7 @@ SECTIONS = (
     ("Soil models", ("Cone", "SawTooth", "NearField", "SawToothNearField", "Lumped", "Rigid", "SoilCoefficients", "SOIL_MODELS")),
     ("Scenarios", ("Scenario", "load", "from_dict")),
     ("Equations and evaluation", ("System", "assemble", "evaluate_drops", "evd", "EVALUATION_KEYS", "SERIES")),
+    ("Load-driven mode", ("simulate_driven", "run_driven", "DRIVEN_SERIES")),
     ("Measuring chain", ("BandLimit", "band_limit", "integrate", "displayed_settlement", "displayed_s_max")),
     ("Errors", ("LFWDError", "ParameterError", "ScenarioError")),
 )

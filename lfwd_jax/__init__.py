@@ -12,6 +12,7 @@ _jax.config.update("jax_enable_x64", True)  # float64 throughout the simulator
 
 from .api import check_inputs, run, simulate  # noqa: E402
 from .device import STANDARD_DEVICE, Device  # noqa: E402
+from .driven import DRIVEN_SERIES, run_driven, simulate_driven  # noqa: E402
 from .errors import LFWDError, ParameterError, ScenarioError  # noqa: E402
 from .evaluate import EVALUATION_KEYS, evaluate_drops, evd  # noqa: E402
 from .result import Result  # noqa: E402
@@ -24,8 +25,8 @@ from .system import System, assemble  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
-    "BandLimit", "Cone", "Device", "EVALUATION_KEYS", "LFWDError", "Lumped", "NearField", "Options", "ParameterError", "Result",
+    "BandLimit", "Cone", "DRIVEN_SERIES", "Device", "EVALUATION_KEYS", "LFWDError", "Lumped", "NearField", "Options", "ParameterError", "Result",
     "Rigid", "SERIES", "SOIL_MODELS", "STANDARD_DEVICE", "SawTooth", "SawToothNearField", "Scenario", "ScenarioError",
     "SoilCoefficients", "System", "assemble", "band_limit", "check_inputs", "displayed_s_max", "displayed_settlement", "evaluate_drops", "evd",
-    "from_dict", "integrate", "load", "run", "simulate",
+    "from_dict", "integrate", "load", "run", "run_driven", "simulate", "simulate_driven",
 ]

@@ -44,7 +44,17 @@ import numpy as np
 from ._pytree import check, pytree_dataclass, static_field
 from .errors import ParameterError
 from .hermite import hermite_root, hermite_tail_moments, hermite_value
-from .system import N_AUG, N_STATE, System, mode_matrix, node_acceleration, reversal_offset, vector_field
+from .system import (
+    N_AUG,
+    N_DRIVEN,
+    N_STATE,
+    System,
+    driven_mode_matrix,
+    mode_matrix,
+    node_acceleration,
+    reversal_offset,
+    vector_field,
+)
 
 SWITCHING = ("masked", "smooth")
 
@@ -151,26 +161,29 @@ def propagators(system: System, options: Options):
     )
 
 
-def _pattern(system: System) -> np.ndarray:
-    """Static (5, 7) mask of the propagator entries that can be nonzero in any mode, for this model type."""
-    return _pattern_for(system.nearfield, system.rigid)
+def _pattern(system: System, driven: bool = False) -> np.ndarray:
+    """Static (5, 7) mask ((5, 9) for the load-driven mode) of the propagator entries that can be nonzero
+    in any mode, for this model type."""
+    return _pattern_for(system.nearfield, system.rigid, driven)
 
 
 @lru_cache(maxsize=None)
-def _pattern_for(nearfield: bool, rigid: bool) -> np.ndarray:
+def _pattern_for(nearfield: bool, rigid: bool, driven: bool = False) -> np.ndarray:
     with jax.ensure_compile_time_eval():
-        return _reachable(nearfield, rigid)
+        return _reachable(nearfield, rigid, driven)
 
 
-def _reachable(nearfield: bool, rigid: bool) -> np.ndarray:
+def _reachable(nearfield: bool, rigid: bool, driven: bool = False) -> np.ndarray:
     probe = System(
         m=10.0, M=20.0, k=3e5, c=100.0, z0pre=0.001, v1=3.0, K_l=2e7, K_u=3e7, C_l=3e4, C_u=4e4, K_p=5e7,
         nearfield=nearfield, rigid=rigid,
     )
-    reach = np.zeros((N_STATE, N_AUG), bool)
-    for A in np.abs(np.asarray(_mode_matrices(probe))) > 0:
-        R = np.eye(N_AUG, dtype=bool) | A
-        for _ in range(N_AUG):
+    matrices = _driven_mode_matrices(probe) if driven else _mode_matrices(probe)
+    n = N_DRIVEN if driven else N_AUG
+    reach = np.zeros((N_STATE, n), bool)
+    for A in np.abs(np.asarray(matrices)) > 0:
+        R = np.eye(n, dtype=bool) | A
+        for _ in range(n):
             R = R | ((R.astype(int) @ A.astype(int)) > 0)
         reach |= R[:N_STATE]
     return reach
@@ -179,7 +192,8 @@ def _reachable(nearfield: bool, rigid: bool) -> np.ndarray:
 def split_tables(tables, pattern):
     """The nonzero propagator entries as separate scalars, {(i, j): (flight_l, flight_u, contact_l,
     contact_u)}: split once outside the scan, so the step does no slicing."""
-    return {(i, j): tuple(tables[m, i, j] for m in range(4)) for i in range(N_STATE) for j in range(N_AUG) if pattern[i, j]}
+    rows, cols = pattern.shape
+    return {(i, j): tuple(tables[m, i, j] for m in range(4)) for i in range(rows) for j in range(cols) if pattern[i, j]}
 
 
 def _coefficients(split, contact, branch):
@@ -192,11 +206,12 @@ def _coefficients(split, contact, branch):
 
 
 def _propagate(coef, y):
-    """y -> Phi y with the selected coefficients (y is a tuple of 7 scalars)."""
+    """y -> Phi y with the selected coefficients (y is a tuple of 7 scalars, or 9 in the load-driven mode;
+    the entries after the first five ride along unchanged)."""
     new = []
     for i in range(N_STATE):
         acc = 0.0
-        for j in range(N_AUG):
+        for j in range(len(y)):
             if (i, j) in coef:
                 acc = acc + coef[i, j] * y[j]
         new.append(acc)
@@ -231,13 +246,21 @@ def _relax_rate(s: System, delta):
     return jnp.where(delta > s.z0pre, -s.k / c_safe * delta, 0.0)
 
 
-def _rates(s: System, y, contact, branch):
-    """Vector field at y plus the quantities the switching functions need."""
-    z0, v0, zp, vp, zn, _, zpl = y
-    d = vector_field(s, z0, v0, zp, vp, zn, zpl, contact, branch)
+def _rates(s: System, y, contact, branch, force=None):
+    """Vector field at y plus the quantities the switching functions need (``force``: load-driven mode)."""
+    z0, v0, zp, vp, zn, _, zpl = y[:N_AUG]
+    d = vector_field(s, z0, v0, zp, vp, zn, zpl, contact, branch, force=force)
     d["an"] = node_acceleration(s, vp, d["dzn"], d["dvp"], branch)
-    d["dFb"] = s.k * (v0 - vp) + s.c * (d["dv0"] - d["dvp"])  # rate of the buffer force in contact
+    if force is None:
+        d["dFb"] = s.k * (v0 - vp) + s.c * (d["dv0"] - d["dvp"])  # rate of the buffer force in contact
     return d
+
+
+def _reversal_function(d, branch):
+    """(value, rate) of the saw-tooth switching function (eqs 5-7): the node velocity, signed so that it is
+    >= 0 on the current branch (loading: dzn/dt >= 0; unloading: <= 0) and crosses 0 at the reversal."""
+    sign = 1.0 - 2.0 * branch
+    return sign * d["dzn"], sign * d["an"]
 
 
 def _switching(s: System, y, d, branch, delta):
@@ -246,9 +269,7 @@ def _switching(s: System, y, d, branch, delta):
     force = (s.k * (z0 - zp) + s.c * (v0 - vp), d["dFb"])
     stop = (z0 - zp - s.z0pre, v0 - vp)
     gap = (zp + delta - z0, vp + _relax_rate(s, delta) - v0)
-    sign = 1.0 - 2.0 * branch  # loading: dzn/dt >= 0 until the reversal; unloading: <= 0
-    rev = (sign * d["dzn"], sign * d["an"])
-    return force, stop, gap, rev
+    return force, stop, gap, _reversal_function(d, branch)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -324,6 +345,22 @@ def _reversal_tail(s: System, y_end, yt, d_t, contact, branch, zpl_new, T):
     return (z0, v0, zp + dz, vp + dv, zn + dz, one)
 
 
+def _state_at(theta, y, d0, y1, d1, dt):
+    """(z0, v0, zp, vp, zn) at the fraction theta of a step: cubic Hermite in time from the values and
+    rates (old mode) at both ends."""
+    dkeys = ("dz0", "dv0", "dzp", "dvp", "dzn")
+    return tuple(hermite_value(theta, y[i], d0[dkeys[i]] * dt, y1[i], d1[dkeys[i]] * dt) for i in range(N_STATE))
+
+
+def _reversal(s: System, y_end, yt, d_t, contact, branch, zpl, tail):
+    """The state (7 entries) at the end of a step with a saw-tooth reversal located at its state ``yt``,
+    ``tail`` [s] before the end: eqs (6)/(7) give the new plastic offset from the node position at the
+    reversal (force continuity, eq 5), and the last ``tail`` seconds are redone in the new branch
+    (:func:`_reversal_tail`). ``d_t``: the rates at ``yt``; ``zpl``: the old branch's offset."""
+    zpl_new = reversal_offset(s, branch, yt[4], zpl)
+    return tuple(_reversal_tail(s, y_end, yt, d_t, contact, branch, zpl_new, tail)) + (zpl_new,)
+
+
 def _time_to(value, rate):
     """Estimated time [s] until ``value`` (>= 0, falling at ``rate``) reaches 0; 1e6 s when not falling."""
     falling = rate < 0
@@ -395,10 +432,7 @@ def _step(s: System, options: Options, split, r, n):
     is_gap = any_hit & (th_gap == theta) & jnp.logical_not(is_uplift)
     is_rev = any_hit & jnp.logical_not(is_uplift | is_gap)
 
-    # state at theta (Hermite in time, from the old mode's rates)
-    dkeys = ("dz0", "dv0", "dzp", "dvp", "dzn")
-    yt = tuple(hermite_value(theta, y[i], d0[dkeys[i]] * dt, y1[i], d1[dkeys[i]] * dt) for i in range(N_STATE))
-    yt = _keep(yt, one) + (y[5], y[6])
+    yt = _keep(_state_at(theta, y, d0, y1, d1, dt), one) + (y[5], y[6])
     tail = (1.0 - theta) * dt
     if smooth:  # the smooth weight spreads the force change: no impulse correction
         y_ev = y1
@@ -414,11 +448,9 @@ def _step(s: System, options: Options, split, r, n):
         i2 = jnp.where(is_uplift, -i2_c * dt * dt, jnp.where(is_gap, i2_g, 0.0))
         i1, i2 = _keep((i1, i2), one)
         y_ev = _impulse_shift(s, y1, i1, i2)
-    # reversal: eqs (6)/(7) at the node position interpolated at theta, then the tail in the new branch
-    zpl_new = reversal_offset(s, branch, yt[4], y[6])
     d_t = _keep(_rates(s, yt, contact, branch), one)
-    y_rev = _reversal_tail(s, y_ev, yt, d_t, contact, branch, zpl_new, tail)
-    y_ev = tuple(jnp.where(is_rev, a, b) for a, b in zip(y_rev, y_ev[:6])) + (jnp.where(is_rev, zpl_new, y[6]),)
+    y_rev = _reversal(s, y_ev, yt, d_t, contact, branch, y[6], tail)
+    y_ev = tuple(jnp.where(is_rev, a, b) for a, b in zip(y_rev, y_ev[:7]))
 
     t_event = (n + theta) * dt
     delta_sep = yt[0] - yt[2]
@@ -510,6 +542,13 @@ def simulate_system(system: System, options: Options, keep: tuple = SERIES):
 def _mode_matrices(system: System):
     """The four 7 x 7 mode matrices, (4, 7, 7), compiled once (eager evaluation is slow)."""
     return jnp.stack([mode_matrix(system, c, b) for c, b in _modes()])
+
+
+@jax.jit
+def _driven_mode_matrices(system: System):
+    """The load-driven mode matrices, (4, 9, 9) in the order of ``_modes`` (contact is irrelevant there:
+    loading, unloading, loading, unloading)."""
+    return jnp.stack([driven_mode_matrix(system, b) for _, b in _modes()])
 
 
 def mode_rates(system: System) -> tuple[float, float]:

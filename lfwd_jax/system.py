@@ -30,6 +30,7 @@ from .soil import SoilCoefficients
 
 N_STATE = 5
 N_AUG = 7  # augmented state [z0, v0, zp, vp, zn, 1, zpl]
+N_DRIVEN = 9  # load-driven augmented state [z0, v0, zp, vp, zn, 1, zpl, F, dF/dt]
 
 
 @pytree_dataclass
@@ -89,15 +90,22 @@ def buffer_force(s: System, z0, v0, zp, vp, contact):
     return contact * (s.k * (z0 - zp) + s.c * (v0 - vp))
 
 
-def vector_field(s: System, z0, v0, zp, vp, zn, zpl, contact, branch, one=1.0):
+def vector_field(s: System, z0, v0, zp, vp, zn, zpl, contact, branch, one=1.0, force=None):
     """Time derivatives and forces of one mode: a dict with dz0, dv0, dzp, dvp, dzn, Fb, Fs.
 
     ``contact`` and ``branch`` may be 0/1 or (smooth switching) weights in [0, 1]. ``one`` multiplies the
     constant forcing (gravity), so that the mode matrices can be read off as a Jacobian. Fs is the force
     the soil takes (transmitted to the ground), positive in compression.
+
+    ``force`` [N] (load-driven mode, :mod:`lfwd_jax.driven`): a prescribed force on the plate replaces the
+    buffer force (``contact`` is then ignored) and the drop weight is not simulated (dz0 = v0, dv0 = 0).
     """
-    Fb = buffer_force(s, z0, v0, zp, vp, contact)
-    dv0 = GRAVITY * one - Fb / s.m  # eq (14) first row; eq (18) in flight
+    if force is None:
+        Fb = buffer_force(s, z0, v0, zp, vp, contact)
+        dv0 = GRAVITY * one - Fb / s.m  # eq (14) first row; eq (18) in flight
+    else:
+        Fb = force
+        dv0 = 0.0 * Fb
     K_i, C_i = s.K(branch), s.C(branch)
     if s.rigid:
         zero = 0.0 * zp
@@ -130,6 +138,22 @@ def mode_matrix(s: System, contact, branch):
         return jnp.stack([d["dz0"], d["dv0"], d["dzp"], d["dvp"], d["dzn"], 0.0 * y[5], 0.0 * y[6]])
 
     return jax.jacfwd(field)(jnp.zeros(N_AUG))
+
+
+def driven_mode_matrix(s: System, branch):
+    """The 9 x 9 matrix of the load-driven mode, y = [z0, v0, zp, vp, zn, 1, zpl, F, dF/dt].
+
+    The prescribed plate force F [N] rides along with its constant slope dF/dt (F piecewise linear), so the
+    exact propagator of a step covers the forcing too. Read off as the Jacobian of :func:`vector_field`
+    with ``force=F``; the weight's rows are zero.
+    """
+
+    def field(y):
+        d = vector_field(s, *y[:5], y[6], 0.0, branch, one=y[5], force=y[7])
+        zero = 0.0 * y[5]
+        return jnp.stack([d["dz0"], d["dv0"], d["dzp"], d["dvp"], d["dzn"], zero, zero, y[8], zero])
+
+    return jax.jacfwd(field)(jnp.zeros(N_DRIVEN))
 
 
 def reversal_offset(s: System, branch, z_y, zpl):

@@ -1,0 +1,230 @@
+"""Load-driven mode: a measured force history drives the plate, and the soil is simulated under it.
+
+Load-cell devices (ASTM E2583) record the force under the buffer. Here that force F(t) [N] (positive =
+pushing the plate down), sampled at t_k = k / fs and taken piecewise linear between samples, replaces the
+buffer force in the plate's equation of motion (``system.vector_field(..., force=F)``):
+
+    M dvp/dt = F(t) - Fplate,   Fplate and the cone node as in the main model (eqs 14, 21, 22, 25, 26, A11.2)
+
+There is no drop weight and no contact/uplift logic: the plate stays on the soil, as in the main model.
+The only switches are the saw-tooth reversals of the soil (eqs 5-7).
+
+How it is solved (as :mod:`lfwd_jax.solver` does). The force and its slope ride along in an augmented
+state y = [z0, v0, zp, vp, zn, 1, zpl, F, dF/dt] (the weight's entries stay 0), so that on each loading
+branch dy/dt = A y exactly (``system.driven_mode_matrix``) and one step of length h is the exact
+propagator exp(A h), computed once per run with ``solver.expm_fixed``. Each force interval is split into
+``substeps`` steps; at the start of a step F and dF/dt are set from the samples. After each step the
+signed node velocity (the reversal function) is checked; a reversal inside the step is located as the root
+of its cubic Hermite interpolant (``hermite_root``), the new plastic offset follows from eqs (6)/(7) at the
+node position there, and the rest of the step is redone in the new branch (``solver._reversal``), exactly as
+in the drop simulation. Between reversals the solution is therefore exact for the piecewise-linear force,
+whatever the step; the step only bounds the error of a located reversal (second order in h per reversal,
+docs/driven.md) and keeps reversals at most one per step (they are half a soil period, milliseconds,
+apart). The default h <= 2e-5 s (``MAX_STEP``) is within the range where the drop solver's reversals are
+accurate to ~1e-9 of s_max (docs/accuracy.md); docs/driven.md shows the error against the substeps.
+
+Everything is traceable: :func:`run_driven` works under ``jit``, ``vmap`` and ``jacfwd``/``grad`` with respect
+to the device and soil leaves and the force samples.
+"""
+from __future__ import annotations
+
+import math
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .device import Device
+from .errors import ParameterError
+from .soil import SOIL_MODELS, Rigid
+from .solver import (
+    _coefficients,
+    _driven_mode_matrices,
+    _keep,
+    _located,
+    _modes,
+    _pattern,
+    _propagate,
+    _rates,
+    _reversal,
+    _reversal_function,
+    _state_at,
+    expm_fixed,
+    split_tables,
+)
+from .system import N_AUG, N_STATE, System, assemble, driven_mode_matrix
+
+#: Series :func:`run_driven` can return, sampled at the force samples: plate displacement zp [m], velocity
+#: vp [m/s], acceleration ap [m/s^2]; cone node zn [m] and its velocity vn [m/s] (equal to zp, vp without near
+#: field); soil force Fs [N]; plastic offset zpl [m]; branch (0 loading, 1 unloading); n_reversals (count).
+DRIVEN_SERIES = ("zp", "vp", "ap", "zn", "vn", "Fs", "zpl", "branch", "n_reversals")
+
+#: Default series.
+DRIVEN_KEEP = ("zp", "vp", "ap", "Fs")
+
+#: Largest step [s] of the default number of substeps per force sample.
+MAX_STEP = 2e-5
+
+#: Scaling-and-squaring depth of the driven propagators (as ``Options.squarings``).
+SQUARINGS = 12
+
+
+def default_substeps(fs: float) -> int:
+    """Substeps per force sample so that the step 1 / (fs substeps) is <= MAX_STEP (2e-5 s)."""
+    return max(1, int(math.ceil(1.0 / (float(fs) * MAX_STEP) - 1e-9)))
+
+
+def driven_propagators(system: System, h: float):
+    """Exact step propagators of the two branches, as a (4, 5, 9) array in the solver's mode order."""
+    return jnp.stack([expm_fixed(driven_mode_matrix(system, b), h, SQUARINGS)[:N_STATE] for _, b in _modes()])
+
+
+def _substep(s: System, split, h: float, carry, j, F_k, S_k):
+    """One step of length h inside the force interval k (j-th of its substeps)."""
+    y, branch, n_rev = carry
+    one = jax.lax.stop_gradient(y[5])  # exactly 1; see solver._keep
+    F0 = F_k + S_k * (j * h)
+    F1 = F0 + S_k * h
+    y1 = _keep(_propagate(_coefficients(split, 0.0, branch), y + (F0, S_k))[:N_AUG], one)
+    d0 = _keep(_rates(s, y, 0.0, branch, force=F0), one)
+    d1 = _keep(_rates(s, y1, 0.0, branch, force=F1), one)
+    (a0, r0), (a1, r1) = _reversal_function(d0, branch), _reversal_function(d1, branch)
+    hit = a1 < 0
+    theta = _keep(jnp.where(hit, _located(hit, a0, r0 * h, a1, r1 * h), 1.0), one)
+    yt = _keep(_state_at(theta, y, d0, y1, d1, h), one) + (y[5], y[6])
+    d_t = _keep(_rates(s, yt, 0.0, branch, force=F0 + S_k * theta * h), one)
+    y_rev = _reversal(s, y1, yt, d_t, 0.0, branch, y[6], (1.0 - theta) * h)
+    y_new = _keep(tuple(jnp.where(hit, a, b) for a, b in zip(y_rev, y1)), one)
+    return y_new, jnp.where(hit, 1.0 - branch, branch), n_rev + hit.astype(n_rev.dtype)
+
+
+def _observe(s: System, carry, F, keep):
+    y, branch, n_rev = carry
+    d = _rates(s, y, 0.0, branch, force=F)
+    obs = dict(zp=y[2], vp=y[3], ap=d["dvp"], zn=y[4], vn=d["dzn"], Fs=d["Fs"], zpl=y[6], branch=branch,
+               n_reversals=n_rev)
+    return tuple(obs[k] for k in keep)
+
+
+@partial(jax.jit, static_argnames=("fs", "substeps", "keep"))
+def run_driven(device: Device, soil, force, fs: float, substeps: int, keep: tuple = DRIVEN_KEEP):
+    """Pure load-driven simulation: a dict of (n,) arrays for ``keep`` (see ``DRIVEN_SERIES``), sampled at
+    t_k = k / fs, k = 0..n-1, for the force samples ``force`` [N] (shape (n,), positive pushing the plate
+    down, piecewise linear between samples). The plate starts at rest on the loading branch.
+
+    ``fs`` [Hz] and ``substeps`` (steps per force interval) are static. No validation: use
+    :func:`simulate_driven` for checked input. Works under ``jit``, ``vmap`` and ``jacfwd``/``grad`` with
+    respect to the device and soil leaves and the force.
+    """
+    keep = tuple(keep)
+    s = assemble(device, soil.coefficients(device.plate_radius))
+    h = 1.0 / (float(fs) * int(substeps))
+    split = split_tables(driven_propagators(s, h), _pattern(s, driven=True))
+    force = jnp.asarray(force, jnp.float64)
+    F_k, S_k = force[:-1], (force[1:] - force[:-1]) * float(fs)
+    zero = 0.0 * s.M
+    carry0 = ((zero, zero, zero, zero, zero, 1.0 + zero, zero), zero, zero)
+    steps = jnp.arange(int(substeps), dtype=jnp.float64)
+
+    def interval(carry, xs):
+        F, S = xs
+
+        def step(c, j):
+            return _substep(s, split, h, c, j, F, S), None
+
+        out = _observe(s, carry, F, keep)  # emit the incoming carry (see solver._run_drop)
+        carry, _ = jax.lax.scan(step, carry, steps)
+        return carry, out
+
+    last, rec = jax.lax.scan(interval, carry0, (F_k, S_k))
+    final = _observe(s, last, force[-1], keep)
+    return {k: jnp.concatenate([a, jnp.asarray(b)[None]]) for k, a, b in zip(keep, rec, final)}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# validated wrapper
+
+
+def check_driven_inputs(soil, force, fs, device: Device, substeps, keep) -> tuple[np.ndarray, float, int, tuple]:
+    """Validate the inputs of :func:`simulate_driven`; return (force, fs, substeps, keep) normalised.
+
+    Raises ParameterError naming the field: ``driven.force`` (finite 1-D, >= 2 samples), ``driven.fs``
+    (> 0 Hz), ``driven.substeps`` (integer >= 1, step fine enough for the stiffest soil mode), ``soil``,
+    ``device``, ``keep``, ``soil.K_p`` (near-field node too stiff for the step).
+    """
+    if not isinstance(device, Device):
+        raise ParameterError("device", f"must be a lfwd_jax.Device, got {type(device).__name__}")
+    models = tuple(c for c in SOIL_MODELS.values() if c is not Rigid)
+    if not isinstance(soil, models):
+        names = ", ".join(n for n, c in SOIL_MODELS.items() if c is not Rigid)
+        raise ParameterError("soil", f"must be one of the soil models {names} (rigid ground cannot be driven), "
+                                     f"got {type(soil).__name__}")
+    if isinstance(fs, bool) or not isinstance(fs, (int, float, np.integer, np.floating)) or not np.isfinite(fs) or fs <= 0:
+        raise ParameterError("driven.fs", f"must be a finite number > 0 Hz, got {fs!r}")
+    fs = float(fs)
+    try:
+        arr = np.asarray(force, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError("driven.force", "must be a 1-D array of numbers in N") from None
+    if arr.ndim != 1 or arr.size < 2:
+        raise ParameterError("driven.force", f"must be a 1-D array of >= 2 samples in N, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = int(np.flatnonzero(~np.isfinite(arr))[0])
+        raise ParameterError("driven.force", f"must be finite, got {arr[bad]} at sample {bad}")
+    if substeps is None:
+        substeps = default_substeps(fs)
+    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or not 1 <= substeps <= 100_000:
+        raise ParameterError("driven.substeps", f"must be an integer in [1, 100000], got {substeps!r}")
+    substeps = int(substeps)
+    if (arr.size - 1) * substeps > 5e7:
+        raise ParameterError("driven.substeps", f"(samples - 1) * substeps must be <= 5e7, got {(arr.size - 1) * substeps:.3g}")
+    keep = tuple(keep)
+    unknown = [k for k in keep if k not in DRIVEN_SERIES]
+    if unknown or not keep:
+        raise ParameterError("keep", f"unknown series {unknown}; choose from {', '.join(DRIVEN_SERIES)}")
+    _check_step(assemble(device, soil.coefficients(device.plate_radius)), 1.0 / (fs * substeps), fs)
+    return arr, fs, substeps, keep
+
+
+def _check_step(system: System, h: float, fs: float, samples_per_period: float = 20.0) -> None:
+    try:
+        A = np.asarray(_driven_mode_matrices(system))[:, :N_STATE, :N_STATE][:, 2:, 2:]  # plate and node
+        lam = np.linalg.eigvals(A)
+    except Exception:  # noqa: BLE001 - abstract values: nothing to check
+        return
+    omega, rate = float(np.max(np.abs(lam.imag))), float(np.max(np.abs(lam)))
+    if omega > 0 and h > 2 * np.pi / omega / samples_per_period * (1 + 1e-12):
+        need = int(math.ceil(omega * samples_per_period / (2 * np.pi * fs)))
+        raise ParameterError(
+            "driven.substeps",
+            f"step {h:g} s is too coarse for the soil's oscillation (period {2e3 * np.pi / omega:.3g} ms): "
+            f"use substeps >= {need}",
+        )
+    if rate * h / 2.0**SQUARINGS > 0.5:
+        raise ParameterError("soil.K_p", f"the near-field node is too stiff for the step {h:g} s (rate {rate:.3g} 1/s)")
+
+
+def simulate_driven(soil, force, fs: float, device: Device | None = None, substeps: int | None = None,
+                    keep: tuple = DRIVEN_KEEP) -> dict:
+    """Load-driven simulation: the measured force ``force`` [N] (1-D, sampled at ``fs`` [Hz], positive
+    pushing the plate down) drives the plate on ``soil``; returns a dict of numpy arrays for ``keep`` (see
+    ``DRIVEN_SERIES``) plus ``t`` [s], all sampled at t_k = k / fs (same length as ``force``).
+
+    >>> import numpy as np, lfwd_jax as lf
+    >>> t = np.arange(400) / 20e3
+    >>> F = np.where(t < 0.016, 7070.0 * np.sin(np.pi * t / 0.016), 0.0)
+    >>> out = lf.simulate_driven(lf.Cone(E_dyn=8e7), F, 20e3)
+    >>> bool(out["zp"].max() > 0)
+    True
+
+    ``substeps`` per force interval defaults to the smallest with step <= 2e-5 s. ``device`` supplies the
+    plate and guide-rod masses and the plate radius (the buffer and drop weight are not used). Raises
+    ParameterError naming the field for invalid input (see :func:`check_driven_inputs`).
+    """
+    device = Device() if device is None else device
+    arr, fs, substeps, keep = check_driven_inputs(soil, force, fs, device, substeps, keep)
+    out = run_driven(device, soil, jnp.asarray(arr), fs, substeps, keep)
+    res = {k: np.asarray(v) for k, v in out.items()}
+    res["t"] = np.arange(arr.size) / fs
+    return res

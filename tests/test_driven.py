@@ -1,0 +1,182 @@
+"""Load-driven mode (lfwd_jax.driven) against an independent scipy solve_ivp solution with located
+reversals, the full drop simulation driven by its own buffer force, the static limit and finite
+differences."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lfwd_jax as lf
+from lfwd_jax.driven import DRIVEN_SERIES, default_substeps, run_driven
+from conftest import E_L, E_U, K_P, ref_params, standard_soils
+from reference_driven import reference_driven
+
+DEVICE = lf.Device()
+FS = 5e3  # Hz, the pulse tests' sampling rate
+N = 200  # 40 ms
+T_PULSE = 0.016
+F_PEAK = 7070.0
+ALL = ("zp", "vp", "ap", "zn", "vn", "Fs", "zpl", "branch", "n_reversals")
+
+
+def half_sine(n=N, fs=FS, T=T_PULSE, F0=F_PEAK):
+    t = np.arange(n) / fs
+    return np.where(t < T, F0 * np.sin(np.pi * t / T), 0.0)
+
+
+_CACHE = {}
+_REF = {}
+
+
+def reference(name):
+    """reference_driven for the half-sine on one of the standard soils, cached."""
+    if name not in _REF:
+        _REF[name] = reference_driven(ref_params(DEVICE, standard_soils()[name]), half_sine(), FS)
+    return _REF[name]
+
+
+def driven(soil, force, fs, substeps=None, keep=ALL):
+    key = (repr(soil), fs, substeps, keep, np.asarray(force).tobytes())
+    if key not in _CACHE:
+        _CACHE[key] = lf.simulate_driven(soil, force, fs, DEVICE, substeps, keep)
+    return _CACHE[key]
+
+
+PULSE_SOILS = ("cone", "sawtooth", "nearfield", "sawtooth+nearfield")
+
+
+@pytest.mark.parametrize("name", PULSE_SOILS)
+def test_half_sine_matches_solve_ivp(name):
+    soil = standard_soils()[name]
+    F = half_sine()
+    ref = reference(name)
+    out = driven(soil, F, FS)
+    scale = np.max(np.abs(ref["zp"]))
+    err = np.max(np.abs(out["zp"] - ref["zp"])) / scale
+    err_v = np.max(np.abs(out["vp"] - ref["vp"])) / np.max(np.abs(ref["vp"]))
+    err_n = np.max(np.abs(out["zn"] - ref["zn"])) / scale
+    assert err < 1e-8 and err_v < 1e-7 and err_n < 1e-8, (err, err_v, err_n)
+    assert int(out["n_reversals"][-1]) == ref["n_reversals"] >= 3
+    # the acceleration from the equation of motion at the samples
+    p = ref_params(DEVICE, soil)
+    np.testing.assert_allclose(out["ap"], (F - out["Fs"]) / p["M"], rtol=1e-12, atol=1e-9 * np.max(np.abs(out["ap"])))
+
+
+def test_reversal_error_falls_with_the_substeps():
+    """Between reversals the steps are exact; the error of a located reversal depends on where it falls in
+    its step (the tail redone in the new branch), so it falls with the step, not smoothly (docs/driven.md)."""
+    soil = standard_soils()["sawtooth"]
+    F = half_sine()
+    ref = reference("sawtooth")
+    errs = []
+    for sub in (1, default_substeps(FS)):  # steps of 200 us and 20 us
+        out = driven(soil, F, FS, substeps=sub)
+        errs.append(np.max(np.abs(out["zp"] - ref["zp"])) / np.max(ref["zp"]))
+    assert 1e-7 < errs[0] < 1e-4 and errs[1] < errs[0] / 100, errs
+
+
+@pytest.fixture(scope="module")
+def drop_record():
+    """The full drop simulation (weight caught after its rebound) at dt = 5 us, 40 ms."""
+    soil = lf.SawToothNearField(E_dyn_l=E_L, E_dyn_u=E_U, K_p=K_P)
+    opts = lf.Options(dt=5e-6, duration=0.04, catch=True)
+    series, _ = lf.run(DEVICE, soil, opts, keep=("zp", "vp", "ap", "Fb", "Fs"))
+    return soil, opts, {k: np.asarray(v[0]) for k, v in series.items()}
+
+
+def test_driven_by_the_buffer_force_reproduces_the_drop(drop_record):
+    """Driving the plate with the buffer force of a drop simulation gives back the drop's plate motion, to
+    the accuracy of the piecewise-linear force; the error falls as the sampling gets finer. (It is largest
+    just after the uplift, where the force has a kink inside a sample interval.)"""
+    soil, opts, full = drop_record
+    errs = {}
+    for stride in (10, 2):  # 20 and 100 kHz
+        fs = 1.0 / (opts.dt * stride)
+        out = driven(soil, full["Fb"][::stride], fs)
+        errs[stride] = {k: np.max(np.abs(out[k] - full[k][::stride])) / np.max(np.abs(full[k])) for k in ("zp", "vp", "ap")}
+    assert errs[10]["zp"] < 2e-5 and errs[10]["vp"] < 2e-4 and errs[10]["ap"] < 5e-4, errs
+    for k in ("zp", "vp", "ap"):
+        assert errs[2][k] < errs[10][k] / 5, errs
+
+
+@pytest.mark.parametrize("name,tol", [("nearfield", 1e-9), ("sawtooth", 1e-5), ("sawtooth+nearfield", 1e-5)])
+def test_static_limit(name, tol):
+    """A slowly ramped, then constant force gives zp = F / K_l (in series with K_p with the near field).
+
+    The ramp is the quintic smoothstep (F, F', F'' continuous at both ends), sampled at 1 kHz. The kinks of
+    the piecewise-linear force still excite a vibration of ~1e-5 of zp; the saw-tooth keeps the last
+    reversal above F / K_l (path dependence, eqs 5-7), so there the limit holds to ~1e-6 (tol 1e-5)."""
+    soil = standard_soils()[name]
+    fs = 1e3
+    t = np.arange(400) / fs
+    F0 = 5000.0
+    x = np.minimum(t / 0.2, 1.0)
+    F = F0 * x**3 * (10 - 15 * x + 6 * x**2)
+    out = driven(soil, F, fs, substeps=5)
+    p = ref_params(DEVICE, soil)
+    flex = 1.0 / p["K_l"] + (1.0 / p["K_p"] if p["K_p"] is not None else 0.0)
+    assert abs(out["zp"][-1] / (F0 * flex) - 1) < tol
+    assert abs(out["Fs"][-1] / F0 - 1) < 1e-10
+    assert abs(out["zn"][-1] / (F0 / p["K_l"]) - 1) < tol
+
+
+def test_jacfwd_matches_finite_differences():
+    """d/d(E_dyn_l, E_dyn_u, K_p) and the derivative along a force perturbation d (F + eps d, a skew of the
+    pulse), from one jacfwd, against central differences."""
+    F = jnp.asarray(half_sine())
+    d = F * jnp.arange(N) / FS / T_PULSE
+    sub = default_substeps(FS)
+    idx = np.array([20, 45, 80, 150, 199])
+
+    def f(theta):
+        soil = lf.SawToothNearField(E_dyn_l=theta[0], E_dyn_u=theta[1], K_p=theta[2])
+        out = run_driven(DEVICE, soil, F + theta[3] * d, FS, sub, ALL)
+        return jnp.concatenate([out["zp"][idx], out["vp"][idx], jnp.max(out["zp"])[None]])
+
+    theta = jnp.array([E_L, E_U, K_P, 0.0])
+    J = np.asarray(jax.jacfwd(f)(theta))
+    for i, h in enumerate((1e-5 * E_L, 1e-5 * E_U, 1e-5 * K_P, 1e-5)):
+        e = jnp.zeros(4).at[i].set(h)
+        fd = (np.asarray(f(theta + e)) - np.asarray(f(theta - e))) / (2 * h)
+        scale = np.maximum(np.abs(fd), 1e-3 * np.max(np.abs(fd)))
+        assert np.max(np.abs(J[:, i] - fd) / scale) < 1e-5, (i, J[:, i], fd)
+
+
+def test_vmap_over_soils_and_forces():
+    F = half_sine()
+    sub = default_substeps(FS)
+    E = jnp.array([5e7, 8e7, 1.2e8])
+
+    def peak(E_l, scale):
+        soil = lf.SawTooth(E_dyn_l=E_l, E_dyn_u=2 * E_l)
+        return jnp.max(run_driven(DEVICE, soil, scale * jnp.asarray(F), FS, sub, ("zp",))["zp"])
+
+    peaks = np.asarray(jax.vmap(peak)(E, jnp.array([1.0, 1.0, 0.5])))
+    for Ei, sc, pk in zip(np.asarray(E), (1.0, 1.0, 0.5), peaks):
+        one = driven(lf.SawTooth(E_dyn_l=float(Ei), E_dyn_u=2 * float(Ei)), sc * F, FS)
+        assert abs(pk / np.max(one["zp"]) - 1) < 1e-12
+
+
+def test_validation():
+    soil = lf.Cone(E_dyn=E_L)
+    F = half_sine()
+    cases = [
+        (dict(force=np.ones((2, 3))), "driven.force"),
+        (dict(force=[1.0]), "driven.force"),
+        (dict(force=np.array([0.0, np.nan, 1.0])), "driven.force"),
+        (dict(force="abc"), "driven.force"),
+        (dict(fs=-1.0), "driven.fs"),
+        (dict(fs=float("inf")), "driven.fs"),
+        (dict(substeps=0), "driven.substeps"),
+        (dict(fs=50.0, substeps=1), "driven.substeps"),  # 20 ms steps: coarser than the soil's period / 20
+        (dict(soil=lf.Rigid()), "soil"),
+        (dict(device="standard"), "device"),
+        (dict(keep=("zp", "Fb")), "keep"),
+    ]
+    for kw, field in cases:
+        args = dict(soil=soil, force=F, fs=FS, device=DEVICE, substeps=None, keep=("zp",))
+        args.update(kw)
+        with pytest.raises(lf.ParameterError) as err:
+            lf.simulate_driven(**args)
+        assert err.value.field == field, (kw, err.value)
+    assert set(DRIVEN_SERIES) == set(ALL)
