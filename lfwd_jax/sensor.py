@@ -33,6 +33,7 @@ Units: acceleration [m/s^2], fs [Hz], velocity [m/s], settlement [m] (positive d
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -189,20 +190,26 @@ def _sosfilt(sections, x, axis: int):
     return jnp.moveaxis(y, 0, axis)
 
 
+@partial(jax.jit, static_argnames=("fs", "axis", "part"))
 def band_limit(x, fs: float, band: BandLimit = BandLimit(), axis: int = -1, part: str = "both"):
     """Band-limit a sampled signal ``x`` (any unit) at sampling rate ``fs`` [Hz, Python float] along ``axis``.
 
     Causal digital Butterworth high-pass (``band.low_hz``) and low-pass (``band.high_hz``) of order
-    ``band.order`` each, as cascaded second-order sections run from rest with ``jax.lax.scan``. Pure and
-    differentiable (x and the corners), vmappable, float64. The corners must lie below fs / 2
+    ``band.order`` each, as cascaded second-order sections run from rest with ``jax.lax.scan``. Pure, jitted
+    (``fs``, ``axis``, ``part`` static), differentiable (x and the corners), vmappable, float64. The corners must lie below fs / 2
     (``band.check_rate(fs)`` checks that for concrete values). ``part`` selects "highpass" or "lowpass" only.
     """
     x = jnp.asarray(x, jnp.float64)
     return _sosfilt(band_sections(float(fs), band, part), x, axis)
 
 
+@partial(jax.jit, static_argnames=("fs", "axis"))
 def integrate(x, fs: float, axis: int = -1):
-    """Cumulative trapezoid of ``x`` sampled at ``fs`` [Hz] along ``axis``, starting from 0 at the first sample."""
+    """Cumulative trapezoid of ``x`` sampled at ``fs`` [Hz] along ``axis``, starting from 0 at the first sample.
+
+    The filters start from rest, i.e. they read a nonzero first sample as a ramp from 0 over the interval
+    before it, while the trapezoid reads it as the value from t = 0+; the two agree when the record starts
+    at rest (first sample 0, e.g. a pre-trigger segment) and differ by O(x[0] / fs) otherwise."""
     x = jnp.moveaxis(jnp.asarray(x, jnp.float64), axis, -1)
     inc = 0.5 * (x[..., 1:] + x[..., :-1]) / fs
     out = jnp.concatenate([jnp.zeros(x.shape[:-1] + (1,), x.dtype), jnp.cumsum(inc, axis=-1)], axis=-1)
@@ -214,6 +221,7 @@ def displayed_velocity(acc, fs: float, band: BandLimit = BandLimit(), axis: int 
     return integrate(band_limit(acc, fs, band, axis), fs, axis)
 
 
+@partial(jax.jit, static_argnames=("fs", "axis", "highpass_velocity"))
 def displayed_settlement(acc, fs: float, band: BandLimit = BandLimit(), axis: int = -1, highpass_velocity: bool = True):
     """Device-style displacement history [m] from the plate acceleration ``acc`` [m/s^2] sampled at fs [Hz].
 
@@ -230,6 +238,7 @@ def displayed_settlement(acc, fs: float, band: BandLimit = BandLimit(), axis: in
     return integrate(v, fs, axis)
 
 
+@partial(jax.jit, static_argnames=("fs", "axis", "highpass_velocity"))
 def displayed_s_max(acc, fs: float, band: BandLimit = BandLimit(), axis: int = -1, highpass_velocity: bool = True):
     """Maximum [m] of :func:`displayed_settlement` (the settlement amplitude the device displays)."""
     return jnp.max(displayed_settlement(acc, fs, band, axis, highpass_velocity), axis=axis)

@@ -159,3 +159,25 @@ def test_displayed_settlement_of_a_standard_test(standard_record):
     # decimated to a device-like 10 kHz the standard chain shows about the same
     s10 = float(lf.displayed_s_max(ap[::10], fs / 10, sensor.BandLimit()))
     assert abs(s10 / (ratios[0] * s_true) - 1) < 0.02
+
+
+def test_offset_does_not_drift():
+    """A constant acceleration offset a0 (from the second sample on: the record starts at rest) grows to
+    a0 t^2 / 2 under plain double integration; behind the band's high-pass (order 2) the displacement tends
+    to the constant a0 / w^2 (w the pre-warped corner, H(s) / s^2 at s = 0), and with the second high-pass
+    on the velocity back to zero."""
+    fs, a0 = 2e3, 0.01
+    t = np.arange(8000) / fs  # 4 s
+    acc = np.full(t.size, a0)
+    acc[0] = 0.0
+    plain = np.asarray(lf.displayed_settlement(acc, fs, sensor.BandLimit(None, None)))
+    v = np.asarray(lf.integrate(acc, fs))  # the trapezoid of the ramp over the first interval, then exact
+    np.testing.assert_allclose(v[1:], a0 * (t[1:] - 0.5 / fs), rtol=1e-12)
+    np.testing.assert_allclose(plain[1:], a0 * (t[1:] - 0.5 / fs) ** 2 / 2, rtol=0, atol=a0 / fs**2)
+    band = sensor.BandLimit(8.0, 100.0)
+    once = np.asarray(lf.displayed_settlement(acc, fs, band, highpass_velocity=False))
+    w = np.tan(np.pi * 8.0 / fs) * 2 * fs  # pre-warped corner [rad/s]
+    assert abs(once[-1] / (a0 / w**2) - 1) < 1e-6
+    twice = np.asarray(lf.displayed_settlement(acc, fs, band))
+    assert np.max(np.abs(twice)) < 0.3 * a0 / w**2 and abs(twice[-1]) < 1e-9 * a0 / w**2
+    assert plain[-1] > 1e4 * a0 / w**2
