@@ -22,6 +22,8 @@ SECTIONS = (
     ("Back-calculation", ("fit", "fit_many", "FitResult", "BatchResult", "synthetic_record")),
     ("Records", ("Record", "read_record", "write_record", "RecordError")),
     ("Equations and evaluation", ("System", "assemble", "evaluate_drops", "evd", "EVALUATION_KEYS", "SERIES")),
+    ("Load-driven mode", ("simulate_driven", "run_driven", "DRIVEN_SERIES")),
+    ("Measuring chain", ("BandLimit", "band_limit", "integrate", "displayed_settlement", "displayed_s_max")),
     ("Errors", ("LFWDError", "ParameterError", "ScenarioError")),
 )
 
