@@ -64,7 +64,8 @@ def cmd_simulate(args) -> int:
 def _fit_kwargs(args) -> dict:
     from .errors import ParameterError
 
-    kw = dict(parameters=args.fit, channel=args.channel, joint=args.joint, window=args.window, starts=args.starts)
+    kw = dict(parameters=args.fit, channel=args.channel, joint=args.joint, window=args.window, starts=args.starts,
+              driven=args.driven)
     if args.drop is not None:
         kw["drop"] = args.drop
     if args.no_band_limit:
@@ -192,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--joint", action="store_true", help="fit all drops of the record together")
     f.add_argument("--band-limit", help="LOW,HIGH [Hz]: apply the device's band-limiting filter to the model (default: as the record's metadata says)")
     f.add_argument("--no-band-limit", action="store_true", help="do not filter the model, whatever the record says")
+    f.add_argument("--driven", action="store_true", help="load-driven mode: the record's buffer_force_N drives the plate; fit a motion channel")
     f.add_argument("--window", type=float, default=0.04, help="seconds fitted after the impact onset (default 0.04; 10 ms before it are kept)")
     f.add_argument("--starts", type=int, default=24, help="size of the multi-start design (default 24)")
     f.add_argument("--json", help="write the result as JSON (several records: a list)")

@@ -85,6 +85,12 @@ Z95 = 1.959963984540054
 #: Seconds of the record kept before the impact onset when a window is set (they pin down the offset).
 PRE_WINDOW_S = 0.01
 
+#: Near field stiffer than this multiple of the cone's loading stiffness needs steps <= STIFF_DT [s]: its
+#: node reacts within microseconds, and the plate acceleration just after a switch is then only resolved
+#: with fine steps (at 0.1 ms its error there reaches ~2 % of the peak for K_p = 250 K; tests/test_fit.py).
+STIFF_NEARFIELD = 50.0
+STIFF_DT = 2e-5
+
 #: Seconds simulated beyond the window after the onset (the impact may precede the detected onset).
 SIM_MARGIN_S = 0.003
 
@@ -197,14 +203,25 @@ class Spec:
     refine: int
     first_order: object = None
     first_order_steps: int = 0
+    driven: bool = False  # load-driven mode: the record's buffer force drives the plate (no impact time)
+    substeps: int = 1  # steps per sample in the load-driven mode
 
     @property
     def n_theta(self) -> int:
         return len(self.params)
 
     @property
+    def n_time(self) -> int:
+        """Number of fitted impact times (0 in the load-driven mode)."""
+        return 0 if self.driven else self.drops
+
+    @property
     def n_u(self) -> int:
-        return self.n_theta + 2 * self.drops
+        return self.n_theta + self.n_time + self.drops
+
+    def scale(self):
+        """Step scale of the unknowns for the xtol test: 1 for parameters and offsets, T for impact times."""
+        return jnp.concatenate([jnp.ones(self.n_theta), jnp.full(self.n_time, self.T), jnp.ones(self.drops)])
 
     def options(self) -> Options:
         return Options(dt=self.T / self.q, duration=(self.sim_len - 1) * self.T)
@@ -217,13 +234,29 @@ def _models(spec: Spec, theta, soil, device):
     return _with_values(soil, soil_ch), _with_values(device, dev_ch)
 
 
+#: The record column that drives the plate in the load-driven mode.
+DRIVING_CHANNEL = "buffer_force_N"
+
 #: Simulated series of the channels, in the order of the traced channel index (one compiled fit serves all).
 SIM_SERIES = ("ap", "vp", "zp", "Fb")
 
 
-def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan):
-    """Simulated channel ``SIM_SERIES[chan]`` at the record's samples, (drops, n), without offset."""
+def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan, force=None):
+    """Simulated channel ``SIM_SERIES[chan]`` at the record's samples, (drops, n), without offset.
+
+    In the load-driven mode ``force`` (drops, n) drives the plate (:func:`lfwd_jax.driven.run_driven`) and
+    ``t_imp`` is not used.
+    """
     soil, device = _models(spec, theta, soil, device)
+    if spec.driven:
+        from .driven import run_driven
+
+        def driven_one(F):
+            out = run_driven(device, soil, F, 1.0 / spec.T, spec.substeps, ("ap", "vp", "zp"))
+            pred = jnp.stack([out["ap"], out["vp"], out["zp"], 0.0 * out["zp"]])[chan]
+            return _band(spec, pred)
+
+        return jax.vmap(driven_one)(force)
     system = assemble(device, soil.coefficients(device.plate_radius))
     opts = spec.options()
     T = spec.T
@@ -237,24 +270,29 @@ def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan):
         j = jnp.arange(spec.n) - k0.astype(jnp.int32)
         # after the simulated span the plate is at rest: hold the last value
         pred = jnp.where(j >= 0, sim[jnp.clip(j, 0, spec.sim_len - 1)], 0.0)
-        if spec.band is not None:
-            from .sensor import BandLimit, band_limit
-
-            pred = band_limit(pred, 1.0 / T, BandLimit(low_hz=spec.band[0], high_hz=spec.band[1], order=spec.band_order))
-        return pred
+        return _band(spec, pred)
 
     return jax.vmap(one)(t_imp)
 
 
+def _band(spec: Spec, pred):
+    """The device's band-limiting filter applied to a simulated channel, if the fit models it."""
+    if spec.band is None:
+        return pred
+    from .sensor import BandLimit, band_limit
+
+    return band_limit(pred, 1.0 / spec.T, BandLimit(low_hz=spec.band[0], high_hz=spec.band[1], order=spec.band_order))
+
+
 def _split_u(spec: Spec, u):
-    P, D = spec.n_theta, spec.drops
-    return u[:P], u[P:P + D], u[P + D:]
+    P, D, Dt = spec.n_theta, spec.drops, spec.n_time
+    return u[:P], u[P:P + Dt], u[P + Dt:P + Dt + D]
 
 
 def _residual(spec: Spec, u, obs, soil, device):
     """Masked residual (model - data) over all drops, flattened; ``obs`` holds data, mask, chan, tol."""
     theta, t_imp, off = _split_u(spec, u)
-    pred = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"]) + off[:, None]
+    pred = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"]) + off[:, None]
     return (jnp.where(obs["mask"], pred - obs["data"], 0.0)).ravel()
 
 
@@ -266,8 +304,8 @@ def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
     tangent program as well as the forward one. The plain jacfwd (unbatched primal, batched tangents) costs
     several times more on the CPU, where the scan's small kernels dominate (same numbers either way).
     """
-    P, D = spec.n_theta, spec.drops
-    k = P + D
+    D = spec.drops
+    k = spec.n_theta + spec.n_time
 
     def f(v):
         return _residual(spec, jnp.concatenate([v, u[k:]]), obs, soil, device)
@@ -286,7 +324,7 @@ def _clip(spec: Spec, u, lo, hi):
 def _levenberg_marquardt(spec: Spec, u0, obs, soil, device, lo, hi):
     """One LM chain (vmapped over chains by the caller). Returns a dict of its final state."""
     m_valid = jnp.sum(obs["mask"])
-    scale = jnp.concatenate([jnp.ones(spec.n_theta), jnp.full(spec.drops, spec.T), jnp.ones(spec.drops)])
+    scale = spec.scale()
 
     def evaluate(u):
         r, J = _residual_and_jacobian(spec, u, obs, soil, device)
@@ -343,7 +381,7 @@ def _first_order(spec: Spec, u0, obs, soil, device, lo, hi):
     import optax
 
     opt = spec.first_order
-    scale = jnp.concatenate([jnp.ones(spec.n_theta), jnp.full(spec.drops, spec.T), jnp.ones(spec.drops)])
+    scale = spec.scale()
     c0 = 0.5 * jnp.sum(_residual(spec, u0, obs, soil, device) ** 2)
 
     def loss(x):
@@ -383,8 +421,8 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     """The whole fit of one record (jit; vmap over records for batches). See the module docstring."""
     D = spec.drops
 
-    def profiled_cost(theta):
-        pred = _predict_drops(spec, theta, t_imp0, soil, device, obs["chan"])
+    def profiled_cost(theta, t_imp=t_imp0):
+        pred = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
         data, mask = obs["data"], obs["mask"]
         w = mask.astype(pred.dtype)
         off = jnp.sum(w * (data - pred), axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
@@ -394,8 +432,8 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
 
     costs, offs = jax.vmap(profiled_cost)(theta_starts)
     order = jnp.argsort(costs)[: spec.refine]
-    u_starts = jnp.concatenate(
-        [theta_starts[order], jnp.broadcast_to(t_imp0, (spec.refine, D)), offs[order]], axis=1)
+    times = jnp.broadcast_to(t_imp0, (spec.refine, D))[:, : spec.n_time]
+    u_starts = jnp.concatenate([theta_starts[order], times, offs[order]], axis=1)
     u_starts = jnp.clip(u_starts, lo, hi)
     if spec.first_order is not None and spec.first_order_steps > 0:
         u_starts = jax.vmap(lambda u: _first_order(spec, u, obs, soil, device, lo, hi))(u_starts)
@@ -408,6 +446,27 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     pick["chain_codes"] = chains["code"]
     pick["chain_u"] = chains["u"]
     pick["start_costs"] = costs
+    # cost with one parameter at a bound of its range and the other unknowns re-adjusted by one Gauss-Newton
+    # step (an approximate profile): where it is within the 95 % threshold of the minimum, the record cannot
+    # bound the parameter on that side
+    P, n_u = spec.n_theta, spec.n_u
+    u_b, J_b = pick["u"], pick["J"]
+
+    def edge_cost(i, value):
+        others = 1.0 - jax.nn.one_hot(i, n_u, dtype=u_b.dtype)
+        u_e = jnp.where(others > 0, u_b, value)
+        r_e = _residual(spec, u_e, obs, soil, device)
+        Jo = J_b * others
+        H = Jo.T @ Jo + jnp.diag(1.0 - others) + 1e-12 * jnp.diag(jnp.diag(Jo.T @ Jo))
+        u_c = jnp.clip(u_e - others * jnp.linalg.solve(H, Jo.T @ r_e), lo, hi)
+        r_c = _residual(spec, u_c, obs, soil, device)
+        c_e, c_c = 0.5 * jnp.sum(r_e * r_e), 0.5 * jnp.sum(r_c * r_c)
+        c = jnp.minimum(jnp.where(jnp.isfinite(c_e), c_e, jnp.inf), jnp.where(jnp.isfinite(c_c), c_c, jnp.inf))
+        return c
+
+    idx = jnp.concatenate([jnp.arange(P), jnp.arange(P)])
+    vals = jnp.concatenate([lo[:P], hi[:P]])
+    pick["edge_costs"] = jax.vmap(edge_cost)(idx, vals).reshape(2, P)
     return pick
 
 
@@ -481,6 +540,7 @@ class FitResult:
     mask: np.ndarray = None
     chains: dict = None
     band: tuple | None = None
+    force: np.ndarray = None  # the driving force (drops, n) of a load-driven fit, else None
 
     @property
     def unit(self) -> str:
@@ -647,6 +707,7 @@ class Prepared:
     device: object
     band: tuple | None
     tol: tuple = (1e-8, 1e-6, 1e-6, 60)  # ftol, xtol, gtol, max_iter (traced: no recompilation)
+    force: np.ndarray = None  # (drops, n) driving force of the load-driven mode (zeros otherwise)
 
 
 def _settings(starts, refine, max_iter, window, dt_max):
@@ -685,15 +746,24 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
             drop: int | None = None, joint: bool = False, band_limit="record", band_order: int = 2,
             window: float | None = 0.04, dt_max: float = 1e-4, starts: int = 24, refine: int = 2,
             max_iter: int = 60, ftol: float = 1e-8, xtol: float = 1e-6, gtol: float = 1e-6, bounds: dict | None = None,
-            first_order=None, first_order_steps: int = 0) -> Prepared:
+            first_order=None, first_order_steps: int = 0, driven: bool = False) -> Prepared:
     """Read and validate one record and set up its fit (see :func:`fit` for the arguments)."""
     _settings(starts, refine, max_iter, window, dt_max)
     soil, device, from_record = _model_setup(scenario, soil, device)
     rec = record if isinstance(record, Record) else read_record(record, require=None)
     if channel is None:
-        channel = "plate_acceleration_m_s2" if "plate_acceleration_m_s2" in rec.channels else next(iter(rec.channels))
+        motion = [c for c in CHANNELS if c in rec.channels and not (driven and c == DRIVING_CHANNEL)]
+        if not motion:
+            raise RecordError(f"record {rec.name}", f"has no motion channel to fit (columns: {', '.join(rec.channels)})")
+        channel = motion[0]
     if channel not in CHANNELS:
         raise ParameterError("--channel", f"must be one of {', '.join(CHANNELS)}, got {channel!r}")
+    if driven:
+        if channel == DRIVING_CHANNEL:
+            raise ParameterError("--channel", f"the load-driven mode fits a motion channel; {DRIVING_CHANNEL} drives the plate")
+        rec.channel(DRIVING_CHANNEL)  # RecordError when the record has no force
+        if from_record:
+            raise ParameterError("soil", "the load-driven mode needs starting values: give a scenario or a soil model object")
     x = rec.channel(channel)
     fs, T = rec.fs, rec.dt
     refine = min(refine, starts)
@@ -714,21 +784,28 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
         sim_len = int(round((window + SIM_MARGIN_S) * fs))
     data = np.zeros((D, n))
     mask = np.zeros((D, n), bool)
+    force = np.zeros((D, n))
     t_imp0, t_start = [], []
     for d, (_, a, b, k1) in enumerate(segs):
         data[d, : b - a] = x[a:b]
         mask[d, : b - a] = True
+        if driven:
+            force[d, : b - a] = rec.channel(DRIVING_CHANNEL)[a:b]
         t_imp0.append(max((k1 - 0.5) * T - 3e-4, 0.0))  # the 10 % crossing lies a few tenths of a ms after impact
         t_start.append(float(rec.time[a]))
+    from .driven import default_substeps
+
     spec = Spec(params=params, n=n, sim_len=min(sim_len, n), drops=D, T=T, q=q, band=band, band_order=band_order,
                 starts=starts, refine=refine,
-                first_order=first_order, first_order_steps=first_order_steps if first_order is not None else 0)
+                first_order=first_order, first_order_steps=first_order_steps if first_order is not None else 0,
+                driven=bool(driven), substeps=default_substeps(fs) if driven else 1)
     theta0 = np.array([p.encode(getattr(soil if p.section == "soil" else device, p.name)) for p in params])
     design = _design(params, theta0, starts)
-    lo = np.concatenate([[p.encode(p.low) for p in params], np.zeros(D), np.full(D, -np.inf)])
-    hi = np.concatenate([[p.encode(p.high) for p in params], np.full(D, (n - 20) * T), np.full(D, np.inf)])
+    Dt = spec.n_time
+    lo = np.concatenate([[p.encode(p.low) for p in params], np.zeros(Dt), np.full(D, -np.inf)])
+    hi = np.concatenate([[p.encode(p.high) for p in params], np.full(Dt, (n - 20) * T), np.full(D, np.inf)])
     return Prepared(rec, channel, spec, data, mask, design, np.asarray(t_imp0), t_start, lo, hi, soil, device, band,
-                    (float(ftol), float(xtol), float(gtol), float(max_iter)))
+                    (float(ftol), float(xtol), float(gtol), float(max_iter)), force)
 
 
 def _pad(p: Prepared, n: int) -> Prepared:
@@ -738,10 +815,9 @@ def _pad(p: Prepared, n: int) -> Prepared:
     D = p.spec.drops
     data = np.zeros((D, n))
     mask = np.zeros((D, n), bool)
-    data[:, : p.spec.n], mask[:, : p.spec.n] = p.data, p.mask
-    hi = p.hi.copy()
-    hi[p.spec.n_theta:p.spec.n_theta + D] = (p.spec.n - 20) * p.spec.T
-    return dataclasses.replace(p, spec=dataclasses.replace(p.spec, n=n), data=data, mask=mask, hi=hi)
+    force = np.zeros((D, n))
+    data[:, : p.spec.n], mask[:, : p.spec.n], force[:, : p.spec.n] = p.data, p.mask, p.force
+    return dataclasses.replace(p, spec=dataclasses.replace(p.spec, n=n), data=data, mask=mask, force=force)
 
 
 def _run_batch(items: list) -> list:
@@ -760,7 +836,7 @@ def _run_batch(items: list) -> list:
                          stack("lo"), stack("hi"))
         out = jax.tree.map(np.asarray, out)
         outs = [jax.tree.map(lambda x: x[i], out) for i in range(len(items))]
-    return [_report(p.record, p.channel, p.spec, o, p.data, p.mask, p.soil, p.device, p.t_start, p.band)
+    return [_report(p.record, p.channel, p.spec, o, p.data, p.mask, p.soil, p.device, p.t_start, p.band, p.t_imp0, p.force)
             for p, o in zip(items, outs)]
 
 
@@ -772,7 +848,7 @@ def _fit_batch(spec, obs, soil, device, design, t_imp0, lo, hi):
 def _obs(p: "Prepared") -> dict:
     """The traced part of a prepared fit: data, mask, channel index and stopping tolerances."""
     return dict(data=jnp.asarray(p.data), mask=jnp.asarray(p.mask), chan=jnp.asarray(SIM_SERIES.index(CHANNELS[p.channel])),
-                tol=jnp.asarray(p.tol, dtype=jnp.float64))
+                tol=jnp.asarray(p.tol, dtype=jnp.float64), force=jnp.asarray(p.force))
 
 
 def fit(record, scenario=None, **kwargs) -> FitResult:
@@ -790,7 +866,9 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
     onset (None: the whole segment). dt_max [s]: largest simulation step (q = ceil(T / dt_max) substeps).
     starts / refine: size of the global design and number of Levenberg-Marquardt chains; max_iter, ftol,
     xtol, gtol: stopping criteria; bounds: {name: (low, high)}; first_order: an optax optimiser run for
-    first_order_steps before Levenberg-Marquardt.
+    first_order_steps before Levenberg-Marquardt. driven: load-driven mode - the record's buffer_force_N
+    column drives the plate (:func:`lfwd_jax.driven.run_driven`) and a motion channel is fitted; there is
+    no impact time to fit.
 
     Returns a :class:`FitResult`; raises RecordError/ParameterError (one line) for bad input.
 
@@ -871,8 +949,8 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
     _settings(*(kwargs.get(k, d) for k, d in (("starts", 24), ("refine", 2), ("max_iter", 60), ("window", 0.04), ("dt_max", 1e-4))))
     soil, device, from_record = _model_setup(scenario, kwargs.get("soil"), kwargs.get("device"))
     if not from_record:
-        names = kwargs.get("parameters")
-        resolve_parameters(DEFAULT_FIT[soil.name] if names is None else names, soil, device, kwargs.get("bounds"))
+        fitted = kwargs.get("parameters")
+        resolve_parameters(DEFAULT_FIT[soil.name] if fitted is None else fitted, soil, device, kwargs.get("bounds"))
     if kwargs.get("channel") is not None and kwargs["channel"] not in CHANNELS:
         raise ParameterError("--channel", f"must be one of {', '.join(CHANNELS)}, got {kwargs['channel']!r}")
     prepared = {}
@@ -918,7 +996,7 @@ def _design(params, theta0, starts: int) -> np.ndarray:
     return np.array(rows[:starts])
 
 
-def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band) -> FitResult:
+def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band, t_imp0=(), force=None) -> FitResult:
     P, D = spec.n_theta, spec.drops
     code = int(out["code"])
     converged = code in _CONVERGED_CODES
@@ -949,10 +1027,15 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         deriv = val if p.transform == "log" else val * (1 - val / 0.5)
         std[p.name] = float(abs(deriv) * sd[i])
     corr = {a: {b: float(corr_u[i, j]) for j, b in enumerate(names)} for i, a in enumerate(names)}
-    t_imp = [float(t_start[d] + u[P + d]) for d in range(D)]
-    t_ci = [(t_imp[d] - Z95 * sd[P + d], t_imp[d] + Z95 * sd[P + d]) for d in range(D)]
-    offset = [float(u[P + D + d]) for d in range(D)]
-    offset_std = [float(sd[P + D + d]) for d in range(D)]
+    Dt = spec.n_time
+    if Dt:
+        t_imp = [float(t_start[d] + u[P + d]) for d in range(D)]
+        t_ci = [(t_imp[d] - Z95 * sd[P + d], t_imp[d] + Z95 * sd[P + d]) for d in range(D)]
+    else:  # load-driven: the force record fixes the timing; report the onset of the force
+        t_imp = [float(t_start[d] + tt) for d, tt in enumerate(t_imp0)]
+        t_ci = [(t, t) for t in t_imp]
+    offset = [float(u[P + Dt + d]) for d in range(D)]
+    offset_std = [float(sd[P + Dt + d]) for d in range(D)]
     mean = np.sum(data * mask) / m
     sst = float(np.sum(((data - mean) * mask) ** 2))
     r2 = 1.0 - ssr / sst if sst > 0 else float("nan")
@@ -968,9 +1051,19 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
             if np.isfinite(c) and abs(c) > 0.95:
                 warnings.append(f"{names[i]} and {names[j]} are strongly correlated (r = {c:+.3f}): "
                                 "not separately identifiable from this record")
+    threshold = 0.5 * 3.841 * sigma2  # 95 % of chi-square(1), as a cost difference
+    edge = out.get("edge_costs")
     for i, p in enumerate(spec.params):
-        if sd[i] > 0.5:
-            warnings.append(f"{p.name} is poorly determined (relative sd {sd[i]:.0%})")
+        if edge is not None and np.isfinite(out["cost"]):
+            for side, (j, bound) in enumerate(((0, p.low), (1, p.high))):
+                if edge[j, i] - out["cost"] < threshold:
+                    lo_, hi_ = ci[p.name]
+                    ci[p.name] = (bound, hi_) if j == 0 else (lo_, bound)
+                    word = "below" if j == 0 else "above"
+                    warnings.append(f"{p.name} is not identifiable {word} the estimate: the record fits as well with "
+                                    f"{p.name} = {bound:g} (the bound); its interval extends to the bound")
+        if sd[i] > 0.25:
+            warnings.append(f"{p.name} is poorly determined (relative sd {sd[i]:.0%}); its interval is approximate")
         if abs(u[i] - p.encode(p.low)) < 1e-6 or abs(u[i] - p.encode(p.high)) < 1e-6:
             warnings.append(f"{p.name} ended at a bound ({params[p.name]:g}); the interval is not reliable")
     if not converged:
@@ -997,6 +1090,11 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         check_resolution(assemble(est_dev, est_soil.coefficients(est_dev.plate_radius)), spec.options())
     except ParameterError as e:
         warnings.append(f"the fitted soil is too stiff for the fit's time step ({e.message}); lower dt_max")
+    co = est_soil.coefficients(est_dev.plate_radius)
+    h = spec.T / spec.q
+    if co.nearfield and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and h > STIFF_DT:
+        warnings.append(f"stiff near field (K_p = {float(co.K_p) / float(co.K_l):.0f} x the cone's K): the samples right "
+                        f"after each switch need a finer step; refit with dt_max <= {STIFF_DT:g} s")
     fitted = data + r.reshape(D, -1)
     times = np.array([t_start[d] + np.arange(spec.n) * spec.T for d in range(D)])
     for d in range(D):
@@ -1008,4 +1106,5 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         n_samples=m, noise_std=math.sqrt(sigma2), soil=est_soil, device=est_dev, time=times,
         measured=np.where(mask, data, np.nan), fitted=np.where(mask, fitted, np.nan), mask=mask,
         chains=dict(costs=ccost, codes=ccodes, start_costs=out["start_costs"]), band=band,
+        force=force if spec.driven else None,
     )

@@ -76,10 +76,16 @@ def plot_fit(res, path=None, drop: int = 0):
         ax[0, 1].axhline(k * res.noise_std, color="k", lw=0.6, ls="--")
     ax[0, 1].set(xlabel="record time [ms]", ylabel=f"residual [{unit}]",
                  title=f"Residuals (RMS {res.rms_residual:.3g} {unit}, R² = {res.r_squared:.4f}; ±2σ dashed)")
-    duration = max(float(t[m][-1] - res.impact_time_s[drop]), 0.01)
-    series, _ = run(res.device, res.soil, Options(dt=1e-5, duration=duration), keep=("zp", "Fs"))
-    ts = res.impact_time_s[drop] + np.arange(series["zp"].shape[-1]) * 1e-5
-    zp, Fs = np.asarray(series["zp"][0]), np.asarray(series["Fs"][0])
+    if res.force is not None:  # load-driven: the record's force drives the fitted soil
+        from .driven import simulate_driven
+
+        out = simulate_driven(res.soil, res.force[drop][m], 1.0 / float(t[1] - t[0]), res.device)
+        ts, zp, Fs = t[m], np.asarray(out["zp"]), np.asarray(out["Fs"])
+    else:
+        duration = max(float(t[m][-1] - res.impact_time_s[drop]), 0.01)
+        series, _ = run(res.device, res.soil, Options(dt=1e-5, duration=duration), keep=("zp", "Fs"))
+        ts = res.impact_time_s[drop] + np.arange(series["zp"].shape[-1]) * 1e-5
+        zp, Fs = np.asarray(series["zp"][0]), np.asarray(series["Fs"][0])
     ax[1, 0].plot(ts * 1e3, zp * 1e3, color="C2")
     ax[1, 0].set(xlabel="record time [ms]", ylabel="plate displacement [mm] (down +)",
                  title="Plate displacement of the fitted model")

@@ -161,13 +161,18 @@ def test_non_convergence_is_reported_as_failure_without_nan():
     assert finite(doc)
 
 
-def test_unidentifiable_parameter_is_flagged():
-    """A near field far stiffer than the cone cannot be told from an infinitely stiff one."""
-    truth = lf.NearField(E_dyn=8e7, K_p=5e10)
+def test_poorly_identifiable_parameter_is_flagged():
+    """A near field 250 x stiffer than the cone is hard to tell from an infinitely stiff one."""
+    truth = lf.NearField(E_dyn=8e7, K_p=5e9)
     rec = reference_record(truth, fs=5_000, seed=2, name="stiff_nearfield")
-    res = lf.fit(rec, soil=lf.NearField(E_dyn=1e8, K_p=1e10), bounds={"K_p": (1e7, 1e11)})
+    start = lf.NearField(E_dyn=1e8, K_p=1e9)
+    coarse = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)})
+    assert any("stiff near field" in w for w in coarse.warnings)  # asks for a finer step
+    res = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)}, dt_max=2e-5)
     assert abs(res.parameters["E_dyn"] / 8e7 - 1) < 0.01
-    assert any("K_p" in w and ("poorly determined" in w or "bound" in w or "correlated" in w) for w in res.warnings)
+    assert any("K_p" in w and "poorly determined" in w for w in res.warnings)
+    lo, hi = res.ci95["K_p"]
+    assert lo < 5e9 < hi and hi / lo > 2
 
 
 def test_starting_values_from_the_record_alone():
@@ -205,3 +210,40 @@ def test_batch_keeps_going_past_broken_records(tmp_path):
     assert [r["status"] for r in rows] == ["ok", "error", "error", "error"]
     with pytest.raises(lf.ParameterError, match="--fit"):
         lf.fit_many(files, soil=START, parameters="E_dyn_l,nonsense", progress=False)
+
+
+def test_band_limited_record_is_fitted_through_the_same_filter():
+    """The record went through the device's 8-100 Hz chain (scipy's Butterworth sections, not ours)."""
+    from scipy.signal import butter, sosfilt
+
+    truth = SOILS["medium"]
+    fs = 5_000.0
+    clean = reference_record(truth, fs=fs, impact_time=_impact(3), noise=0.0, offset=0.0, name="clean")
+    x = clean.channels["plate_acceleration_m_s2"]
+    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
+    y = sosfilt(sos, x)
+    y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(8).standard_normal(len(y))
+    rec = lf.Record(clean.time, {"plate_acceleration_m_s2": y}, name="band_limited",
+                    metadata={"band_limit_hz": "8, 100"})
+    res = lf.fit(rec, soil=START)  # band_limit="record": the metadata says the chain filters
+    assert res.converged and res.band == (8.0, 100.0)
+    assert abs(res.parameters["E_dyn_l"] / truth.E_dyn_l - 1) < 0.02
+    raw = lf.fit(rec, soil=START, band_limit=None)  # ignoring the filter fits much worse
+    assert raw.rms_residual > 3 * res.rms_residual
+
+
+def test_load_driven_mode_recovers_the_soil():
+    """A load-cell record (buffer force and plate acceleration from the reference solver) drives the plate."""
+    truth = SOILS["medium"]
+    rec = reference_record(truth, fs=10_000, impact_time=_impact(6), seed=13, noise=0.0, offset=0.0,
+                           channels=("buffer_force_N", "plate_acceleration_m_s2"), name="load_cell")
+    a = rec.channels["plate_acceleration_m_s2"]
+    noisy = a + 0.2 + 0.01 * np.max(np.abs(a)) * np.random.default_rng(3).standard_normal(len(a))
+    rec = lf.Record(rec.time, {"buffer_force_N": rec.channels["buffer_force_N"], "plate_acceleration_m_s2": noisy},
+                    name="load_cell")
+    res = lf.fit(rec, soil=START, driven=True)
+    assert res.converged, res.message
+    for k, tol in TOL.items():
+        assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
+    with pytest.raises(lf.ParameterError, match="--channel"):
+        lf.fit(rec, soil=START, driven=True, channel="buffer_force_N")
