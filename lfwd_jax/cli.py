@@ -172,6 +172,15 @@ def _per_record_writers(out_dir, batch) -> list:
     return writers
 
 
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ParameterError("--out", f"exists and is not a directory: {args.out}")
+    run_demo(args.out, quiet=args.quiet)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="lfwd", description="Simulate the dynamic load plate test (Light Falling Weight Device).")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
@@ -202,6 +211,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--out-dir", help="write one JSON per record and summary.csv into this directory")
     f.add_argument("-q", "--quiet", action="store_true", help="do not print the result")
     f.set_defaults(func=cmd_fit)
+
+    d = sub.add_parser("demo", help="the whole story on built-in defaults: simulate, make a record, fit it, Monte Carlo, figures")
+    d.add_argument("--out", default="lfwd_demo", help="folder for the figures and results (default ./lfwd_demo)")
+    d.add_argument("-q", "--quiet", action="store_true", help="print only where the results went")
+    d.set_defaults(func=cmd_demo)
     return p
 
 

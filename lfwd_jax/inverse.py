@@ -446,8 +446,8 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     pick["chain_codes"] = chains["code"]
     pick["chain_u"] = chains["u"]
     pick["start_costs"] = costs
-    # cost with one parameter at a bound of its range and the other unknowns re-adjusted by one Gauss-Newton
-    # step (an approximate profile): where it is within the 95 % threshold of the minimum, the record cannot
+    # cost with one parameter at a bound of its range and the other unknowns re-adjusted by one linearised
+    # Gauss-Newton step (an approximate profile): where it is within the 95 % threshold of the minimum, the record cannot
     # bound the parameter on that side
     P, n_u = spec.n_theta, spec.n_u
     u_b, J_b = pick["u"], pick["J"]
@@ -458,8 +458,8 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
         r_e = _residual(spec, u_e, obs, soil, device)
         Jo = J_b * others
         H = Jo.T @ Jo + jnp.diag(1.0 - others) + 1e-12 * jnp.diag(jnp.diag(Jo.T @ Jo))
-        u_c = jnp.clip(u_e - others * jnp.linalg.solve(H, Jo.T @ r_e), lo, hi)
-        r_c = _residual(spec, u_c, obs, soil, device)
+        step = -others * jnp.linalg.solve(H, Jo.T @ r_e)
+        r_c = r_e + Jo @ step  # linearised re-adjustment (no second simulation: one scan less to compile)
         c_e, c_c = 0.5 * jnp.sum(r_e * r_e), 0.5 * jnp.sum(r_c * r_c)
         c = jnp.minimum(jnp.where(jnp.isfinite(c_e), c_e, jnp.inf), jnp.where(jnp.isfinite(c_c), c_c, jnp.inf))
         return c

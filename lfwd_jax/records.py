@@ -89,9 +89,9 @@ class Record:
         return Record(self.time[start:stop], {k: v[start:stop] for k, v in self.channels.items()},
                       name or self.name, dict(self.metadata))
 
-    def write(self, path, comments: dict | None = None) -> None:
+    def write(self, path, comments: dict | None = None, atomic: bool = True) -> None:
         """Write the record as CSV (atomically), with ``# key = value`` metadata lines."""
-        write_record(path, self.time, self.channels, {**self.metadata, **(comments or {})})
+        write_record(path, self.time, self.channels, {**self.metadata, **(comments or {})}, atomic=atomic)
 
 
 def _parse_band(value, field: str):
@@ -186,8 +186,9 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
     return Record(time=t, channels=arrays, name=name, metadata=metadata)
 
 
-def write_record(path, time, channels: dict, comments: dict | None = None) -> None:
-    """Write a record CSV atomically: ``# key = value`` lines, header, rows with 17 significant digits."""
+def write_record(path, time, channels: dict, comments: dict | None = None, atomic: bool = True) -> None:
+    """Write a record CSV (atomically unless ``atomic`` is false, e.g. into an already staged file):
+    ``# key = value`` lines, header, rows with 17 significant digits."""
     unknown = [c for c in channels if c not in CHANNELS]
     if unknown:
         raise ParameterError("channels", f"unknown channel columns {unknown}; allowed: {', '.join(CHANNELS)}")
@@ -201,7 +202,10 @@ def write_record(path, time, channels: dict, comments: dict | None = None) -> No
             f.write(",".join(cols) + "\n")
             np.savetxt(f, data, delimiter=",", fmt="%.17g")
 
-    write_atomic(path, write)
+    if atomic:
+        write_atomic(path, write)
+    else:
+        write(path)
 
 
 def detect_drops(signal, fs: float, min_gap_s: float = 0.2, level: float = 0.5) -> list[tuple[int, int]]:
