@@ -10,10 +10,11 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)  # float64 throughout the simulator
 
-from .api import check_inputs, run, simulate  # noqa: E402
+from .api import check_inputs, run, run_reduced, simulate  # noqa: E402
 from .device import STANDARD_DEVICE, Device  # noqa: E402
 from .errors import LFWDError, ParameterError, ScenarioError  # noqa: E402
 from .evaluate import EVALUATION_KEYS, evaluate_drops, evd  # noqa: E402
+from .montecarlo import MonteCarloResult, montecarlo  # noqa: E402
 from .result import Result  # noqa: E402
 from .scenario import Scenario, from_dict, load  # noqa: E402
 from .soil import SOIL_MODELS, Cone, Lumped, NearField, Rigid, SawTooth, SawToothNearField, SoilCoefficients  # noqa: E402
@@ -23,8 +24,8 @@ from .system import System, assemble  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
-    "Cone", "Device", "EVALUATION_KEYS", "LFWDError", "Lumped", "NearField", "Options", "ParameterError", "Result",
+    "Cone", "Device", "EVALUATION_KEYS", "LFWDError", "Lumped", "MonteCarloResult", "NearField", "Options", "ParameterError", "Result",
     "Rigid", "SERIES", "SOIL_MODELS", "STANDARD_DEVICE", "SawTooth", "SawToothNearField", "Scenario", "ScenarioError",
-    "SoilCoefficients", "System", "assemble", "check_inputs", "evaluate_drops", "evd", "from_dict", "load", "run",
-    "simulate",
+    "SoilCoefficients", "System", "assemble", "check_inputs", "evaluate_drops", "evd", "from_dict", "load", "montecarlo",
+    "run", "run_reduced", "simulate",
 ]

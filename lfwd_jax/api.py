@@ -8,9 +8,9 @@ import numpy as np
 
 from .device import Device
 from .errors import ParameterError
-from .evaluate import evaluate_drops
+from .evaluate import evaluate_drops, running_figures, running_init, running_update
 from .soil import SOIL_MODELS
-from .solver import SERIES, Options, check_resolution, simulate_system
+from .solver import SERIES, Options, check_resolution, reduce_system, simulate_system
 from .system import assemble
 
 
@@ -30,6 +30,17 @@ def run(device: Device, soil, options: Options, keep: tuple = SERIES):
     series, info = simulate_system(system, options, keep=need)
     evaluation = evaluate_drops(series, info, options.dt, device.plate_radius)
     return {k: series[k] for k in keep}, evaluation
+
+
+def run_reduced(device: Device, soil, options: Options):
+    """The evaluation of :func:`run` without any time series (for Monte Carlo): a dict of (drops,) arrays.
+
+    The same step and the same peak refinement as :func:`run`, folded into running maxima inside the scan,
+    so memory does not grow with the record length. Pure: use under ``jax.jit``/``vmap``/``jacfwd``.
+    """
+    system = assemble(device, soil.coefficients(device.plate_radius))
+    acc, info = reduce_system(system, options, running_init, partial(running_update, dt=options.dt))
+    return running_figures(acc, info, device.plate_radius)
 
 
 def check_inputs(device: Device, soil, options: Options) -> None:

@@ -72,6 +72,22 @@ def first_impact_mask(event):
     return jnp.cumsum(event == 3, axis=-1) == 0
 
 
+def _figures(s_max, v_max, Fb_max, Fs_max, a_max, info, plate_radius):
+    """The evaluation dict from the peaks of the first impact and the per-drop ``info`` of the solver."""
+    return {
+        "s_max_mm": s_max * 1e3,
+        "Evd_MN_m2": evd(s_max, plate_radius) / 1e6,
+        "s_over_v_ms": s_max / v_max * 1e3,
+        "plate_velocity_max_m_s": v_max,
+        "buffer_force_max_N": Fb_max,
+        "soil_force_max_N": Fs_max,
+        "plate_acceleration_max_m_s2": a_max,
+        "contact_duration_s": info["t_first_uplift"],
+        "n_uplifts": info["n_uplifts"],
+        "permanent_set_mm": info["permanent_set"] * 1e3,
+    }
+
+
 def evaluate_drops(series, info, dt, plate_radius):
     """Per-drop evaluation from the series of :func:`lfwd_jax.solver.simulate_system` (leading axis: drop).
 
@@ -88,15 +104,47 @@ def evaluate_drops(series, info, dt, plate_radius):
     v_max = refined_max(series["vp"], series["ap"], dt, valid=step_ok, samples=first)
     in_contact = (series["contact"][..., 1:] > 0.5) & (series["contact"][..., :-1] > 0.5)
     Fb_max = refined_max(series["Fb"], series["dFb"], dt, valid=step_ok & in_contact, samples=first)
-    return {
-        "s_max_mm": s_max * 1e3,
-        "Evd_MN_m2": evd(s_max, plate_radius) / 1e6,
-        "s_over_v_ms": s_max / v_max * 1e3,
-        "plate_velocity_max_m_s": v_max,
-        "buffer_force_max_N": Fb_max,
-        "soil_force_max_N": jnp.max(masked(series["Fs"]), axis=-1),
-        "plate_acceleration_max_m_s2": jnp.max(masked(series["ap"]), axis=-1),
-        "contact_duration_s": info["t_first_uplift"],
-        "n_uplifts": info["n_uplifts"],
-        "permanent_set_mm": info["permanent_set"] * 1e3,
-    }
+    Fs_max = jnp.max(masked(series["Fs"]), axis=-1)
+    a_max = jnp.max(masked(series["ap"]), axis=-1)
+    return _figures(s_max, v_max, Fb_max, Fs_max, a_max, info, plate_radius)
+
+
+# Running form of :func:`evaluate_drops` for :func:`lfwd_jax.solver.reduce_system`: the same masks and the
+# same refined maxima, applied to one step (two grid points) at a time, so that no series is stored.
+
+_PEAKS = ("s", "v", "Fb", "Fs", "a")
+
+
+def running_init(r):
+    """Accumulator at a drop's first grid point (its first-impact flag and the peaks on that sample)."""
+    first = r["event"] != 3
+    grid = lambda x: jnp.where(first, x, -jnp.inf)  # noqa: E731
+    return dict(first=first, s=grid(r["zp"]), v=grid(r["vp"]), Fb=grid(r["Fb"]), Fs=grid(r["Fs"]), a=grid(r["ap"]))
+
+
+def running_update(acc, r0, r1, dt):
+    """Fold the step from grid point r0 to r1 into the accumulator (masks exactly as in evaluate_drops)."""
+    first1 = acc["first"] & (r1["event"] != 3)
+    samples = jnp.stack([acc["first"], first1])
+    step_ok = first1 & (r1["event"] == 0)
+    in_contact = (r1["contact"] > 0.5) & (r0["contact"] > 0.5)
+
+    def peak(x, dx, valid=None):
+        v = None if valid is None else valid[None]
+        return refined_max(jnp.stack([r0[x], r1[x]]), jnp.stack([r0[dx], r1[dx]]), dt, valid=v, samples=samples)
+
+    new = dict(
+        s=peak("zp", "vp"),
+        v=peak("vp", "ap", step_ok),
+        Fb=peak("Fb", "dFb", step_ok & in_contact),
+        Fs=jnp.where(first1, r1["Fs"], -jnp.inf),
+        a=jnp.where(first1, r1["ap"], -jnp.inf),
+    )
+    out = {k: jnp.maximum(acc[k], new[k]) for k in _PEAKS}
+    out["first"] = first1
+    return out
+
+
+def running_figures(acc, info, plate_radius):
+    """The evaluation dict (as :func:`evaluate_drops`) from the accumulators of the drops."""
+    return _figures(acc["s"], acc["v"], acc["Fb"], acc["Fs"], acc["a"], info, plate_radius)

@@ -466,6 +466,31 @@ def _run_drop(s: System, options: Options, split, zp0, zpl0, branch0, keep):
     return dict(zip(RECORD, last)), series
 
 
+def _drops(system: System, options: Options, one_drop):
+    """Scan ``one_drop(split, zp0, zpl0, branch0) -> (last_record_dict, out)`` over ``options.drops`` drops.
+
+    Between drops the system settles at zero soil force on its final branch (plate and node at the branch's
+    plastic offset), and the weight is lifted and dropped again. Returns the stacked ``(out, info)``.
+    """
+    split = split_tables(propagators(system, options), _pattern(system))
+
+    def drop(c, _):
+        zp0, zpl0, branch0 = c
+        last, out = one_drop(split, zp0, zpl0, branch0)
+        zpl_end = last["zpl"]
+        info = dict(
+            t_first_uplift=last["t_sep"],
+            n_uplifts=last["nsep"],
+            rest_position=zp0,
+            permanent_set=zpl_end - zp0,
+        )
+        return (zpl_end, zpl_end, last["branch"]), (out, info)
+
+    zero = 0.0 * system.m
+    _, (out, info) = jax.lax.scan(drop, (zero, zero, zero), None, length=options.drops)
+    return out, info
+
+
 def simulate_system(system: System, options: Options, keep: tuple = SERIES):
     """Run ``options.drops`` drops and return ``(series, info)``.
 
@@ -482,24 +507,40 @@ def simulate_system(system: System, options: Options, keep: tuple = SERIES):
     unknown = [k for k in keep if k not in SERIES]
     if unknown:
         raise ParameterError("keep", f"unknown series {unknown}; choose from {', '.join(SERIES)}")
-    split = split_tables(propagators(system, options), _pattern(system))
 
-    def drop(c, _):
-        zp0, zpl0, branch0 = c
+    def one_drop(split, zp0, zpl0, branch0):
         last, rec = _run_drop(system, options, split, zp0, zpl0, branch0, keep)
-        zpl_end = last["zpl"]
-        series = {k: rec[k] - zp0 if k in ("z0", "zp", "zn", "zpl") else rec[k] for k in keep}
-        info = dict(
-            t_first_uplift=last["t_sep"],
-            n_uplifts=last["nsep"],
-            rest_position=zp0,
-            permanent_set=zpl_end - zp0,
-        )
-        return (zpl_end, zpl_end, last["branch"]), (series, info)
+        return last, {k: rec[k] - zp0 if k in ("z0", "zp", "zn", "zpl") else rec[k] for k in keep}
 
-    zero = 0.0 * system.m
-    _, (series, info) = jax.lax.scan(drop, (zero, zero, zero), None, length=options.drops)
-    return series, info
+    return _drops(system, options, one_drop)
+
+
+def reduce_system(system: System, options: Options, init, update):
+    """Like :func:`simulate_system`, but keep no series: fold every step into running figures instead.
+
+    ``init(record)`` and ``update(acc, record_before, record_after)`` see the records of the grid points as
+    dicts (keys ``RECORD``; z0, zp, zn, zpl from the plate's rest position at the start of the drop), so that
+    memory does not grow with the number of steps. Uses the same step as :func:`simulate_system`: the
+    figures equal those evaluated from its series. Returns ``(acc, info)`` stacked over the drops.
+    """
+
+    def shifted(r, zp0):
+        d = dict(zip(RECORD, r))
+        for k in ("z0", "zp", "zn", "zpl"):
+            d[k] = d[k] - zp0
+        return d
+
+    def one_drop(split, zp0, zpl0, branch0):
+        def body(c, n):
+            r, acc = c
+            r_new = _step(system, options, split, r, n)
+            return (r_new, update(acc, shifted(r, zp0), shifted(r_new, zp0))), None
+
+        r0 = _initial(system, zp0, zpl0, branch0)
+        (last, acc), _ = jax.lax.scan(body, (r0, init(shifted(r0, zp0))), jnp.arange(options.n_steps))
+        return dict(zip(RECORD, last)), acc
+
+    return _drops(system, options, one_drop)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -1,0 +1,782 @@
+"""Monte Carlo studies: sample scenario parameters, simulate every sample, keep only the evaluation figures.
+
+```toml
+[montecarlo]
+samples = 100000
+seed = 1
+chunk_size = 65536
+[montecarlo.vary.soil]
+E_dyn_l = { dist = "lognormal", median = 8e7, cov = 0.25 }
+K_p = { dist = "uniform", low = 4e7, high = 2e8 }
+[montecarlo.correlation]
+names = ["soil.E_dyn_l", "soil.K_p"]
+matrix = [[1.0, 0.5], [0.5, 1.0]]
+```
+
+How it works
+- Sampling. Sample i draws its standard normals from ``jax.random.fold_in(PRNGKey(seed), i)``, so its
+  values do not depend on the chunk size or on the device count. Correlation is a Gaussian copula: the
+  normals are multiplied by the Cholesky factor of the given correlation matrix, then each is mapped to its
+  marginal (uniform and truncated normal through the normal CDF).
+- Simulation. :func:`lfwd_jax.api.run_reduced`: the solver's own step in a scan that keeps the evaluation
+  figures as running maxima (no time series), one drop of ``montecarlo.duration`` at ``montecarlo.dt``.
+  The propagators are exact between switches and switches are located inside the step, so a coarse dt
+  costs little accuracy (docs/montecarlo.md).
+- Chunks. Samples are processed ``chunk_size`` at a time (the last chunk is padded, so one program serves
+  all chunks); each chunk is sharded over ``jax.devices()`` on the sample axis. :func:`run_chunks` writes
+  each finished chunk to a parts directory, from which an interrupted run resumes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+from functools import lru_cache
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import ndtr, ndtri
+
+from ._io import commit_outputs, write_atomic
+from .errors import ParameterError, ScenarioError
+from .evaluate import EVALUATION_KEYS
+from .solver import Options
+
+#: Distributions and their parameters (all required).
+DISTRIBUTIONS = {
+    "normal": ("mean", "std"),
+    "lognormal": ("median", "cov"),
+    "uniform": ("low", "high"),
+    "truncnormal": ("mean", "std", "low", "high"),
+}
+
+#: The figures of every sample, in the order of the CSV columns after the varied parameters.
+OUTPUT_KEYS = ("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N") + tuple(
+    k for k in EVALUATION_KEYS if k not in ("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N")
+)
+
+#: Keys of the [montecarlo] section.
+SECTION_KEYS = ("vary", "correlation", "samples", "seed", "chunk_size", "dt", "duration")
+
+DEFAULT_SAMPLES = 1000
+DEFAULT_CHUNK = 65536
+DEFAULT_DT = 1e-4
+DEFAULT_DURATION = 0.04
+PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# distributions
+
+
+def _num(field, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
+        raise ScenarioError(field, f"must be a finite number, got {value!r}")
+    return float(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class Distribution:
+    """A marginal distribution: ``kind`` (a key of DISTRIBUTIONS) and its parameters as floats."""
+
+    kind: str
+    params: tuple
+
+    @classmethod
+    def parse(cls, field: str, spec) -> "Distribution":
+        """Validate ``{dist = ..., <params>}``; ScenarioError names ``field.<key>``."""
+        if not isinstance(spec, dict):
+            raise ScenarioError(field, f"must be a table like {{ dist = \"normal\", mean = ..., std = ... }}, got {spec!r}")
+        if "dist" not in spec:
+            raise ScenarioError(f"{field}.dist", f"is required; one of: {', '.join(DISTRIBUTIONS)}")
+        kind = spec["dist"]
+        if kind not in DISTRIBUTIONS:
+            raise ScenarioError(f"{field}.dist", f"must be one of: {', '.join(DISTRIBUTIONS)}; got {kind!r}")
+        names = DISTRIBUTIONS[kind]
+        for key in spec:
+            if key != "dist" and key not in names:
+                raise ScenarioError(f"{field}.{key}", f"unknown key for dist {kind!r} (it takes: {', '.join(names)})")
+        for key in names:
+            if key not in spec:
+                raise ScenarioError(f"{field}.{key}", f"is required by dist {kind!r} (it takes: {', '.join(names)})")
+        p = {k: _num(f"{field}.{k}", spec[k]) for k in names}
+        if kind in ("normal", "truncnormal") and not p["std"] > 0:
+            raise ScenarioError(f"{field}.std", f"must be > 0, got {p['std']:g}")
+        if kind == "lognormal":
+            if not p["median"] > 0:
+                raise ScenarioError(f"{field}.median", f"must be > 0, got {p['median']:g}")
+            if not p["cov"] > 0:
+                raise ScenarioError(f"{field}.cov", f"must be > 0, got {p['cov']:g}")
+        if kind in ("uniform", "truncnormal") and not p["high"] > p["low"]:
+            raise ScenarioError(f"{field}.high", f"must be > low = {p['low']:g}, got {p['high']:g}")
+        return cls(kind, tuple(p[k] for k in names))
+
+    def transform(self, z):
+        """The quantile of a standard normal z under this distribution (jax, elementwise)."""
+        p = dict(zip(DISTRIBUTIONS[self.kind], self.params))
+        if self.kind == "normal":
+            return p["mean"] + p["std"] * z
+        if self.kind == "lognormal":
+            sigma = math.sqrt(math.log1p(p["cov"] ** 2))  # cov of a lognormal: sqrt(exp(sigma^2) - 1)
+            return p["median"] * jnp.exp(sigma * z)
+        if self.kind == "uniform":
+            return p["low"] + (p["high"] - p["low"]) * ndtr(z)
+        a = (p["low"] - p["mean"]) / p["std"]  # truncnormal: inverse CDF of the truncated normal
+        b = (p["high"] - p["mean"]) / p["std"]
+        Fa, Fb = float(ndtr(a)), float(ndtr(b))
+        x = p["mean"] + p["std"] * ndtri(Fa + (Fb - Fa) * ndtr(z))
+        return jnp.clip(x, p["low"], p["high"])
+
+    def describe(self) -> str:
+        return f"{self.kind}(" + ", ".join(f"{k}={v:g}" for k, v in zip(DISTRIBUTIONS[self.kind], self.params)) + ")"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the study
+
+
+def _varied_fields(scenario):
+    """{section: tuple of numeric fields that can vary} for this scenario's device and soil model."""
+    from .scenario import DEVICE_KEYS, SOIL_KEYS
+
+    req, opt = SOIL_KEYS[scenario.soil.name]
+    return {"device": tuple(DEVICE_KEYS), "soil": tuple(k for k in req + opt if k != "damping")}
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """A validated Monte Carlo study of one scenario (see :func:`study`)."""
+
+    scenario: object
+    names: tuple  # ("soil.E_dyn_l", ...)
+    dists: tuple
+    cholesky: np.ndarray | None
+    samples: int
+    seed: int
+    chunk_size: int
+    options: Options
+
+    @property
+    def columns(self) -> tuple:
+        """CSV column of each varied parameter: the key, or section.key where two sections share it."""
+        keys = [n.split(".", 1)[1] for n in self.names]
+        return tuple(k if keys.count(k) == 1 else n for k, n in zip(keys, self.names))
+
+    def fingerprint(self) -> str:
+        """A hash of everything that determines the samples' results (for resuming)."""
+        data = dict(
+            scenario=self.scenario.to_dict(), names=self.names, dists=[d.describe() for d in self.dists],
+            cholesky=None if self.cholesky is None else self.cholesky.tolist(), seed=self.seed,
+            options=repr(self.options), outputs=OUTPUT_KEYS,
+        )
+        return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _int(field, value, lo):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ScenarioError(field, f"must be an integer >= {lo}, got {value!r}")
+    if value < lo:
+        raise ScenarioError(field, f"must be an integer >= {lo}, got {value}")
+    return int(value)
+
+
+def study(scenario, samples=None, seed=None, vary=None, correlation=None, chunk_size=None, dt=None,
+          duration=None) -> Study:
+    """Validate the ``[montecarlo]`` section of ``scenario`` (arguments given here override it)."""
+    sec = dict(scenario.extra.get("montecarlo", {}))
+    if not isinstance(sec, dict):
+        raise ScenarioError("montecarlo", "must be a table [montecarlo]")
+    for key in sec:
+        if key not in SECTION_KEYS:
+            raise ScenarioError(f"montecarlo.{key}", f"unknown key; allowed: {', '.join(SECTION_KEYS)}")
+    over = dict(vary=vary, correlation=correlation, samples=samples, seed=seed, chunk_size=chunk_size, dt=dt,
+                duration=duration)
+    sec.update({k: v for k, v in over.items() if v is not None})
+    n = _int("montecarlo.samples", sec.get("samples", DEFAULT_SAMPLES), 1)
+    sd = _int("montecarlo.seed", sec.get("seed", 0), 0)
+    cs = _int("montecarlo.chunk_size", sec.get("chunk_size", DEFAULT_CHUNK), 1)
+    vary = sec.get("vary")
+    if not isinstance(vary, dict) or not vary:
+        raise ScenarioError("montecarlo.vary", "is required: a table of [montecarlo.vary.device] / [montecarlo.vary.soil] fields")
+    fields = _varied_fields(scenario)
+    names, dists = [], []
+    for section, entries in vary.items():
+        if section not in fields:
+            raise ScenarioError(f"montecarlo.vary.{section}", "unknown section; allowed: device, soil")
+        if not isinstance(entries, dict):
+            raise ScenarioError(f"montecarlo.vary.{section}", f"must be a table of fields, got {entries!r}")
+        for key, spec in entries.items():
+            field = f"montecarlo.vary.{section}.{key}"
+            if key not in fields[section]:
+                what = f"soil model {scenario.soil.name!r}" if section == "soil" else "the device"
+                raise ScenarioError(field, f"is not a field of {what} (it has: {', '.join(fields[section]) or 'none'})")
+            names.append(f"{section}.{key}")
+            dists.append(Distribution.parse(field, spec))
+    L = _cholesky(sec.get("correlation"), names)
+    try:
+        options = Options(dt=_num("montecarlo.dt", sec.get("dt", DEFAULT_DT)),
+                          duration=_num("montecarlo.duration", sec.get("duration", DEFAULT_DURATION)),
+                          catch=scenario.options.catch, squarings=scenario.options.squarings)
+    except ParameterError as e:
+        raise ScenarioError(e.field.replace("simulation.", "montecarlo."), e.message) from None
+    return Study(scenario, tuple(names), tuple(dists), L, n, sd, cs, options)
+
+
+def _cholesky(corr, names):
+    """Lower Cholesky factor of the full correlation matrix (identity where not given), or None."""
+    if corr is None:
+        return None
+    f = "montecarlo.correlation"
+    if not isinstance(corr, dict) or set(corr) - {"names", "matrix"} or "names" not in corr or "matrix" not in corr:
+        raise ScenarioError(f, "must be a table { names = [\"soil.E_dyn_l\", ...], matrix = [[...], ...] }")
+    cn = corr["names"]
+    if not isinstance(cn, list) or not all(isinstance(x, str) for x in cn) or len(set(cn)) != len(cn):
+        raise ScenarioError(f"{f}.names", f"must be a list of distinct varied fields, got {cn!r}")
+    for x in cn:
+        if x not in names:
+            raise ScenarioError(f"{f}.names", f"{x!r} is not a varied field (varied: {', '.join(names)})")
+    try:
+        R = np.array(corr["matrix"], dtype=float)
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{f}.matrix", "must be a square matrix of numbers") from None
+    k = len(cn)
+    if R.shape != (k, k):
+        raise ScenarioError(f"{f}.matrix", f"must be {k} x {k} (one row per name), got shape {R.shape}")
+    if not np.all(np.isfinite(R)) or not np.allclose(R, R.T, rtol=0, atol=1e-12) or not np.allclose(np.diag(R), 1.0):
+        raise ScenarioError(f"{f}.matrix", "must be symmetric with ones on the diagonal")
+    if np.any(np.abs(R) > 1):
+        raise ScenarioError(f"{f}.matrix", "entries must lie in [-1, 1]")
+    full = np.eye(len(names))
+    idx = [names.index(x) for x in cn]
+    full[np.ix_(idx, idx)] = R
+    try:
+        L = np.linalg.cholesky(full)
+    except np.linalg.LinAlgError:
+        raise ScenarioError(f"{f}.matrix", "is not positive definite") from None
+    if np.min(np.diag(L)) < 1e-8:
+        raise ScenarioError(f"{f}.matrix", "is not positive definite (numerically singular)")
+    return L
+
+
+# ----------------------------------------------------------------------------------------------------------
+# per sample (pure jax)
+
+
+def _parameters(st: Study, i):
+    """The varied parameter values of sample ``i`` (jax, shape (d,))."""
+    key = jax.random.fold_in(jax.random.PRNGKey(st.seed), i)
+    z = jax.random.normal(key, (len(st.names),), dtype=jnp.float64)
+    if st.cholesky is not None:
+        z = jnp.asarray(st.cholesky) @ z
+    return jnp.stack([d.transform(z[j]) for j, d in enumerate(st.dists)])
+
+
+def _models(st: Study, theta, names=None):
+    """(device, soil) of the scenario with the fields ``names`` (default: the varied ones) set to theta."""
+    names = st.names if names is None else names
+    dev, soil = {}, {}
+    for j, n in enumerate(names):
+        section, key = n.split(".", 1)
+        (dev if section == "device" else soil)[key] = theta[j]
+    device = dataclasses.replace(st.scenario.device, **dev) if dev else st.scenario.device
+    soil_m = dataclasses.replace(st.scenario.soil, **soil) if soil else st.scenario.soil
+    return device, soil_m
+
+
+def _figures(st: Study, theta, names=None):
+    from .api import run_reduced
+
+    device, soil = _models(st, theta, names)
+    ev = run_reduced(device, soil, st.options)
+    return {k: v[0] for k, v in ev.items()}
+
+
+def _key(st: Study):
+    return (st.names, st.dists, None if st.cholesky is None else st.cholesky.tobytes(), st.seed, repr(st.options),
+            repr(st.scenario.device), repr(st.scenario.soil), type(st.scenario.soil).__name__)
+
+
+_PROGRAMS: dict = {}
+
+
+def _mesh():
+    from jax.sharding import Mesh
+
+    return Mesh(np.array(jax.devices()), ("samples",))
+
+
+def _chunk_program(st: Study):
+    """jit(vmap(i -> (theta_i, figures_i))), the sample axis sharded over jax.devices()."""
+    key = ("chunk",) + _key(st)
+    if key not in _PROGRAMS:
+
+        def one(i):
+            theta = _parameters(st, i)
+            f = _figures(st, theta)
+            return theta, jnp.stack([f[k] for k in OUTPUT_KEYS])
+
+        _PROGRAMS[key] = jax.jit(jax.vmap(one))
+    return _PROGRAMS[key]
+
+
+def _padded(n: int) -> int:
+    nd = len(jax.devices())
+    return -(-n // nd) * nd
+
+
+def _put(x):
+    if len(jax.devices()) == 1:
+        return jnp.asarray(x)
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    return jax.device_put(x, NamedSharding(_mesh(), PartitionSpec("samples")))
+
+
+def _width(st: Study) -> int:
+    """Samples per program call: the chunk size (at most the sample count), padded to the device count."""
+    return _padded(min(st.chunk_size, st.samples))
+
+
+def compiled_chunk(st: Study):
+    """The compiled chunk program (ahead of time, cached), so that compilation is timed apart."""
+    key = ("compiled", _width(st), len(jax.devices())) + _key(st)
+    if key not in _PROGRAMS:
+        x = _put(np.arange(_width(st), dtype=np.int64))
+        _PROGRAMS[key] = _chunk_program(st).lower(x).compile()
+    return _PROGRAMS[key]
+
+
+def simulate_chunk(st: Study, start: int, size: int) -> np.ndarray:
+    """Rows (size, d + len(OUTPUT_KEYS)) of samples start .. start + size - 1 (chunk_size-padded program)."""
+    idx = np.arange(start, start + _width(st), dtype=np.int64)
+    theta, out = compiled_chunk(st)(_put(idx))
+    return np.concatenate([np.asarray(theta), np.asarray(out)], axis=1)[:size]
+
+
+def _parameter_program(st: Study):
+    key = ("params",) + _key(st)
+    if key not in _PROGRAMS:
+        _PROGRAMS[key] = jax.jit(jax.vmap(lambda i: _parameters(st, i)))
+    return _PROGRAMS[key]
+
+
+def check_samples(st: Study) -> None:
+    """Check every sample's parameters against the model's ranges before anything is simulated or written.
+
+    The samples are drawn (cheap) chunk by chunk and passed through the Device/soil validation; a value out
+    of range raises a ScenarioError naming ``montecarlo.vary.<section>.<key>``. dt is checked against the
+    stiffest mode at the smallest and largest value of each varied parameter (jointly over all samples).
+    """
+    lo = np.full(len(st.names), np.inf)
+    hi = np.full(len(st.names), -np.inf)
+    prog = _parameter_program(st)
+    width = _width(st)
+    for start in range(0, st.samples, width):
+        size = min(width, st.samples - start)
+        theta = np.asarray(prog(jnp.arange(start, start + width, dtype=jnp.int64)))[:size]
+        lo, hi = np.minimum(lo, theta.min(0)), np.maximum(hi, theta.max(0))
+    _validate_values(st, lo, hi)
+
+
+def _validate_values(st, lo, hi):
+    from .api import check_inputs
+
+    for j, n in enumerate(st.names):
+        for v in (lo[j], hi[j]):
+            theta = np.array([lo[i] if i != j else v for i in range(len(st.names))])
+            theta[j] = v
+            try:
+                device, soil = _models(st, [float(x) for x in theta])
+                dataclasses.replace(device)  # runs the checks of __post_init__ on concrete values
+                dataclasses.replace(soil)
+            except ParameterError as e:
+                raise ScenarioError(f"montecarlo.vary.{n}", f"samples reach {v:g}, outside the model's range: {e.message}") from None
+    for corner in (lo, hi):
+        device, soil = _models(st, [float(x) for x in corner])
+        try:
+            check_inputs(device, soil, st.options)
+        except ParameterError as e:
+            field = "montecarlo.dt" if e.field == "simulation.dt" else e.field
+            raise ScenarioError(field, f"{e.message} (at the extreme samples)") from None
+
+
+# ----------------------------------------------------------------------------------------------------------
+# running a study in chunks
+
+
+MANIFEST = "manifest.json"
+
+
+def parts_dir(output) -> Path:
+    """The directory beside ``output`` that holds the finished chunks of a run (``SAMPLES.csv.parts``)."""
+    p = Path(output)
+    return p.with_name(p.name + ".parts")
+
+
+def run_chunks(st: Study, parts: Path | None = None, resume: bool = False, progress: bool = False):
+    """Simulate all samples chunk by chunk; returns the (N, d + outputs) table and the sims/s achieved.
+
+    With ``parts``, each finished chunk is written there (atomically, ``chunk_000000.npy`` ...) beside a
+    manifest of the run; with ``resume`` the chunks already there are reused (the manifest must match).
+    """
+    import time
+
+    n_chunks = -(-st.samples // st.chunk_size)
+    manifest = dict(fingerprint=st.fingerprint(), seed=st.seed, samples=st.samples, chunk_size=st.chunk_size,
+                    columns=list(st.columns) + list(OUTPUT_KEYS))
+    done = {}
+    if parts is not None:
+        parts = Path(parts)
+        if parts.exists() and resume:
+            try:
+                old = json.loads((parts / MANIFEST).read_text())
+            except (OSError, ValueError):
+                old = None
+            if old != manifest:
+                raise ScenarioError("--resume", f"the parts in {parts} belong to a different run "
+                                    "(scenario, seed, samples or chunk size differ); rerun without --resume")
+            for k in range(n_chunks):
+                f = parts / f"chunk_{k:06d}.npy"
+                if f.exists():
+                    done[k] = np.load(f)
+        elif parts.exists():
+            shutil.rmtree(parts)
+        parts.mkdir(parents=True, exist_ok=True)
+        write_atomic(parts / MANIFEST, lambda t: Path(t).write_text(json.dumps(manifest, indent=1)))
+    if len(done) < n_chunks:
+        compiled_chunk(st)
+    bar = _progress(st.samples, progress)
+    bar.update(sum(len(v) for v in done.values()))
+    blocks, t_sim, n_sim = [], 0.0, 0
+    for k in range(n_chunks):
+        start = k * st.chunk_size
+        size = min(st.chunk_size, st.samples - start)
+        if k in done:
+            blocks.append(done[k])
+            continue
+        t0 = time.perf_counter()
+        rows = simulate_chunk(st, start, size)
+        t_sim += time.perf_counter() - t0
+        n_sim += size
+        if parts is not None:
+            write_atomic(parts / f"chunk_{k:06d}.npy", lambda t, rows=rows: _save_npy(t, rows))
+        blocks.append(rows)
+        bar.update(size)
+    bar.close()
+    table = np.concatenate(blocks, axis=0)
+    return table, (n_sim / t_sim if t_sim > 0 else None)
+
+
+def _save_npy(path, rows):
+    with open(path, "wb") as fh:
+        np.save(fh, rows)
+
+
+def _progress(total, enabled):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency; without it there is simply no bar
+        enabled = False
+    if not enabled:
+        class _Null:
+            def update(self, n):
+                pass
+
+            def close(self):
+                pass
+
+        return _Null()
+    return tqdm(total=total, unit="sim", unit_scale=True, file=sys.stderr, dynamic_ncols=True)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# result
+
+
+@dataclasses.dataclass
+class MonteCarloResult:
+    """What :func:`montecarlo` returns.
+
+    table: dict of (N,) numpy arrays: one per varied parameter (named as the CSV columns), then the figures
+    ``OUTPUT_KEYS``. series: {sample index: Result} for the samples in ``keep_series``. throughput: sims/s.
+    """
+
+    study: Study
+    table: dict
+    throughput: float | None = None
+    series: dict = dataclasses.field(default_factory=dict)
+    _elasticities: dict | None = None
+
+    @property
+    def columns(self) -> tuple:
+        return tuple(self.table)
+
+    @property
+    def count(self) -> int:
+        return int(len(next(iter(self.table.values()))))
+
+    def summary_dict(self) -> dict:
+        """Count, throughput, and for every output its mean, std and percentiles (nan-aware)."""
+        out = {"count": self.count, "throughput_sims_per_s": self.throughput, "seed": self.study.seed,
+               "dt_s": self.study.options.dt, "duration_s": self.study.options.duration,
+               "varied": {c: d.describe() for c, d in zip(self.study.columns, self.study.dists)}, "outputs": {}}
+        for k in OUTPUT_KEYS:
+            x = np.asarray(self.table[k], float)
+            ok = np.isfinite(x)
+            entry = {"mean": _json(np.mean(x[ok])) if ok.any() else None,
+                     "std": _json(np.std(x[ok])) if ok.any() else None, "n_finite": int(ok.sum())}
+            for q in PERCENTILES:
+                entry[f"p{q}"] = _json(np.percentile(x[ok], q)) if ok.any() else None
+            out["outputs"][k] = entry
+        n_up = np.asarray(self.table["n_uplifts"])
+        out["no_uplift_within_duration"] = int(np.sum(n_up < 0.5))
+        if self._elasticities is not None:
+            out["elasticities"] = elasticity_summary(self._elasticities)
+        return out
+
+    def summary(self) -> str:
+        """A readable table of the outputs' statistics."""
+        d = self.summary_dict()
+        rate = f", {d['throughput_sims_per_s']:,.0f} sims/s" if d["throughput_sims_per_s"] else ""
+        lines = [f"lfwd_jax Monte Carlo: {d['count']} samples, seed {d['seed']}, dt = {d['dt_s']:g} s{rate}",
+                 "varied: " + ", ".join(f"{k} ~ {v}" for k, v in d["varied"].items()),
+                 f"{'output':<28} {'mean':>12} {'std':>12} {'p5':>12} {'p50':>12} {'p95':>12}"]
+        for k in OUTPUT_KEYS:
+            e = d["outputs"][k]
+            vals = [e[x] for x in ("mean", "std", "p5", "p50", "p95")]
+            lines.append(f"{k:<28} " + " ".join(f"{v:>12.5g}" if v is not None else f"{'nan':>12}" for v in vals))
+        if d["no_uplift_within_duration"]:
+            lines.append(f"warning: {d['no_uplift_within_duration']} samples did not lift off within "
+                         f"{d['duration_s']:g} s (contact_duration_s is nan): increase montecarlo.duration")
+        if self._elasticities is not None:
+            lines.append(format_elasticities(d["elasticities"]))
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        return self.summary()
+
+    def write_csv_to(self, path) -> None:
+        """Write the samples table to ``path`` as it is (``%.17g``: round-trips float64)."""
+        names = list(self.table)
+        rows = np.column_stack([np.asarray(self.table[k], float) for k in names])
+        with open(path, "w", newline="") as fh:
+            fh.write(",".join(names) + "\n")
+            np.savetxt(fh, rows, fmt="%.17g", delimiter=",")
+
+    def write_json_to(self, path) -> None:
+        Path(path).write_text(json.dumps(self.summary_dict(), indent=2) + "\n")
+
+    def to_csv(self, path) -> None:
+        """Write the samples table (atomically)."""
+        write_atomic(path, self.write_csv_to)
+
+    def to_json(self, path) -> None:
+        write_atomic(path, self.write_json_to)
+
+    def plot(self, path=None, keys=("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N")):
+        """Histograms of the outputs; saved to ``path`` if given. Returns the figure."""
+        from .plotting import plt, save
+
+        fig, axes = plt.subplots(1, len(keys), figsize=(3.2 * len(keys), 2.8), constrained_layout=True)
+        for ax, k in zip(np.atleast_1d(axes), keys):
+            x = np.asarray(self.table[k], float)
+            ax.hist(x[np.isfinite(x)], bins=min(60, max(10, self.count // 20)), color="tab:blue", alpha=0.8)
+            ax.set_xlabel(k)
+        np.atleast_1d(axes)[0].set_ylabel("samples")
+        fig.suptitle(f"Monte Carlo, {self.count} samples")
+        if path is not None:
+            save(fig, path)
+        return fig
+
+    def elasticities(self, samples: int | None = None, wrt=None, chunk_size: int = 4096) -> dict:
+        """Per-sample elasticities d ln Evd / d ln theta (jacfwd), for the first ``samples`` samples.
+
+        ``wrt``: dotted fields (``soil.K_p``, ``device.drop_height``), default the varied ones; any numeric
+        device or soil field of the scenario may be named. Returns {column: (n,) array}; also kept for
+        :meth:`summary_dict` and :meth:`tornado`.
+        """
+        self._elasticities = elasticities(self.study, samples=samples, wrt=wrt, chunk_size=chunk_size)
+        return self._elasticities
+
+    def tornado(self, path=None, elasticities=None):
+        """Tornado plot of the elasticities: mean bar, 5-95 % range, sorted by |mean|. Returns the figure."""
+        e = elasticities if elasticities is not None else self._elasticities
+        if e is None:
+            e = self.elasticities()
+        return tornado_plot(e, path=path)
+
+
+def _json(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def montecarlo(scenario, samples=None, seed=None, vary=None, correlation=None, chunk_size=None, keep_series=(),
+               dt=None, duration=None, progress: bool = False) -> MonteCarloResult:
+    """Run a Monte Carlo study of ``scenario`` (a Scenario, or a path to a TOML file).
+
+    >>> import lfwd_jax as lf
+    >>> scen = lf.from_dict({"soil": {"model": "cone", "E_dyn": 8e7}})
+    >>> mc = lf.montecarlo(scen, samples=8, vary={"soil": {"E_dyn": {"dist": "lognormal", "median": 8e7, "cov": 0.2}}})
+    >>> mc.count
+    8
+
+    ``vary``/``correlation``/``samples``/``seed``/``chunk_size``/``dt``/``duration`` override the scenario's
+    ``[montecarlo]`` section. ``keep_series``: sample indices whose full time series are kept
+    (``.series[i]``, a Result from :func:`lfwd_jax.simulate` at the study's dt and duration).
+    """
+    from .scenario import Scenario, load
+
+    if not isinstance(scenario, Scenario):
+        scenario = load(scenario)
+    st = study(scenario, samples=samples, seed=seed, vary=vary, correlation=correlation, chunk_size=chunk_size,
+               dt=dt, duration=duration)
+    keep = tuple(keep_series)
+    for i in keep:
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < st.samples:
+            raise ParameterError("keep_series", f"must hold sample indices in [0, {st.samples - 1}], got {i!r}")
+    check_samples(st)
+    rows, rate = run_chunks(st, progress=progress)
+    res = _result(st, rows, rate)
+    res.series = {int(i): series_of(st, rows[i, : len(st.names)]) for i in keep}
+    return res
+
+
+def _result(st: Study, rows, rate):
+    names = list(st.columns) + list(OUTPUT_KEYS)
+    return MonteCarloResult(st, {k: rows[:, j].copy() for j, k in enumerate(names)}, rate)
+
+
+def series_of(st: Study, theta):
+    """The full simulation (a Result) of one sample with parameters ``theta``, at the study's options."""
+    from .api import simulate
+
+    device, soil = _models(st, [float(x) for x in theta])
+    device, soil = dataclasses.replace(device), dataclasses.replace(soil)
+    return simulate(soil, device, st.options)
+
+
+def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False, progress=False,
+                 elasticity_samples: int = 0, tornado_path=None) -> MonteCarloResult:
+    """What ``lfwd montecarlo`` does: chunks to ``OUTPUT.parts``, then all outputs at once, atomically."""
+    check_samples(st)
+    parts = parts_dir(output)
+    rows, rate = run_chunks(st, parts=parts, resume=resume, progress=progress)
+    res = _result(st, rows, rate)
+    if elasticity_samples or tornado_path:
+        res.elasticities(samples=elasticity_samples or None)
+    writers = [(output, res.write_csv_to)]
+    if json_path:
+        writers.append((json_path, res.write_json_to))
+    if plot_path:
+        from .plotting import figure_writer
+
+        writers.append((plot_path, figure_writer(res.plot(), plot_path)))
+    if tornado_path:
+        from .plotting import figure_writer
+
+        writers.append((tornado_path, figure_writer(res.tornado(), tornado_path)))
+    commit_outputs(writers)
+    shutil.rmtree(parts, ignore_errors=True)
+    return res
+
+
+# ----------------------------------------------------------------------------------------------------------
+# elasticities
+
+
+def _elasticity_program(st: Study, wrt):
+    key = ("elast", wrt) + _key(st)
+    if key not in _PROGRAMS:
+        extra = tuple(n for n in wrt if n not in st.names)
+        base = {n: float(getattr(st.scenario.device if n.startswith("device.") else st.scenario.soil,
+                                 n.split(".", 1)[1])) for n in extra}
+
+        def one(i):
+            theta = _parameters(st, i)
+            full = jnp.concatenate([theta, jnp.asarray([base[n] for n in extra], jnp.float64)])
+            names = st.names + extra
+
+            def log_evd(log_x):
+                x = jnp.exp(log_x)
+                return jnp.log(_figures(st, x, names)["Evd_MN_m2"])
+
+            g = jax.jacfwd(log_evd)(jnp.log(full))  # d ln Evd / d ln x: elasticities directly
+            return jnp.stack([g[names.index(n)] for n in wrt])
+
+        _PROGRAMS[key] = jax.jit(jax.vmap(one))
+    return _PROGRAMS[key]
+
+
+def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 4096) -> dict:
+    """d ln Evd / d ln theta per sample (forward mode, vmapped) for the first ``samples`` samples.
+
+    Only fields with positive values can be differentiated logarithmically (a zero precompression cannot).
+    """
+    fields = _varied_fields(st.scenario)
+    wrt = st.names if wrt is None else tuple(wrt)
+    for n in wrt:
+        sec, _, key = n.partition(".")
+        if sec not in fields or key not in fields[sec]:
+            raise ParameterError("wrt", f"{n!r} is not a numeric field of this scenario's device or soil")
+        if n not in st.names:
+            v = float(getattr(st.scenario.device if sec == "device" else st.scenario.soil, key))
+            if not v > 0:
+                raise ParameterError("wrt", f"{n!r} is {v:g}: an elasticity needs a positive value")
+    n = st.samples if samples is None else min(int(samples), st.samples)
+    if n < 1:
+        raise ParameterError("samples", f"must be >= 1, got {samples!r}")
+    prog = _elasticity_program(st, wrt)
+    width = _padded(min(chunk_size, n))
+    out = []
+    for start in range(0, n, width):
+        size = min(width, n - start)
+        out.append(np.asarray(prog(_put(np.arange(start, start + width, dtype=np.int64))))[:size])
+    e = np.concatenate(out, axis=0)
+    cols = [n_.split(".", 1)[1] if [w.split(".", 1)[1] for w in wrt].count(n_.split(".", 1)[1]) == 1 else n_ for n_ in wrt]
+    return {c: e[:, j] for j, c in enumerate(cols)}
+
+
+def elasticity_summary(e: dict) -> dict:
+    """{parameter: {mean, std, p5, p50, p95}} of per-sample elasticities."""
+    out = {}
+    for k, v in e.items():
+        v = np.asarray(v, float)
+        v = v[np.isfinite(v)]
+        out[k] = {"mean": _json(v.mean()), "std": _json(v.std()), "p5": _json(np.percentile(v, 5)),
+                  "p50": _json(np.percentile(v, 50)), "p95": _json(np.percentile(v, 95)), "n": int(v.size)}
+    return out
+
+
+def format_elasticities(summary: dict) -> str:
+    lines = [f"{'d ln Evd / d ln':<28} {'mean':>10} {'p5':>10} {'p50':>10} {'p95':>10}"]
+    for k, s in sorted(summary.items(), key=lambda kv: -abs(kv[1]["mean"] or 0.0)):
+        lines.append(f"{k:<28} {s['mean']:>10.4f} {s['p5']:>10.4f} {s['p50']:>10.4f} {s['p95']:>10.4f}")
+    return "\n".join(lines)
+
+
+def tornado_plot(e: dict, path=None):
+    """Horizontal bars of the mean elasticity per parameter with its 5-95 % range, largest |mean| on top."""
+    from .plotting import plt, save
+
+    s = elasticity_summary(e)
+    keys = sorted(s, key=lambda k: abs(s[k]["mean"] or 0.0))
+    fig, ax = plt.subplots(figsize=(6, 0.5 * len(keys) + 1.5), constrained_layout=True)
+    y = np.arange(len(keys))
+    means = np.array([s[k]["mean"] for k in keys])
+    lo = means - np.array([s[k]["p5"] for k in keys])
+    hi = np.array([s[k]["p95"] for k in keys]) - means
+    ax.barh(y, means, color=np.where(means >= 0, "tab:blue", "tab:red"), alpha=0.8)
+    ax.errorbar(means, y, xerr=[lo, hi], fmt="none", ecolor="k", capsize=3, lw=1)
+    ax.axvline(0.0, color="k", lw=0.8)
+    ax.set_yticks(y, keys)
+    ax.set_xlabel("elasticity d ln Evd / d ln theta (bar: mean, whisker: 5-95 %)")
+    if path is not None:
+        save(fig, path)
+    return fig
