@@ -1,4 +1,6 @@
-"""Command line: ``lfwd simulate SCENARIO.toml -o OUT.csv [--json SUMMARY.json] [--plot FIG.png]``.
+"""Command line: ``lfwd simulate SCENARIO.toml -o OUT.csv [--json SUMMARY.json] [--plot FIG.png]`` and
+``lfwd montecarlo SCENARIO.toml --samples N [--seed S] -o SAMPLES.csv [--json SUMMARY.json] [--plot FIG.png]
+[--resume] [--chunk-size C] [-q]``.
 
 A thin shell over the Python API. Bad input prints one line ``lfwd: error: <field>: <problem>`` to stderr
 and exits with status 2, without a traceback and without writing any output file. Missing parent
@@ -59,6 +61,50 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _positive_int(option):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise ParameterError(option, f"must be an integer >= 1, got {text!r}") from None
+        if v < 1:
+            raise ParameterError(option, f"must be an integer >= 1, got {v}")
+        return v
+
+    return parse
+
+
+def cmd_montecarlo(args) -> int:
+    from . import scenario as sc
+    from .montecarlo import run_to_files, study
+
+    _check_output("-o/--output", args.output, (".csv",))
+    _check_output("--json", args.json, (".json",))
+    _check_output("--plot", args.plot, (".png", ".pdf", ".svg"))
+    _check_output("--tornado", args.tornado, (".png", ".pdf", ".svg"))
+    samples = None if args.samples is None else _positive_int("--samples")(args.samples)
+    chunk = None if args.chunk_size is None else _positive_int("--chunk-size")(args.chunk_size)
+    seed = None
+    if args.seed is not None:
+        try:
+            seed = int(args.seed)
+        except ValueError:
+            raise ParameterError("--seed", f"must be an integer >= 0, got {args.seed!r}") from None
+        if seed < 0:
+            raise ParameterError("--seed", f"must be an integer >= 0, got {seed}")
+    elast = 0
+    if args.elasticities is not None:
+        elast = _positive_int("--elasticities")(args.elasticities)
+    scen = sc.load(args.scenario)
+    st = study(scen, samples=samples, seed=seed, chunk_size=chunk)
+    progress = not args.quiet and sys.stderr.isatty()
+    res = run_to_files(st, args.output, json_path=args.json, plot_path=args.plot, resume=args.resume,
+                          progress=progress, elasticity_samples=elast, tornado_path=args.tornado)
+    if not args.quiet:
+        print(res.summary())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="lfwd", description="Simulate the dynamic load plate test (Light Falling Weight Device).")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
@@ -69,6 +115,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", help="write a figure (.png, .pdf or .svg)")
     s.add_argument("-q", "--quiet", action="store_true", help="do not print the summary table")
     s.set_defaults(func=cmd_simulate)
+    m = sub.add_parser("montecarlo", help="sample the scenario's [montecarlo] distributions and write one row per sample")
+    m.add_argument("scenario", help="scenario TOML file with a [montecarlo] section")
+    m.add_argument("--samples", help="number of samples (overrides montecarlo.samples)")
+    m.add_argument("--seed", help="random seed (overrides montecarlo.seed)")
+    m.add_argument("-o", "--output", required=True, help="output CSV, one row per sample")
+    m.add_argument("--json", help="write the summary (percentiles, means, count, throughput) as JSON")
+    m.add_argument("--plot", help="write histograms of the outputs (.png, .pdf or .svg)")
+    m.add_argument("--resume", action="store_true", help="continue an interrupted run from OUTPUT.parts/")
+    m.add_argument("--chunk-size", help="samples per chunk (overrides montecarlo.chunk_size)")
+    m.add_argument("--elasticities", help="also compute d ln Evd / d ln theta for the first N samples")
+    m.add_argument("--tornado", help="write a tornado plot of the elasticities (.png, .pdf or .svg)")
+    m.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no summary")
+    m.set_defaults(func=cmd_montecarlo)
     return p
 
 

@@ -129,7 +129,7 @@ class Distribution:
             return p["low"] + (p["high"] - p["low"]) * ndtr(z)
         a = (p["low"] - p["mean"]) / p["std"]  # truncnormal: inverse CDF of the truncated normal
         b = (p["high"] - p["mean"]) / p["std"]
-        Fa, Fb = float(ndtr(a)), float(ndtr(b))
+        Fa, Fb = 0.5 * math.erfc(-a / math.sqrt(2.0)), 0.5 * math.erfc(-b / math.sqrt(2.0))  # normal CDF
         x = p["mean"] + p["std"] * ndtri(Fa + (Fb - Fa) * ndtr(z))
         return jnp.clip(x, p["low"], p["high"])
 
