@@ -32,6 +32,7 @@ def run(device: Device, soil, options: Options, keep: tuple = SERIES):
     return {k: series[k] for k in keep}, evaluation
 
 
+@jax.jit
 def run_reduced(device: Device, soil, options: Options):
     """The evaluation of :func:`run` without any time series (for Monte Carlo): a dict of (drops,) arrays.
 

@@ -698,17 +698,23 @@ def _elasticity_program(st: Study, wrt):
         base = {n: float(getattr(st.scenario.device if n.startswith("device.") else st.scenario.soil,
                                  n.split(".", 1)[1])) for n in extra}
 
-        def one(i):
+        names = st.names + extra
+        cols = jnp.asarray([names.index(n) for n in wrt])
+
+        def one(i, j):
+            """Elasticity of sample i with respect to wrt[j]: one forward-mode tangent (jvp) per pair.
+
+            (A vmapped jacfwd would batch all tangents inside the scan; XLA compiles that ~4x slower.)
+            """
             theta = _parameters(st, i)
             full = jnp.concatenate([theta, jnp.asarray([base[n] for n in extra], jnp.float64)])
-            names = st.names + extra
 
             def log_evd(log_x):
                 x = jnp.exp(log_x)
                 return jnp.log(_figures(st, x, names)["Evd_MN_m2"])
 
-            g = jax.jacfwd(log_evd)(jnp.log(full))  # d ln Evd / d ln x: elasticities directly
-            return jnp.stack([g[names.index(n)] for n in wrt])
+            direction = (jnp.arange(len(names)) == cols[j]).astype(jnp.float64)
+            return jax.jvp(log_evd, (jnp.log(full),), (direction,))[1]  # d ln Evd / d ln x
 
         _PROGRAMS[key] = jax.jit(jax.vmap(one))
     return _PROGRAMS[key]
@@ -733,12 +739,15 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 4096) -> d
     if n < 1:
         raise ParameterError("samples", f"must be >= 1, got {samples!r}")
     prog = _elasticity_program(st, wrt)
-    width = _padded(min(chunk_size, n))
+    d = len(wrt)
+    width = _padded(min(chunk_size, n) * d)  # pairs (sample, parameter) per call
+    pairs = n * d
     out = []
-    for start in range(0, n, width):
-        size = min(width, n - start)
-        out.append(np.asarray(prog(_put(np.arange(start, start + width, dtype=np.int64))))[:size])
-    e = np.concatenate(out, axis=0)
+    for start in range(0, pairs, width):
+        size = min(width, pairs - start)
+        k = np.arange(start, start + width, dtype=np.int64)
+        out.append(np.asarray(prog(_put(k // d), _put(k % d)))[:size])
+    e = np.concatenate(out).reshape(n, d)
     cols = [n_.split(".", 1)[1] if [w.split(".", 1)[1] for w in wrt].count(n_.split(".", 1)[1]) == 1 else n_ for n_ in wrt]
     return {c: e[:, j] for j, c in enumerate(cols)}
 

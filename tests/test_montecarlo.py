@@ -1,0 +1,293 @@
+"""Monte Carlo (lfwd_jax/montecarlo.py and ``lfwd montecarlo``).
+
+Checked against independent things: the distributions' closed-form moments (statistically, with
+tolerances of several standard errors), the copula's target correlation, the full simulation ``lf.run``
+and the event-located reference solver (tests/reference.py) for the reduced path, central finite
+differences for the elasticities; chunking, resuming and sharding against an uninterrupted single-device
+run (byte for byte / exactly). All studies share one study definition, so that the chunk program is
+compiled once per width.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lfwd_jax as lf
+from conftest import reference
+from lfwd_jax.montecarlo import (
+    OUTPUT_KEYS, _models, _parameter_program, check_samples, elasticities, run_chunks, study,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+MODULE = [sys.executable, "-m", "lfwd_jax.cli"]
+
+BASE = {"soil": {"model": "sawtooth+nearfield", "E_dyn_l": 8e7, "E_dyn_u": 1.6e8, "K_p": 8e7}}
+VARY = {
+    "soil": {"E_dyn_l": {"dist": "lognormal", "median": 8e7, "cov": 0.25},
+             "K_p": {"dist": "uniform", "low": 4e7, "high": 2e8}},
+    "device": {"drop_height": {"dist": "truncnormal", "mean": 0.72, "std": 0.02, "low": 0.69, "high": 0.74}},
+}
+CORR = {"names": ["soil.E_dyn_l", "soil.K_p"], "matrix": [[1.0, 0.6], [0.6, 1.0]]}
+
+
+def scenario(mc=None):
+    data = dict(BASE)
+    if mc is not None:
+        data["montecarlo"] = mc
+    return lf.from_dict(data)
+
+
+@pytest.fixture(scope="module")
+def st():
+    return study(scenario({"vary": VARY, "correlation": CORR, "samples": 37, "seed": 5, "chunk_size": 16}))
+
+
+@pytest.fixture(scope="module")
+def table(st):
+    rows, _ = run_chunks(st)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------- sampling
+
+
+def _draw(vary, n=40000, correlation=None, seed=11):
+    s = study(scenario({"vary": vary, "samples": n, "seed": seed, "chunk_size": n, "correlation": correlation}))
+    return np.asarray(_parameter_program(s)(jnp.arange(n, dtype=jnp.int64)))
+
+
+def test_distribution_moments_and_ranges():
+    vary = {"soil": {
+        "E_dyn_l": {"dist": "normal", "mean": 8e7, "std": 1e7},
+        "E_dyn_u": {"dist": "lognormal", "median": 1.6e8, "cov": 0.3},
+        "K_p": {"dist": "uniform", "low": 4e7, "high": 2e8},
+        "density": {"dist": "truncnormal", "mean": 2000.0, "std": 200.0, "low": 1900.0, "high": 2500.0},
+    }}
+    x = _draw(vary)
+    n = len(x)
+    se = 1 / math.sqrt(n)
+    # normal: mean, std
+    assert abs(x[:, 0].mean() - 8e7) < 5 * 1e7 * se
+    assert abs(x[:, 0].std() / 1e7 - 1) < 5 * se
+    # lognormal: median exp(mu), coefficient of variation sqrt(exp(sigma^2) - 1)
+    assert abs(np.median(x[:, 1]) / 1.6e8 - 1) < 6 * 0.3 * se
+    assert abs(x[:, 1].std() / x[:, 1].mean() - 0.3) < 0.02
+    # uniform: range, mean, variance (b - a)^2 / 12
+    assert x[:, 2].min() >= 4e7 and x[:, 2].max() <= 2e8
+    assert abs(x[:, 2].mean() - 1.2e8) < 5 * (1.6e8 / math.sqrt(12)) * se
+    assert abs(x[:, 2].var() / (1.6e8**2 / 12) - 1) < 0.03
+    # truncated normal: range and the closed-form mean mu + sigma (phi(a) - phi(b)) / (Phi(b) - Phi(a))
+    a, b = (1900 - 2000) / 200, (2500 - 2000) / 200
+    phi = lambda t: math.exp(-t * t / 2) / math.sqrt(2 * math.pi)  # noqa: E731
+    Phi = lambda t: 0.5 * math.erfc(-t / math.sqrt(2))  # noqa: E731
+    mean = 2000 + 200 * (phi(a) - phi(b)) / (Phi(b) - Phi(a))
+    assert x[:, 3].min() >= 1900 and x[:, 3].max() <= 2500
+    assert abs(x[:, 3].mean() - mean) < 5 * 200 * se
+
+
+def test_copula_correlation():
+    vary = {"soil": {"E_dyn_l": {"dist": "normal", "mean": 8e7, "std": 1e7},
+                     "E_dyn_u": {"dist": "normal", "mean": 1.6e8, "std": 2e7},
+                     "K_p": {"dist": "normal", "mean": 1e8, "std": 1e7}}}
+    corr = {"names": ["soil.E_dyn_l", "soil.E_dyn_u"], "matrix": [[1.0, 0.7], [0.7, 1.0]]}
+    x = _draw(vary, correlation=corr)
+    r = np.corrcoef(x.T)
+    assert abs(r[0, 1] - 0.7) < 0.02
+    assert abs(r[0, 2]) < 0.03 and abs(r[1, 2]) < 0.03  # not listed: independent
+
+
+# ---------------------------------------------------------------------------------------------- reduced path
+
+
+def test_reduced_path_equals_full_run_and_reference(st, table):
+    d = len(st.names)
+    for i in (0, 3):
+        device, soil = _models(st, [float(v) for v in table[i, :d]])
+        device, soil = dataclasses.replace(device), dataclasses.replace(soil)
+        _, ev = lf.run(device, soil, st.options)
+        for j, k in enumerate(OUTPUT_KEYS):
+            assert table[i, d + j] == pytest.approx(float(ev[k][0]), rel=1e-9, abs=1e-12), k
+        ref = reference(soil, device, st.options, stride=10)
+        got = dict(zip(OUTPUT_KEYS, table[i, d:]))
+        assert abs(got["s_max_mm"] * 1e-3 / ref["s_max"] - 1) < 1e-6
+        assert abs(got["buffer_force_max_N"] / ref["Fb_max"] - 1) < 1e-6
+        assert abs(got["contact_duration_s"] / ref["t_first_uplift"] - 1) < 1e-6
+
+
+def test_chunk_size_does_not_change_results(st, table):
+    other, _ = run_chunks(dataclasses.replace(st, chunk_size=7))
+    np.testing.assert_array_equal(other, table)
+
+
+def test_elasticities_against_finite_differences(st, table):
+    from lfwd_jax.api import run_reduced
+
+    e = elasticities(st, samples=2, wrt=st.names + ("soil.E_dyn_u",), chunk_size=2)
+    d = len(st.names)
+    names = st.names + ("soil.E_dyn_u",)
+    for i in range(2):
+        theta = [float(v) for v in table[i, :d]] + [1.6e8]
+
+        def log_evd(j, factor):
+            x = list(theta)
+            x[j] *= factor
+            device, soil = _models(st, x, names)
+            return math.log(float(run_reduced(device, soil, st.options)["Evd_MN_m2"][0]))
+
+        h = 1e-4
+        for j, n in enumerate(names):
+            fd = (log_evd(j, math.exp(h)) - log_evd(j, math.exp(-h))) / (2 * h)
+            col = n.split(".", 1)[1]
+            assert e[col][i] == pytest.approx(fd, abs=2e-5), n
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+
+
+BAD = {
+    "unknown_dist": ({"soil": {"E_dyn_l": {"dist": "beta", "a": 1}}}, None, "montecarlo.vary.soil.E_dyn_l.dist"),
+    "missing_param": ({"soil": {"E_dyn_l": {"dist": "lognormal", "median": 8e7}}}, None, "montecarlo.vary.soil.E_dyn_l.cov"),
+    "cov_negative": ({"soil": {"E_dyn_l": {"dist": "lognormal", "median": 8e7, "cov": -0.1}}}, None,
+                     "montecarlo.vary.soil.E_dyn_l.cov"),
+    "std_zero": ({"soil": {"E_dyn_l": {"dist": "normal", "mean": 8e7, "std": 0}}}, None, "montecarlo.vary.soil.E_dyn_l.std"),
+    "high_below_low": ({"soil": {"K_p": {"dist": "uniform", "low": 2e8, "high": 4e7}}}, None, "montecarlo.vary.soil.K_p.high"),
+    "unknown_param": ({"soil": {"K_p": {"dist": "uniform", "low": 1, "high": 2, "mode": 1}}}, None,
+                      "montecarlo.vary.soil.K_p.mode"),
+    "field_not_in_scenario": ({"soil": {"E_dyn": {"dist": "normal", "mean": 8e7, "std": 1e7}}}, None,
+                              "montecarlo.vary.soil.E_dyn"),
+    "unknown_section": ({"simulation": {"dt": {"dist": "normal", "mean": 1e-5, "std": 1e-6}}}, None, "montecarlo.vary.simulation"),
+    "not_positive_definite": (
+        {"soil": {"E_dyn_l": {"dist": "normal", "mean": 8e7, "std": 1e7}, "K_p": {"dist": "normal", "mean": 8e7, "std": 1e7},
+                  "E_dyn_u": {"dist": "normal", "mean": 1.6e8, "std": 1e7}}},
+        {"names": ["soil.E_dyn_l", "soil.K_p", "soil.E_dyn_u"], "matrix": [[1, 0.9, -0.9], [0.9, 1, 0.9], [-0.9, 0.9, 1]]},
+        "montecarlo.correlation.matrix"),
+    "samples_out_of_model_range": ({"soil": {"E_dyn_l": {"dist": "normal", "mean": 1e7, "std": 1e7}}}, None,
+                                   "montecarlo.vary.soil.E_dyn_l"),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD))
+def test_bad_input_names_the_field(name):
+    vary, corr, field = BAD[name]
+    mc = {"vary": vary, "samples": 2000, "chunk_size": 2000}
+    if corr is not None:
+        mc["correlation"] = corr
+    with pytest.raises(lf.ScenarioError) as exc:
+        check_samples(study(scenario(mc)))
+    assert exc.value.field == field, str(exc.value)
+    assert "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("samples", [0, -3])
+def test_samples_must_be_positive(samples):
+    with pytest.raises(lf.ScenarioError, match="montecarlo.samples"):
+        study(scenario({"vary": VARY}), samples=samples)
+
+
+# ---------------------------------------------------------------------------------------------- subprocesses
+
+TOML = """
+[soil]
+model = "sawtooth+nearfield"
+E_dyn_l = 8e7
+E_dyn_u = 1.6e8
+K_p = 8e7
+[montecarlo]
+seed = 3
+[montecarlo.vary.soil]
+E_dyn_l = { dist = "lognormal", median = 8e7, cov = 0.25 }
+K_p = { dist = "uniform", low = 4e7, high = 2e8 }
+"""
+
+
+def _env(tmp):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), LFWD_CACHE_DIR=str(tmp / "cache"))
+    env.pop("XLA_FLAGS", None)
+    return env
+
+
+@pytest.fixture(scope="module")
+def cli_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("mc_cli")
+    (d / "mc.toml").write_text(TOML)
+    return d
+
+
+def test_resume_after_kill_gives_the_same_table(cli_dir):
+    d = cli_dir
+    args = MODULE + ["montecarlo", "mc.toml", "--samples", "6000", "--chunk-size", "250", "-q"]
+    env = _env(d)
+    full = subprocess.run(args + ["-o", "full.csv"], cwd=d, env=env, capture_output=True, text=True, timeout=300)
+    assert full.returncode == 0, full.stderr
+    assert not (d / "full.csv.parts").exists()  # removed once the table is in place
+    proc = subprocess.Popen(args + ["-o", "part.csv"], cwd=d, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    first = d / "part.csv.parts" / "chunk_000000.npy"
+    t0 = time.time()
+    while not first.exists() and proc.poll() is None and time.time() - t0 < 240:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    chunks = sorted((d / "part.csv.parts").glob("chunk_*.npy"))
+    assert 1 <= len(chunks) < 24, "the run was not interrupted part-way"
+    assert not (d / "part.csv").exists()
+    again = subprocess.run(args + ["-o", "part.csv", "--resume"], cwd=d, env=env, capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert (d / "part.csv").read_bytes() == (d / "full.csv").read_bytes()
+    header = (d / "full.csv").read_text().splitlines()[0].split(",")
+    assert header[:6] == ["E_dyn_l", "K_p", "s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N"]
+    assert sorted(p.name for p in d.iterdir()) == ["cache", "full.csv", "mc.toml", "part.csv"]
+
+
+CLI_BAD = {
+    "samples_zero": (["--samples", "0"], TOML, "--samples"),
+    "unknown_dist": ([], TOML.replace('dist = "uniform"', 'dist = "weibull"'), "montecarlo.vary.soil.K_p.dist"),
+    "field_missing": ([], TOML.replace("K_p = { dist", "E_dyn = { dist"), "montecarlo.vary.soil.E_dyn"),
+    "not_pd": ([], TOML + '[montecarlo.correlation]\nnames = ["soil.E_dyn_l", "soil.K_p"]\nmatrix = [[1, 2], [2, 1]]\n',
+               "montecarlo.correlation.matrix"),
+}
+
+
+@pytest.mark.parametrize("name", list(CLI_BAD))
+def test_cli_bad_input(tmp_path, name):
+    extra, text, field = CLI_BAD[name]
+    (tmp_path / "s.toml").write_text(text)
+    proc = subprocess.run(MODULE + ["montecarlo", "s.toml", "-o", "out/s.csv", "--json", "s.json"] + extra,
+                          cwd=tmp_path, env=_env(tmp_path), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("lfwd: error: ") and field in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "cache") == ["s.toml"]
+
+
+SHARDED = """
+import sys, numpy as np, jax
+import lfwd_jax as lf
+from lfwd_jax.montecarlo import run_chunks, study
+assert len(jax.devices()) == 4, jax.devices()
+scen = lf.load(sys.argv[1])
+rows, _ = run_chunks(study(scen, samples=37, chunk_size=10))
+np.save(sys.argv[2], rows)
+"""
+
+
+def test_sharding_over_four_devices_equals_single_device(cli_dir, tmp_path):
+    env = _env(tmp_path)
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    out = tmp_path / "sharded.npy"
+    proc = subprocess.run([sys.executable, "-c", SHARDED, str(cli_dir / "mc.toml"), str(out)], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    single, _ = run_chunks(study(lf.load(cli_dir / "mc.toml"), samples=37, chunk_size=10))
+    np.testing.assert_array_equal(np.load(out), single)
