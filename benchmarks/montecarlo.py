@@ -1,0 +1,339 @@
+"""Monte Carlo throughput: ours (vmapped, sharded over jax.devices()) against scipy and diffrax, in one run.
+
+All three simulate the same full saw-tooth + near-field model (standard device) over 40 ms records for the
+same sampled parameters (E_dyn_l, E_dyn_u lognormal, K_p uniform), and are scored against the event-located
+reference solver (tests/reference.py) on s_max.
+
+- ours: ``lfwd_jax.montecarlo`` chunk program (run_reduced: the solver's step, figures as running maxima,
+  no series), dt = 1e-4 s (and 2e-4 s);
+- scipy: ``solve_ivp`` with located terminal events, phase by phase, sample by sample
+  (benchmarks/scipy_baseline.py), at the loosest rtol in 1e-3 ... 1e-10 that gets s_max within 1e-3;
+- diffrax (optional; skipped if not installed): Tsit5 + PID step control with diffrax Events (uplift,
+  saw-tooth reversal, plate-velocity zero = the s_max peak) located by Newton, phase by phase in a
+  ``lax.while_loop``, vmapped; the vector field is lfwd_jax.system.vector_field (the same equations). Its
+  tolerance is chosen like scipy's.
+
+Also printed: the first call of lf.montecarlo including compilation, the cost of the elasticities (jvp)
+relative to the forward run, and the FLOP rate against the CPU's peak (from XLA's cost_analysis of one
+step, times the steps).
+
+Run:  python benchmarks/montecarlo.py [--samples 65536] [--scipy 20] [--diffrax 256]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import lfwd_jax as lf
+from lfwd_jax.montecarlo import _models, compiled_chunk, elasticities, run_chunks, study
+from scipy_baseline import simulate_scipy
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from conftest import ref_params  # noqa: E402
+from reference import reference_solution  # noqa: E402
+
+SCENARIO = {
+    "soil": {"model": "sawtooth+nearfield", "E_dyn_l": 8e7, "E_dyn_u": 1.6e8, "K_p": 8e7},
+    "montecarlo": {"seed": 1, "vary": {"soil": {
+        "E_dyn_l": {"dist": "lognormal", "median": 8e7, "cov": 0.25},
+        "E_dyn_u": {"dist": "lognormal", "median": 1.6e8, "cov": 0.25},
+        "K_p": {"dist": "uniform", "low": 4e7, "high": 2e8},
+    }}},
+}
+DURATION = 0.04
+TOLS = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10)
+
+
+def models_of(st, theta):
+    import dataclasses
+
+    d, s = _models(st, [float(x) for x in theta])
+    return dataclasses.replace(d), dataclasses.replace(s)
+
+
+def scipy_params(st, theta):
+    device, soil = models_of(st, theta)
+    p = ref_params(device, soil)
+    return p
+
+
+def reference_smax(st, thetas):
+    out = []
+    for th in thetas:
+        device, soil = models_of(st, th)
+        r = reference_solution(ref_params(device, soil), np.linspace(0, DURATION, 41), duration=DURATION)
+        out.append(r["s_max"])
+    return np.array(out)
+
+
+# ------------------------------------------------------------------------------------------------ ours
+
+
+def ours(args, st_base):
+    rows = []
+    for dt in (1e-4, 2e-4):
+        st = study(st_base.scenario, samples=args.samples, chunk_size=args.samples, dt=dt, duration=DURATION)
+        t0 = time.perf_counter()
+        compiled_chunk(st)
+        t_compile = time.perf_counter() - t0
+        run_chunks(st)  # warm
+        t0 = time.perf_counter()
+        table, _ = run_chunks(st)
+        rate = args.samples / (time.perf_counter() - t0)
+        rows.append(dict(dt=dt, rate=rate, compile=t_compile, smax=table[:, len(st.names)] * 1e-3, st=st))
+    return rows
+
+
+def step_flops(st, batch=4096):
+    """XLA's flop count of one vmapped step (+ running reductions) and of the whole program's fixed part."""
+    from functools import partial
+
+    from lfwd_jax.evaluate import running_init, running_update
+    from lfwd_jax.solver import RECORD, _initial, _pattern, _step, propagators, split_tables
+    from lfwd_jax.system import assemble
+
+    opt = st.options
+
+    def one_step(e):
+        soil = lf.SawToothNearField(E_dyn_l=e, E_dyn_u=2 * e, K_p=e)
+        dev = lf.Device()
+        s = assemble(dev, soil.coefficients(dev.plate_radius))
+        split = split_tables(propagators(s, opt), _pattern(s))
+        r0 = _initial(s, 0.0 * e, 0.0 * e, 0.0 * e)
+        acc = running_init(dict(zip(RECORD, r0)))
+        r1 = _step(s, opt, split, r0, 3)
+        acc = running_update(acc, dict(zip(RECORD, r0)), dict(zip(RECORD, r1)), opt.dt)
+        return r1, acc, split
+
+    def setup(e):
+        soil = lf.SawToothNearField(E_dyn_l=e, E_dyn_u=2 * e, K_p=e)
+        dev = lf.Device()
+        s = assemble(dev, soil.coefficients(dev.plate_radius))
+        return propagators(s, opt)
+
+    x = jnp.full(batch, 8e7)
+
+    def flops(f):
+        ca = jax.jit(jax.vmap(f)).lower(x).compile().cost_analysis()
+        ca = ca[0] if isinstance(ca, list) else ca
+        return ca["flops"] / batch
+
+    total_step = flops(one_step)
+    fixed = flops(setup)
+    return total_step - fixed, fixed
+
+
+def peak_flops():
+    """(cores, GHz, dp flops/cycle/core, peak) from lscpu (AVX-512 FMA: 32, AVX2 FMA: 16)."""
+    try:
+        info = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    except OSError:
+        return None
+    cores = os.cpu_count() or 1
+    ghz = None
+    for line in info.splitlines():
+        if line.startswith("CPU max MHz:"):
+            ghz = float(line.split(":")[1]) / 1e3
+        if ghz is None and line.startswith("BogoMIPS:"):
+            ghz = float(line.split(":")[1]) / 2e3  # BogoMIPS = 2 x clock on x86
+    per_cycle = 32 if "avx512f" in info else 16 if "fma" in info else 8
+    return cores, ghz, per_cycle, cores * ghz * 1e9 * per_cycle
+
+
+# ------------------------------------------------------------------------------------------------ scipy
+
+
+def scipy_run(st, thetas, s_ref, n):
+    chosen = None
+    for tol in TOLS:
+        errs = [abs(simulate_scipy(scipy_params(st, th), duration=DURATION, rtol=tol, atol=tol * 1e-4)[0] / r - 1)
+                for th, r in zip(thetas[:3], s_ref[:3])]
+        if max(errs) < 1e-3:
+            chosen = tol
+            break
+    t0 = time.perf_counter()
+    smax = [simulate_scipy(scipy_params(st, th), duration=DURATION, rtol=chosen, atol=chosen * 1e-4)[0]
+            for th in thetas[:n]]
+    rate = n / (time.perf_counter() - t0)
+    return chosen, rate, np.array(smax)
+
+
+# ------------------------------------------------------------------------------------------------ diffrax
+
+
+def diffrax_program(st, rtol, max_phases=10):
+    import diffrax as dfx
+    import optimistix as optx
+
+    from lfwd_jax.system import assemble, reversal_offset, vector_field
+
+    keys = ("dz0", "dv0", "dzp", "dvp", "dzn")
+
+    def one(theta):
+        device, soil = _models(st, theta)
+        s = assemble(device, soil.coefficients(device.plate_radius))
+
+        def field(t, y, a):
+            contact, branch, zpl = a
+            d = vector_field(s, y[0], y[1], y[2], y[3], y[4], zpl, contact, branch)
+            return jnp.stack([d[k] for k in keys])
+
+        def uplift(t, y, args, **kw):
+            return jnp.where(args[0] > 0.5, s.k * (y[0] - y[2]) + s.c * (y[1] - y[3]), 1.0)
+
+        def reversal(t, y, args, **kw):
+            return (1.0 - 2.0 * args[1]) * field(t, y, args)[4] + 1e-30
+
+        def peak(t, y, args, **kw):  # plate velocity through zero from above: the first maximum of zp
+            return y[3] + 1e-12
+
+        event = dfx.Event([uplift, reversal, peak], root_finder=optx.Newton(rtol=1e-10, atol=1e-14))
+
+        def body(c):
+            t, y, contact, branch, zpl, smax, k = c
+            sol = dfx.diffeqsolve(
+                dfx.ODETerm(field), dfx.Tsit5(), t, DURATION, 1e-5, y, args=(contact, branch, zpl),
+                stepsize_controller=dfx.PIDController(rtol=rtol, atol=rtol * 1e-4), event=event,
+                saveat=dfx.SaveAt(t1=True), max_steps=4096, throw=False,
+            )
+            t1, y1 = sol.ts[-1], sol.ys[-1]
+            m_up, m_rev, m_peak = sol.event_mask
+            smax = jnp.where(m_peak, jnp.maximum(smax, y1[2]), smax)
+            zpl_new = jnp.where(m_rev, reversal_offset(s, branch, y1[4], zpl), zpl)
+            branch_new = jnp.where(m_rev, 1.0 - branch, branch)
+            contact_new = jnp.where(m_up, 0.0, contact)
+            # after the peak, start the next phase just past it so that it does not fire again at once
+            return (t1 + 1e-12, y1, contact_new, branch_new, zpl_new, smax, k + 1)
+
+        y0 = jnp.array([s.z0pre, s.v1, 0.0, 0.0, 0.0])
+        c0 = (jnp.asarray(0.0), y0, 1.0, 0.0, 0.0, jnp.asarray(0.0), 0)
+        out = jax.lax.while_loop(lambda c: (c[0] < DURATION) & (c[6] < max_phases), body, c0)
+        return out[5]
+
+    return jax.jit(jax.vmap(one))
+
+
+def diffrax_run(st, thetas, s_ref, n):
+    try:
+        import diffrax  # noqa: F401
+    except ImportError:
+        return None
+    th = jnp.asarray(thetas[:n])
+    chosen = None
+    for tol in TOLS[1:]:
+        f = diffrax_program(st, tol)
+        got = np.asarray(f(th[:4]))
+        if np.max(np.abs(got / s_ref[:4] - 1)) < 1e-3:
+            chosen = tol
+            break
+    if chosen is None:
+        return dict(tol=None)
+    f = diffrax_program(st, chosen)
+    t0 = time.perf_counter()
+    f(th).block_until_ready()
+    t_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    smax = np.asarray(f(th).block_until_ready())
+    rate = n / (time.perf_counter() - t0)
+    return dict(tol=chosen, rate=rate, smax=smax, first=t_first)
+
+
+# ------------------------------------------------------------------------------------------------ main
+
+
+FIRST_CALL = """
+import time; t0 = time.perf_counter()
+import lfwd_jax as lf
+scen = lf.from_dict({scen!r})
+mc = lf.montecarlo(scen, samples=1000)
+print(time.perf_counter() - t0, mc.count)
+"""
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=65536)
+    ap.add_argument("--scipy", type=int, default=20)
+    ap.add_argument("--diffrax", type=int, default=256)
+    ap.add_argument("--reference", type=int, default=8, help="samples scored against the reference solver")
+    args = ap.parse_args()
+    print(f"devices: {jax.devices()}; load: {os.getloadavg()}")
+    st = study(lf.from_dict(SCENARIO), samples=args.samples)
+    n_ref = args.reference
+    ours_rows = ours(args, st)
+    thetas = np.asarray(run_chunks(study(st.scenario, samples=max(n_ref, args.scipy, args.diffrax)))[0][:, :3])
+    s_ref = reference_smax(st, thetas[:n_ref])
+
+    # first call (fresh process, no persistent cache): import + trace + compile + 1000 samples
+    env = dict(os.environ, LFWD_CACHE_DIR="")
+    out = subprocess.run([sys.executable, "-c", FIRST_CALL.format(scen=SCENARIO)], capture_output=True, text=True, env=env)
+    first_call = float(out.stdout.split()[0]) if out.returncode == 0 else float("nan")
+
+    # elasticities (3 parameters by jvp) against the forward run, per sample
+    n_el = min(4096, args.samples)
+    st_el = study(st.scenario, samples=n_el, chunk_size=n_el, dt=1e-4, duration=DURATION)
+    elasticities(st_el, samples=64, chunk_size=64)  # compile
+    t0 = time.perf_counter()
+    elasticities(st_el, chunk_size=n_el)
+    t_grad = (time.perf_counter() - t0) / n_el
+    compiled_chunk(st_el)
+    run_chunks(st_el)
+    t0 = time.perf_counter()
+    run_chunks(st_el)
+    t_fwd = (time.perf_counter() - t0) / n_el
+
+    sc_tol, sc_rate, sc_smax = scipy_run(st, thetas, s_ref, args.scipy)
+    dx = diffrax_run(st, thetas, s_ref, args.diffrax)
+
+    def acc(smax):
+        m = min(len(smax), n_ref)
+        return np.max(np.abs(np.asarray(smax[:m]) / s_ref[:m] - 1))
+
+    print(f"load after: {os.getloadavg()}")
+    print(f"\n40 ms records, saw-tooth + near field, {args.samples} samples (ours), max |s_max / reference - 1| "
+          f"over the first {n_ref} samples\n")
+    print("| method | setting | sims/s | vs scipy | max rel. error of s_max |")
+    print("|---|---|---|---|---|")
+    for r in ours_rows:
+        print(f"| lfwd_jax (vmapped, {len(jax.devices())} device(s)) | dt = {r['dt']:g} s | {r['rate']:,.0f} | "
+              f"{r['rate'] / sc_rate:,.0f}x | {acc(r['smax']):.1e} |")
+    if dx is None:
+        print("| diffrax | not installed | - | - | - |")
+    elif dx["tol"] is None:
+        print("| diffrax | no tolerance reached 1e-3 | - | - | - |")
+    else:
+        print(f"| diffrax Tsit5 + Events (vmapped, {args.diffrax}) | rtol = {dx['tol']:g} | {dx['rate']:,.0f} | "
+              f"{dx['rate'] / sc_rate:,.1f}x | {acc(dx['smax']):.1e} |")
+    print(f"| scipy solve_ivp LSODA + events (one by one, {args.scipy}) | rtol = {sc_tol:g} | {sc_rate:,.1f} | 1x | "
+          f"{acc(sc_smax):.1e} |")
+    best = max(r["rate"] for r in ours_rows)
+    if dx is not None and dx.get("tol") is not None:
+        print(f"\nours / diffrax: {ours_rows[0]['rate'] / dx['rate']:.1f}x at dt = 1e-4 s "
+              f"(diffrax first call incl. compile {dx['first']:.1f} s)")
+    print(f"first call of lf.montecarlo (fresh process: import + trace + compile + 1000 samples): {first_call:.2f} s")
+    print(f"compile of the chunk program: {ours_rows[0]['compile']:.2f} s (dt = 1e-4 s)")
+    print(f"elasticities (3 parameters, one jvp each) / forward, per sample: {t_grad / t_fwd:.2f}")
+    per_step, fixed = step_flops(ours_rows[0]["st"])
+    pk = peak_flops()
+    n_steps = ours_rows[0]["st"].options.n_steps
+    for r in ours_rows:
+        steps = int(round(DURATION / r["dt"]))
+        rate_flops = r["rate"] * (per_step * steps + fixed)
+        line = f"dt = {r['dt']:g}: {per_step:,.0f} flops/step (XLA cost_analysis) x {steps} steps + {fixed:,.0f} setup"
+        line += f" -> {rate_flops / 1e9:.1f} GFLOP/s"
+        if pk:
+            line += f" = {100 * rate_flops / pk[3]:.1f} % of peak ({pk[0]} cores x {pk[1]:.2f} GHz x {pk[2]} flops/cycle = {pk[3] / 1e9:.0f} GFLOP/s)"
+        print(line)
+    del n_steps, best
+
+
+if __name__ == "__main__":
+    main()
