@@ -152,18 +152,20 @@ def peak_flops():
 
 
 def scipy_run(st, thetas, s_ref, n):
-    chosen = None
+    """Loosest rtol (atol = 1e-4 rtol) at which every one of the n samples runs and the first ones (those
+    with a reference) get s_max within 1e-3; returns (rtol, sims/s of that pass, s_max)."""
     for tol in TOLS:
-        errs = [abs(simulate_scipy(scipy_params(st, th), duration=DURATION, rtol=tol, atol=tol * 1e-4)[0] / r - 1)
-                for th, r in zip(thetas[:3], s_ref[:3])]
-        if max(errs) < 1e-3:
-            chosen = tol
-            break
-    t0 = time.perf_counter()
-    smax = [simulate_scipy(scipy_params(st, th), duration=DURATION, rtol=chosen, atol=chosen * 1e-4)[0]
-            for th in thetas[:n]]
-    rate = n / (time.perf_counter() - t0)
-    return chosen, rate, np.array(smax)
+        t0 = time.perf_counter()
+        try:
+            smax = np.array([simulate_scipy(scipy_params(st, th), duration=DURATION, rtol=tol, atol=tol * 1e-4)[0]
+                             for th in thetas[:n]])
+        except ValueError:  # solve_ivp's event location can fail at loose tolerances (brentq: no sign change)
+            continue
+        rate = n / (time.perf_counter() - t0)
+        m = min(n, len(s_ref))
+        if np.max(np.abs(smax[:m] / s_ref[:m] - 1)) < 1e-3:
+            return tol, rate, smax
+    return None, float("nan"), np.full(n, np.nan)
 
 
 # ------------------------------------------------------------------------------------------------ diffrax
@@ -228,10 +230,11 @@ def diffrax_run(st, thetas, s_ref, n):
         return None
     th = jnp.asarray(thetas[:n])
     chosen = None
+    m = min(n, len(s_ref))
     for tol in TOLS[1:]:
         f = diffrax_program(st, tol)
-        got = np.asarray(f(th[:4]))
-        if np.max(np.abs(got / s_ref[:4] - 1)) < 1e-3:
+        got = np.asarray(f(th[:m]))
+        if np.max(np.abs(got / s_ref[:m] - 1)) < 1e-3:
             chosen = tol
             break
     if chosen is None:
@@ -269,6 +272,8 @@ def main():
     st = study(lf.from_dict(SCENARIO), samples=args.samples)
     n_ref = args.reference
     ours_rows = ours(args, st)
+    for r in ours_rows:
+        print(f"ours dt = {r['dt']:g}: {r['rate']:,.0f} sims/s (compile {r['compile']:.2f} s)", flush=True)
     thetas = np.asarray(run_chunks(study(st.scenario, samples=max(n_ref, args.scipy, args.diffrax)))[0][:, :3])
     s_ref = reference_smax(st, thetas[:n_ref])
 
@@ -290,7 +295,9 @@ def main():
     run_chunks(st_el)
     t_fwd = (time.perf_counter() - t0) / n_el
 
+    print(f"first call {first_call:.2f} s; elasticities / forward {t_grad / t_fwd:.2f}", flush=True)
     sc_tol, sc_rate, sc_smax = scipy_run(st, thetas, s_ref, args.scipy)
+    print(f"scipy rtol {sc_tol}: {sc_rate:.1f} sims/s", flush=True)
     dx = diffrax_run(st, thetas, s_ref, args.diffrax)
 
     def acc(smax):
@@ -312,7 +319,7 @@ def main():
     else:
         print(f"| diffrax Tsit5 + Events (vmapped, {args.diffrax}) | rtol = {dx['tol']:g} | {dx['rate']:,.0f} | "
               f"{dx['rate'] / sc_rate:,.1f}x | {acc(dx['smax']):.1e} |")
-    print(f"| scipy solve_ivp LSODA + events (one by one, {args.scipy}) | rtol = {sc_tol:g} | {sc_rate:,.1f} | 1x | "
+    print(f"| scipy solve_ivp LSODA + events (one by one, {args.scipy}) | rtol = {sc_tol} | {sc_rate:,.1f} | 1x | "
           f"{acc(sc_smax):.1e} |")
     best = max(r["rate"] for r in ours_rows)
     if dx is not None and dx.get("tol") is not None:

@@ -311,6 +311,22 @@ def _mesh():
     return Mesh(np.array(jax.devices()), ("samples",))
 
 
+#: Samples per vectorised pass on a single CPU device: the chunk is run as a loop over batches of this
+#: size (lax.map), so that the step's intermediate arrays stay in the core's cache. Measured on the 2-core
+#: CPU (dt = 1e-4 s, 65536 samples): 2048 per pass ran 1.8x faster than one pass over all 65536.
+CPU_BATCH = 2048
+
+
+def _batched(fn, n_args=1):
+    """jit of fn vmapped over the sample axis; on one CPU device a lax.map over CPU_BATCH-sized batches."""
+    devices = jax.devices()
+    if len(devices) == 1 and devices[0].platform == "cpu":
+        if n_args == 1:
+            return jax.jit(lambda x: jax.lax.map(fn, x, batch_size=CPU_BATCH))
+        return jax.jit(lambda *xs: jax.lax.map(lambda a: fn(*a), xs, batch_size=CPU_BATCH))
+    return jax.jit(jax.vmap(fn))
+
+
 def _chunk_program(st: Study):
     """jit(vmap(i -> (theta_i, figures_i))), the sample axis sharded over jax.devices()."""
     key = ("chunk",) + _key(st)
@@ -321,7 +337,7 @@ def _chunk_program(st: Study):
             f = _figures(st, theta)
             return theta, jnp.stack([f[k] for k in OUTPUT_KEYS])
 
-        _PROGRAMS[key] = jax.jit(jax.vmap(one))
+        _PROGRAMS[key] = _batched(one)
     return _PROGRAMS[key]
 
 
@@ -716,7 +732,7 @@ def _elasticity_program(st: Study, wrt):
             direction = (jnp.arange(len(names)) == cols[j]).astype(jnp.float64)
             return jax.jvp(log_evd, (jnp.log(full),), (direction,))[1]  # d ln Evd / d ln x
 
-        _PROGRAMS[key] = jax.jit(jax.vmap(one))
+        _PROGRAMS[key] = _batched(one, n_args=2)
     return _PROGRAMS[key]
 
 
