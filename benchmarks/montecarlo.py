@@ -197,7 +197,8 @@ def diffrax_program(st, rtol, max_phases=10):
         def peak(t, y, args, **kw):  # plate velocity through zero from above: the first maximum of zp
             return y[3] + 1e-12
 
-        event = dfx.Event([uplift, reversal, peak], root_finder=optx.Newton(rtol=1e-10, atol=1e-14))
+        # the peak first: where two events fall in one step diffrax reports the first in this list that fired
+        event = dfx.Event([peak, uplift, reversal], root_finder=optx.Newton(rtol=1e-10, atol=1e-14))
 
         def body(c):
             t, y, contact, branch, zpl, smax, k = c
@@ -207,7 +208,7 @@ def diffrax_program(st, rtol, max_phases=10):
                 saveat=dfx.SaveAt(t1=True), max_steps=4096, throw=False,
             )
             t1, y1 = sol.ts[-1], sol.ys[-1]
-            m_up, m_rev, m_peak = sol.event_mask
+            m_peak, m_up, m_rev = sol.event_mask
             smax = jnp.where(m_peak, jnp.maximum(smax, y1[2]), smax)
             zpl_new = jnp.where(m_rev, reversal_offset(s, branch, y1[4], zpl), zpl)
             branch_new = jnp.where(m_rev, 1.0 - branch, branch)
@@ -231,7 +232,7 @@ def diffrax_run(st, thetas, s_ref, n):
     th = jnp.asarray(thetas[:n])
     chosen = None
     m = min(n, len(s_ref))
-    for tol in TOLS[1:]:
+    for tol in TOLS:
         f = diffrax_program(st, tol)
         got = np.asarray(f(th[:m]))
         if np.max(np.abs(got / s_ref[:m] - 1)) < 1e-3:
