@@ -69,6 +69,7 @@ DEFAULT_CHUNK = 65536
 DEFAULT_DT = 1e-4
 DEFAULT_DURATION = 0.04
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
+MAX_KEPT_SERIES = 100  # full time series are for looking at a few samples, not for storing the study
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -654,6 +655,8 @@ def montecarlo(scenario, samples=None, seed=None, vary=None, correlation=None, c
     st = study(scenario, samples=samples, seed=seed, vary=vary, correlation=correlation, chunk_size=chunk_size,
                dt=dt, duration=duration)
     keep = tuple(keep_series)
+    if len(keep) > MAX_KEPT_SERIES:
+        raise ParameterError("keep_series", f"at most {MAX_KEPT_SERIES} samples' time series are kept, got {len(keep)}")
     for i in keep:
         if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < st.samples:
             raise ParameterError("keep_series", f"must hold sample indices in [0, {st.samples - 1}], got {i!r}")

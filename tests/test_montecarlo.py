@@ -291,3 +291,14 @@ def test_sharding_over_four_devices_equals_single_device(cli_dir, tmp_path):
     assert proc.returncode == 0, proc.stderr
     single, _ = run_chunks(study(lf.load(cli_dir / "mc.toml"), samples=37, chunk_size=10))
     np.testing.assert_array_equal(np.load(out), single)
+
+
+def test_kept_series_is_the_full_simulation_of_the_sample(st, table):
+    from lfwd_jax.montecarlo import series_of
+
+    d = len(st.names)
+    res = series_of(st, table[2, :d])
+    assert res.series["zp"].shape == (1, st.options.n_steps + 1)
+    assert float(res.evaluation["s_max_mm"][0]) == pytest.approx(table[2, d + OUTPUT_KEYS.index("s_max_mm")], rel=1e-9)
+    with pytest.raises(lf.ParameterError, match="keep_series"):
+        lf.montecarlo(st.scenario, samples=3, vary=VARY, keep_series=(5,))
