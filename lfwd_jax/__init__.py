@@ -10,13 +10,14 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)  # float64 throughout the simulator
 
-from .api import check_inputs, run, simulate  # noqa: E402
+from .api import check_inputs, run, run_reduced, simulate  # noqa: E402
 from .device import STANDARD_DEVICE, Device  # noqa: E402
 from .driven import DRIVEN_SERIES, run_driven, simulate_driven  # noqa: E402
 from .errors import LFWDError, ParameterError, ScenarioError  # noqa: E402
 from .evaluate import EVALUATION_KEYS, evaluate_drops, evd  # noqa: E402
 from .inverse import BatchResult, FitResult, fit, fit_many  # noqa: E402
 from .records import Record, RecordError, read_record, write_record  # noqa: E402
+from .montecarlo import MonteCarloResult, montecarlo  # noqa: E402
 from .result import Result  # noqa: E402
 from .scenario import Scenario, from_dict, load  # noqa: E402
 from .sensor import BandLimit, band_limit, displayed_s_max, displayed_settlement, integrate  # noqa: E402
@@ -30,8 +31,9 @@ __version__ = "0.1.0"
 __all__ = [
     "assemble", "band_limit", "BandLimit", "BatchResult", "check_inputs", "Cone", "Device", "displayed_s_max",
     "displayed_settlement", "DRIVEN_SERIES", "evaluate_drops", "EVALUATION_KEYS", "evd", "fit", "fit_many",
-    "FitResult", "from_dict", "integrate", "LFWDError", "load", "Lumped", "NearField", "Options", "ParameterError",
-    "read_record", "Record", "RecordError", "Result", "Rigid", "run", "run_driven", "SawTooth", "SawToothNearField",
-    "Scenario", "ScenarioError", "SERIES", "simulate", "simulate_driven", "SOIL_MODELS", "SoilCoefficients",
-    "STANDARD_DEVICE", "synthetic_record", "System", "write_record",
+    "FitResult", "from_dict", "integrate", "LFWDError", "load", "Lumped", "montecarlo", "MonteCarloResult",
+    "NearField", "Options", "ParameterError", "read_record", "Record", "RecordError", "Result", "Rigid", "run",
+    "run_driven", "run_reduced", "SawTooth", "SawToothNearField", "Scenario", "ScenarioError", "SERIES", "simulate",
+    "simulate_driven", "SOIL_MODELS", "SoilCoefficients", "STANDARD_DEVICE", "synthetic_record", "System",
+    "write_record",
 ]

@@ -60,9 +60,8 @@ def run_demo(out_dir="lfwd_demo", quiet: bool = False, samples: int = 2000) -> d
     summary = {"simulation": sim.summary_dict(), "fit": fit.summary_dict(), "truth": truth}
 
     mc = _monte_carlo(device, samples, say)
-    if mc is not None:
-        writers += mc["writers"]
-        summary["montecarlo"] = mc["summary"]
+    writers += [(out / name, fn) for name, fn in mc["writers"]]
+    summary["montecarlo"] = mc["summary"]
 
     def write_summary(tmp):
         with open(tmp, "w") as fh:
@@ -77,9 +76,22 @@ def run_demo(out_dir="lfwd_demo", quiet: bool = False, samples: int = 2000) -> d
 
 
 def _monte_carlo(device, samples, say):
-    """The Monte Carlo part of the demo, when the montecarlo module is available."""
-    try:
-        from . import montecarlo  # noqa: F401
-    except ImportError:
-        return None
-    return None
+    """Evd of the demo soil when E_dyn_l (lognormal, 25 %) and K_p (uniform) are uncertain."""
+    from .montecarlo import montecarlo
+    from .plotting import figure_writer
+    from .scenario import from_dict
+
+    say(f"\n4. Monte Carlo: {samples} drops with E_dyn_l lognormal (median 80 MPa, cov 25 %) and K_p uniform "
+        "(50-200 MN/m), correlated with E_dyn_u (rank 0.8)")
+    scen = from_dict({"soil": {"model": DEMO_SOIL.name, "E_dyn_l": float(DEMO_SOIL.E_dyn_l),
+                               "E_dyn_u": float(DEMO_SOIL.E_dyn_u), "K_p": float(DEMO_SOIL.K_p)},
+                      "device": {k: float(getattr(device, k)) for k in type(device)._data_fields}})
+    vary = {"soil": {"E_dyn_l": {"dist": "lognormal", "median": 8e7, "cov": 0.25},
+                     "E_dyn_u": {"dist": "lognormal", "median": 1.6e8, "cov": 0.25},
+                     "K_p": {"dist": "uniform", "low": 5e7, "high": 2e8}}}
+    corr = {"names": ["soil.E_dyn_l", "soil.E_dyn_u"], "matrix": [[1.0, 0.8], [0.8, 1.0]]}
+    mc = montecarlo(scen, samples=samples, seed=7, vary=vary, correlation=corr)
+    say(mc.summary())
+    fig = mc.plot()
+    return {"writers": [("montecarlo.png", figure_writer(fig, "montecarlo.png")), ("montecarlo.csv", mc.write_csv_to)],
+            "summary": mc.summary_dict()}
