@@ -81,8 +81,8 @@ def _monte_carlo(device, samples, say):
     from .plotting import figure_writer
     from .scenario import from_dict
 
-    say(f"\n4. Monte Carlo: {samples} drops with E_dyn_l lognormal (median 80 MPa, cov 25 %) and K_p uniform "
-        "(50-200 MN/m), correlated with E_dyn_u (rank 0.8)")
+    say(f"\n4. Monte Carlo: {samples} drops; E_dyn_l and E_dyn_u lognormal (medians 80 / 160 MPa, cov 25 %, "
+        "correlation 0.8), K_p uniform on 50-200 MN/m")
     scen = from_dict({"soil": {"model": DEMO_SOIL.name, "E_dyn_l": float(DEMO_SOIL.E_dyn_l),
                                "E_dyn_u": float(DEMO_SOIL.E_dyn_u), "K_p": float(DEMO_SOIL.K_p)},
                       "device": {k: float(getattr(device, k)) for k in type(device)._data_fields}})

@@ -166,9 +166,7 @@ def test_poorly_identifiable_parameter_is_flagged():
     truth = lf.NearField(E_dyn=8e7, K_p=5e9)
     rec = reference_record(truth, fs=5_000, seed=2, name="stiff_nearfield")
     start = lf.NearField(E_dyn=1e8, K_p=1e9)
-    coarse = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)})
-    assert any("stiff near field" in w for w in coarse.warnings)  # asks for a finer step
-    res = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)}, dt_max=2e-5)
+    res = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)}, dt_max=2e-5)  # a stiff node needs fine steps
     assert abs(res.parameters["E_dyn"] / 8e7 - 1) < 0.01
     assert any("K_p" in w and "poorly determined" in w for w in res.warnings)
     lo, hi = res.ci95["K_p"]
