@@ -180,6 +180,9 @@ def cmd_demo(args) -> int:
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise ParameterError("--out", f"exists and is not a directory: {args.out}")
     run_demo(args.out, quiet=args.quiet)
+    return 0
+
+
 def _positive_int(option):
     def parse(text):
         try:
@@ -259,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="lfwd_demo", help="folder for the figures and results (default ./lfwd_demo)")
     d.add_argument("-q", "--quiet", action="store_true", help="print only where the results went")
     d.set_defaults(func=cmd_demo)
+
     m = sub.add_parser("montecarlo", help="sample the scenario's [montecarlo] distributions and write one row per sample")
     m.add_argument("scenario", help="scenario TOML file with a [montecarlo] section")
     m.add_argument("--samples", help="number of samples (overrides montecarlo.samples)")
