@@ -61,7 +61,10 @@ def scipy_fit(rec, device=lf.Device()):
         a = np.zeros_like(t)
         post = t >= x[3]
         if post.any():
-            a[post] = plate_acceleration_scipy(p, t[post] - x[3], rtol=1e-6, atol=1e-9)
+            try:
+                a[post] = plate_acceleration_scipy(p, t[post] - x[3], rtol=1e-8, atol=1e-12)
+            except ValueError:  # solve_ivp's event location can fail (f(a), f(b) of the same sign)
+                return np.full_like(y, 1e3)
         return a + x[4] - y
 
     sol = least_squares(model, x0, x_scale="jac", method="trf")
@@ -97,12 +100,16 @@ def main():
     err_batch = np.array([[abs(e) for e in errors(r.parameters, tr).values()]
                           for r, tr in zip(batch.results, truths) if r is not None and r.converged])
 
+    print(f"ours: one record {t_single * 1e3:.0f} ms (first call {t_first:.1f} s), batch {t_batch:.1f} s for "
+          f"{args.records} records ({len(ok)} converged)", flush=True)
     t0 = time.perf_counter()
     sp = [scipy_fit(r) for r in recs[: args.scipy]]
     t_scipy = (time.perf_counter() - t0) / args.scipy
     err_scipy = np.array([[abs(e) for e in errors(est, tr).values()] for (est, _), tr in zip(sp, truths)])
 
-    print(f"load average: {os.getloadavg()[0]:.2f}; fs = {args.fs:g} Hz; devices: {lf.run.__module__ and __import__('jax').devices()}")
+    import jax
+
+    print(f"load average: {os.getloadavg()[0]:.2f}; fs = {args.fs:g} Hz; devices: {jax.devices()}")
     print("| method | time per record | max rel. error E_dyn_l / E_dyn_u / K_p | note |")
     print("|---|---|---|---|")
     es = np.max(np.abs([[*e.values()] for e in err_single]), axis=0)

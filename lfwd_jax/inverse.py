@@ -29,7 +29,7 @@ time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
    from the residuals. 95 % intervals are u +- 1.96 sd mapped back (so they stay positive), the correlation
    matrix is that of u.
 Stopping (MINPACK-like, per chain): relative cost decrease < ``ftol``, largest scaled step < ``xtol``
-(1e-8 in log units for parameters, in samples for impact times), or scaled gradient < ``gtol``: converged;
+(1e-5 in log units for parameters, in samples for impact times), or scaled gradient < ``gtol``: converged;
 ``max_iter`` reached or the damping grew without bound: not converged, reported as a failure.
 An optional first-order stage with any optax optimiser (``first_order=optax.adam(1e-2)``, ``first_order_steps``) runs
 before Levenberg-Marquardt, for users who prefer it on badly scaled problems.
@@ -706,7 +706,7 @@ class Prepared:
     soil: object
     device: object
     band: tuple | None
-    tol: tuple = (1e-8, 1e-6, 1e-6, 60)  # ftol, xtol, gtol, max_iter (traced: no recompilation)
+    tol: tuple = (1e-6, 1e-5, 1e-6, 60)  # ftol, xtol, gtol, max_iter (traced: no recompilation)
     force: np.ndarray = None  # (drops, n) driving force of the load-driven mode (zeros otherwise)
 
 
@@ -745,7 +745,7 @@ def _model_setup(scenario, soil, device):
 def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, channel: str | None = None,
             drop: int | None = None, joint: bool = False, band_limit="record", band_order: int = 2,
             window: float | None = 0.04, dt_max: float = 1e-4, starts: int = 24, refine: int = 2,
-            max_iter: int = 60, ftol: float = 1e-8, xtol: float = 1e-6, gtol: float = 1e-6, bounds: dict | None = None,
+            max_iter: int = 60, ftol: float = 1e-6, xtol: float = 1e-5, gtol: float = 1e-6, bounds: dict | None = None,
             first_order=None, first_order_steps: int = 0, driven: bool = False) -> Prepared:
     """Read and validate one record and set up its fit (see :func:`fit` for the arguments)."""
     _settings(starts, refine, max_iter, window, dt_max)
