@@ -317,10 +317,6 @@ def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
     return r, jnp.concatenate([J1, ones], axis=1)
 
 
-def _clip(spec: Spec, u, lo, hi):
-    return jnp.clip(u, lo, hi)
-
-
 def _levenberg_marquardt(spec: Spec, u0, obs, soil, device, lo, hi):
     """One LM chain (vmapped over chains by the caller). Returns a dict of its final state."""
     m_valid = jnp.sum(obs["mask"])
@@ -348,7 +344,7 @@ def _levenberg_marquardt(spec: Spec, u0, obs, soil, device, lo, hi):
         A = H + st["lam"] * jnp.diag(dH)
         delta = -jnp.linalg.solve(A, g)
         delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
-        u_new = _clip(spec, u + delta, lo, hi)
+        u_new = jnp.clip(u + delta, lo, hi)
         step = u_new - u
         cost_new, J_new, r_new = evaluate(u_new)
         predicted = -(g @ step + 0.5 * step @ (H @ step))
@@ -599,6 +595,9 @@ class FitResult:
         return "\n".join(lines)
 
     def __str__(self) -> str:
+        return self.summary()
+
+    def __repr__(self) -> str:  # notebooks show the summary, not every array
         return self.summary()
 
     def write_json_to(self, path) -> None:
@@ -917,7 +916,11 @@ class BatchResult:
             for r in rows:
                 w.writerow({k: (_csv_value(r.get(k))) for k in cols})
 
+    def __repr__(self) -> str:
+        return self.summary()
+
     def summary(self) -> str:
+        """One line per record: status, estimates and R², or the error."""
         ok = sum(1 for r in self.results if r is not None and r.converged)
         lines = [f"{len(self.names)} records: {ok} fitted, {len(self.names) - ok} failed"]
         for row in self.rows():
@@ -1092,13 +1095,11 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         warnings.append(f"the fitted soil is too stiff for the fit's time step ({e.message}); lower dt_max")
     co = est_soil.coefficients(est_dev.plate_radius)
     h = spec.T / spec.q
-    if co.nearfield and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and h > STIFF_DT:
+    if co.nearfield and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and h > STIFF_DT * (1 + 1e-9):
         warnings.append(f"stiff near field (K_p = {float(co.K_p) / float(co.K_l):.0f} x the cone's K): the samples right "
                         f"after each switch need a finer step; refit with dt_max <= {STIFF_DT:g} s")
     fitted = data + r.reshape(D, -1)
     times = np.array([t_start[d] + np.arange(spec.n) * spec.T for d in range(D)])
-    for d in range(D):
-        pass
     return FitResult(
         record=rec.name, channel=channel, parameters=params, ci95=ci, std=std, correlation=corr,
         rms_residual=rms, r_squared=r2, impact_time_s=t_imp, impact_time_ci95=t_ci, offset=offset, offset_std=offset_std,

@@ -169,6 +169,7 @@ def test_poorly_identifiable_parameter_is_flagged():
     res = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)}, dt_max=2e-5)  # a stiff node needs fine steps
     assert abs(res.parameters["E_dyn"] / 8e7 - 1) < 0.01
     assert any("K_p" in w and "poorly determined" in w for w in res.warnings)
+    assert not any("stiff near field" in w for w in res.warnings)  # the step is fine enough now
     lo, hi = res.ci95["K_p"]
     assert lo < 5e9 < hi and hi / lo > 2
 
