@@ -70,8 +70,8 @@ def run_demo(out_dir="lfwd_demo", quiet: bool = False, samples: int = 2000) -> d
 
     writers.append((out / "demo.json", write_summary))
     commit_outputs(writers)
-    say(f"\nWrote {', '.join(str(p.name) for p, _ in writers)} into {out.resolve()}/ "
-        f"({time.perf_counter() - t0:.0f} s)")
+    print(f"{'' if quiet else chr(10)}Wrote {', '.join(str(p.name) for p, _ in writers)} into {out.resolve()}/ "
+          f"({time.perf_counter() - t0:.0f} s)")  # also with --quiet: where the results went
     return {"out_dir": str(out.resolve()), "files": [str(p) for p, _ in writers], "fit": fit, "simulation": sim}
 
 
