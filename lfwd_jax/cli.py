@@ -99,39 +99,30 @@ def cmd_fit(args) -> int:
         raise ParameterError("--plot", "needs a single record (use --out-dir for one figure per record)")
     scen = sc.load(args.scenario) if args.scenario else None
     kw = _fit_kwargs(args)
-    if len(args.records) == 1:
+    single = len(args.records) == 1
+    if single:
         res = inverse.fit(args.records[0], scen, **kw)
-        writers = []
-        if args.json:
-            writers.append((args.json, res.write_json_to))
-        if args.plot:
-            from .plotting import figure_writer
-
-            writers.append((args.plot, figure_writer(res.plot(), args.plot)))
         batch = inverse.BatchResult([res.record], [res], [None])
-        if args.summary:
-            writers.append((args.summary, batch.write_csv_to))
-        if args.out_dir:
-            writers += _per_record_writers(args.out_dir, batch)
-        commit_outputs(writers)
-        if not args.quiet:
-            print(res.summary())
-        if not res.converged:
-            sys.stderr.write(f"lfwd: error: {res.record}: the fit did not converge ({res.message})\n")
-            return EXIT_FAILED
-        return 0
-    batch = inverse.fit_many(args.records, scen, progress=not args.quiet and sys.stderr.isatty(), **kw)
+    else:
+        batch = inverse.fit_many(args.records, scen, progress=not args.quiet and sys.stderr.isatty(), **kw)
     writers = []
-    if args.json:
-        writers.append((args.json, lambda tmp: _write_json_list(tmp, batch)))
+    if args.json:  # one record: its object; several: a list
+        writers.append((args.json, res.write_json_to if single else (lambda tmp: _write_json_list(tmp, batch))))
+    if args.plot:
+        from .plotting import figure_writer
+
+        writers.append((args.plot, figure_writer(res.plot(), args.plot)))
     if args.summary:
         writers.append((args.summary, batch.write_csv_to))
     if args.out_dir:
         writers += _per_record_writers(args.out_dir, batch)
     commit_outputs(writers)
     if not args.quiet:
-        print(batch.summary())
+        print(res.summary() if single else batch.summary())
     failed = [n for n, r in zip(batch.names, batch.results) if r is None or not r.converged]
+    if single and failed:
+        sys.stderr.write(f"lfwd: error: {res.record}: the fit did not converge ({res.message})\n")
+        return EXIT_FAILED
     if failed:
         sys.stderr.write(f"lfwd: error: {len(failed)} of {len(batch.names)} records failed (see the summary)\n")
         return EXIT_FAILED

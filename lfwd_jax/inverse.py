@@ -37,6 +37,7 @@ before Levenberg-Marquardt, for users who prefer it on badly scaled problems.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 from functools import partial
 
@@ -108,10 +109,6 @@ class Param:
     transform: str  # "log" or "logit_half"
     low: float
     high: float
-
-    @property
-    def label(self) -> str:
-        return self.name
 
     def encode(self, x):
         x = np.asarray(x, float)
@@ -664,10 +661,7 @@ def _segments(record: Record, column: str, drop, joint: bool, window: float | No
     if joint:
         chosen = list(range(len(ranges)))
     elif drop is None:
-        if len(ranges) > 1:
-            chosen = [0]
-        else:
-            chosen = [0]
+        chosen = [0]  # the first drop unless told otherwise
     else:
         if not isinstance(drop, int) or not 0 <= drop < len(ranges):
             raise ParameterError("--drop", f"must be an integer in [0, {len(ranges) - 1}] (the record holds {len(ranges)} drop(s)), got {drop!r}")
@@ -949,7 +943,8 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
     names = [r.name if isinstance(r, Record) else str(r) for r in records]
     results, errors = [None] * len(names), [None] * len(names)
     # settings that do not depend on a record are checked once: a bad one is not a bad record
-    _settings(*(kwargs.get(k, d) for k, d in (("starts", 24), ("refine", 2), ("max_iter", 60), ("window", 0.04), ("dt_max", 1e-4))))
+    defaults = inspect.signature(prepare).parameters
+    _settings(*(kwargs.get(k, defaults[k].default) for k in ("starts", "refine", "max_iter", "window", "dt_max")))
     soil, device, from_record = _model_setup(scenario, kwargs.get("soil"), kwargs.get("device"))
     if not from_record:
         fitted = kwargs.get("parameters")

@@ -32,10 +32,8 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import shutil
 import sys
-from functools import lru_cache
 from pathlib import Path
 
 import jax

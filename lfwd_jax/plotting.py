@@ -24,6 +24,16 @@ def save(fig, path) -> None:
     write_atomic(path, figure_writer(fig, path))
 
 
+def _finish(fig, ax, path):
+    """Grid on every panel, tight layout, save to ``path`` if given; returns the figure."""
+    for a in ax.flat:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    if path is not None:
+        save(fig, path)
+    return fig
+
+
 def plot_result(result, path=None, drop: int = 0):
     """Four panels for one drop: plate displacement, plate acceleration, forces, force-displacement loop."""
     s = {k: v[drop] for k, v in result.series.items()}
@@ -46,12 +56,7 @@ def plot_result(result, path=None, drop: int = 0):
         f"{result.soil.name}, drop {drop + 1}: s_max = {e['s_max_mm']:.3f} mm, Evd = {e['Evd_MN_m2']:.1f} MN/m², "
         f"s/v = {e['s_over_v_ms']:.2f} ms"
     )
-    for a in ax.flat:
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    if path is not None:
-        save(fig, path)
-    return fig
+    return _finish(fig, ax, path)
 
 
 def plot_fit(res, path=None, drop: int = 0):
@@ -94,9 +99,4 @@ def plot_fit(res, path=None, drop: int = 0):
     est = ", ".join(f"{k} = {v:.4g}" for k, v in res.parameters.items())
     status = "" if res.converged else "  [NOT CONVERGED]"
     fig.suptitle(f"{res.record}: {est}{status}")
-    for a in ax.flat:
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    if path is not None:
-        save(fig, path)
-    return fig
+    return _finish(fig, ax, path)
