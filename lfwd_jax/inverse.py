@@ -21,10 +21,14 @@ Unknowns u: positive parameters by their logarithm, Poisson's ratio by the logit
 time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
 1. Global stage: a scrambled Halton design of ``starts`` soil vectors around the starting values (from the
    scenario, else from the record), all simulated at once with ``jax.vmap``; the offset is profiled out.
-2. Local stage: Levenberg-Marquardt from the ``refine`` best starts, vmapped, with Jacobians from
-   ``jax.jacfwd`` through the simulation. The least-cost converged chain wins. Several independent chains
-   from different basins guard against the traps a single local fit falls into (e.g. a near-field
-   stiffness K_p several times too large).
+2. Local stage: Levenberg-Marquardt from the ``refine`` best starts, stepped together, with Jacobians
+   from ``jax.jacfwd`` through the simulation. The least-cost converged chain wins. Several independent
+   chains from different basins guard against the traps a single local fit falls into (e.g. a near-field
+   stiffness K_p several times too large); a chain that can no longer beat a converged one is dropped.
+   The cost jumps where an impact time crosses a sample time (the acceleration jumps at impact), so after
+   a step that crossed one was rejected, or at the first convergence, each impact time is confined to its
+   sample interval, where the cost is smooth, and the neighbouring interval is tried once
+   (:func:`_lm_chain`).
 3. Uncertainty: Gauss-Newton covariance sigma^2 (J^T J)^-1 in u, with sigma^2 = SSR / (n - p) estimated
    from the residuals. 95 % intervals are u +- 1.96 sd mapped back (so they stay positive), the correlation
    matrix is that of u.
@@ -78,7 +82,8 @@ RESULT_KEYS = ("parameters", "ci95", "correlation", "rms_residual_m_s2", "r_squa
 
 STOP_REASONS = ("running", "ftol: relative cost decrease below tolerance", "xtol: step below tolerance",
                 "gtol: gradient below tolerance", "max_iter: iteration limit reached",
-                "stalled: no step reduces the cost", "non-finite model output")
+                "stalled: no step reduces the cost", "non-finite model output",
+                "dropped: another chain converged lower than this one could reach")
 _CONVERGED_CODES = (1, 2, 3)
 
 Z95 = 1.959963984540054
@@ -314,10 +319,29 @@ def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
     return r, jnp.concatenate([J1, ones], axis=1)
 
 
-def _levenberg_marquardt(spec: Spec, u0, obs, soil, device, lo, hi):
-    """One LM chain (vmapped over chains by the caller). Returns a dict of its final state."""
+#: Impact times are kept this fraction of a sample inside their sample interval once it is fixed, so that the
+#: first simulated sample k0 = floor(t / T) + 1 is unambiguous (tau = k0 T - t in [EDGE T, (1 - EDGE) T]).
+EDGE = 1e-7
+
+
+def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
+    """One Levenberg-Marquardt chain as ``(init, step, predicted_minimum)`` on a state dict (code 0: running).
+
+    Bounds are handled by projection with an active set (a variable at a bound whose gradient points out of
+    the box leaves the step). The impact times need more care: the first simulated sample changes when an
+    impact time crosses a sample time, so the cost jumps there (by the acceleration jump (k z0pre + c v1)/M at
+    impact, often tens of noise sd). A plain LM then zig-zags towards such an edge for tens of iterations, or
+    stops in the wrong sample interval. So each impact time starts free; once a rejected step crossed a
+    sample time (or at the first convergence) every impact time is confined to its current sample interval,
+    where the cost is smooth. After convergence each drop's impact time is tried once in the neighbouring
+    interval across its nearer edge (walking on while that lowers the cost and the time sits at the far
+    edge); a trial whose Gauss-Newton prediction cannot beat the best cost is dropped after one evaluation.
+    """
     m_valid = jnp.sum(obs["mask"])
     scale = spec.scale()
+    P, Dt, T = spec.n_theta, spec.n_time, spec.T
+    ftol, xtol, gtol, max_iter = obs["tol"][0], obs["tol"][1], obs["tol"][2], obs["tol"][3]
+    t_sl = slice(P, P + Dt)
 
     def evaluate(u):
         r, J = _residual_and_jacobian(spec, u, obs, soil, device)
@@ -325,48 +349,161 @@ def _levenberg_marquardt(spec: Spec, u0, obs, soil, device, lo, hi):
         ok = jnp.isfinite(cost) & jnp.all(jnp.isfinite(J))
         return jnp.where(ok, cost, jnp.inf), jnp.where(ok, J, 0.0), jnp.where(ok, r, 0.0)
 
-    cost0, J0, r0 = evaluate(u0)
-    state0 = dict(u=u0, cost=cost0, J=J0, r=r0, lam=jnp.asarray(1e-3), it=jnp.asarray(0), code=jnp.asarray(0),
-                  nu=jnp.asarray(2.0))
-    state0["code"] = jnp.where(jnp.isfinite(cost0), 0, 6)
+    def interval(u):
+        """Sample index k0 of the interval each impact time lies in: t in ((k0 - 1) T, k0 T]."""
+        return jnp.floor(u[t_sl] / T) + 1.0
 
-    def cond(st):
-        return st["code"] == 0
+    def box(u, locked):
+        if not Dt:
+            return lo, hi
+        k0 = interval(u)
+        lo_t = jnp.where(locked, jnp.maximum((k0 - 1.0 + EDGE) * T, lo[t_sl]), lo[t_sl])
+        hi_t = jnp.where(locked, jnp.minimum((k0 - EDGE) * T, hi[t_sl]), hi[t_sl])
+        return lo.at[t_sl].set(lo_t), hi.at[t_sl].set(hi_t)
 
-    def body(st):
-        J, r, u = st["J"], st["r"], st["u"]
+    def gauss_newton(J, r, free, lam):
+        """Damped step on the free variables, and the gradient and Hessian."""
         g = J.T @ r
         H = J.T @ J
         dH = jnp.maximum(jnp.diag(H), 1e-300)
-        A = H + st["lam"] * jnp.diag(dH)
-        delta = -jnp.linalg.solve(A, g)
-        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
-        u_new = jnp.clip(u + delta, lo, hi)
-        step = u_new - u
-        cost_new, J_new, r_new = evaluate(u_new)
+        both = free[:, None] & free[None, :]
+        A = jnp.where(both, H + lam * jnp.diag(dH), 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+        delta = -jnp.linalg.solve(A, jnp.where(free, g, 0.0))
+        return jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0), g, H, dH
+
+    def switch_to(u, d, direction):
+        """u with the impact time of drop d moved just across the edge of its interval in ``direction``."""
+        k0 = interval(u)[d]
+        t_new = jnp.where(direction > 0, (k0 + EDGE) * T, (k0 - 1.0 - EDGE) * T)
+        t_new = jnp.clip(t_new, lo[P + d], hi[P + d])
+        return u.at[P + d].set(t_new)
+
+    def body(st):
+        J, r, u = st["J"], st["r"], st["u"]
+        lo_b, hi_b = box(u, st["locked"])
+        g = J.T @ r
+        free = ~(((u <= lo_b) & (g > 0)) | ((u >= hi_b) & (g < 0)))
+        delta, g, H, dH = gauss_newton(J, r, free, st["lam"])
+        u_lm = jnp.clip(u + delta, lo_b, hi_b)
+        pending = st["pending"]
+        u_eval = jnp.where(pending, st["u_next"], u_lm)
+        cost_new, J_new, r_new = evaluate(u_eval)
+        step = u_lm - u
         predicted = -(g @ step + 0.5 * step @ (H @ step))
         actual = st["cost"] - cost_new
         rho = actual / jnp.where(predicted > 0, predicted, 1e-300)
-        accept = (actual > 0) & jnp.isfinite(cost_new)
+        accept = pending | ((actual > 0) & jnp.isfinite(cost_new))
         lam_acc = st["lam"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-        lam = jnp.where(accept, lam_acc, st["lam"] * st["nu"])
+        lam = jnp.where(pending, 1e-3, jnp.where(accept, lam_acc, st["lam"] * st["nu"]))
         nu = jnp.where(accept, 2.0, st["nu"] * 2.0)
         it = st["it"] + 1
-        ftol, xtol, gtol, max_iter = obs["tol"][0], obs["tol"][1], obs["tol"][2], obs["tol"][3]
         small_f = accept & (actual <= ftol * cost_new)
         small_x = jnp.max(jnp.abs(step) / scale) <= xtol
-        gnorm = jnp.max(jnp.abs(g) / jnp.sqrt(dH)) / jnp.sqrt(jnp.maximum(2.0 * st["cost"], 1e-300))
-        small_g = gnorm <= gtol
-        code = jnp.where(small_g, 3, jnp.where(small_x & (accept | (lam > 1e10)), 2, jnp.where(small_f, 1, 0)))
+        gnorm = jnp.max(jnp.where(free, jnp.abs(g) / jnp.sqrt(dH), 0.0)) / jnp.sqrt(jnp.maximum(2.0 * st["cost"], 1e-300))
+        code = jnp.where(gnorm <= gtol, 3, jnp.where(small_x & (accept | (lam > 1e10)), 2, jnp.where(small_f, 1, 0)))
         code = jnp.where((code == 0) & (lam > 1e16), 5, code)
-        code = jnp.where((code == 0) & (it >= max_iter), 4, code)
-        return dict(
-            u=jnp.where(accept, u_new, u), cost=jnp.where(accept, cost_new, st["cost"]),
-            J=jnp.where(accept, J_new, J), r=jnp.where(accept, r_new, r), lam=lam, it=it, code=code, nu=nu,
-        )
+        code = jnp.where(pending, 0, code)
+        cur = dict(u=jnp.where(accept, u_eval, u), cost=jnp.where(accept, cost_new, st["cost"]),
+                   J=jnp.where(accept, J_new, J), r=jnp.where(accept, r_new, r))
+        new = dict(st, **cur, lam=lam, nu=nu, it=it, code=code, pending=jnp.asarray(False))
+        if not Dt:
+            new["code"] = jnp.where((code == 0) & (it >= max_iter), 4, code)
+            return new
+        # a rejected step that crossed a sample time: confine the impact times to their intervals from now on
+        crossed = jnp.any(interval(u_lm) != interval(u))
+        new["locked"] = st["locked"] | (~accept & crossed) | pending
+        # a trial in the neighbouring interval whose Gauss-Newton optimum cannot beat the best: drop it
+        lo_n, hi_n = box(u_eval, True)
+        g_n = J_new.T @ r_new
+        free_n = ~(((u_eval <= lo_n) & (g_n > 0)) | ((u_eval >= hi_n) & (g_n < 0)))
+        d_n, _, H_n, _ = gauss_newton(J_new, r_new, free_n, 1e-9)
+        hopeless = pending & (cost_new + g_n @ d_n + 0.5 * d_n @ (H_n @ d_n) >= st["best"]["cost"])
+        done_here = (code > 0) | hopeless  # this chain position has converged (or stalled, or is abandoned)
+        best = st["best"]
+        better = (code > 0) & (code < 4) & (cur["cost"] < best["cost"])
+        # 5 (stalled) keeps the best of the converged positions; a first stall still counts as a result
+        take = better | ((code > 0) & ~jnp.isfinite(best["cost"]))
+        best_new = jax.tree.map(lambda a, b: jnp.where(take, a, b), dict(cur, code=code), best)
+        # where next: walk on (trial improved and the time sits at the far edge), next drop, or stop
+        d = st["cursor"]
+        t_d = cur["u"][P + d]
+        k0_d = jnp.floor(t_d / T) + 1.0
+        at_far = jnp.where(st["direction"] > 0, t_d >= (k0_d - 2 * EDGE) * T, t_d <= (k0_d - 1.0 + 2 * EDGE) * T)
+        walk = st["trial"] & better & at_far
+        cursor = jnp.where(st["trial"] & ~walk, d + 1, d)
+        next_d = jnp.minimum(cursor, Dt - 1)
+        # restart from the best position (a failed trial returns there)
+        u_base = jnp.where(walk | ~st["trial"], cur["u"], best_new["u"])
+        t_b = u_base[P + next_d]
+        nearer = jnp.where(t_b - (jnp.floor(t_b / T)) * T > 0.5 * T, 1.0, -1.0)
+        direction = jnp.where(walk, st["direction"], nearer)
+        go = done_here & (cursor < Dt) & (it < max_iter)
+        stop = done_here & ~go
+        restore = done_here & st["trial"] & ~walk  # leave the failed trial: back to the best position
+        for k in ("u", "cost", "J", "r"):
+            new[k] = jnp.where(restore | stop, best_new[k], new[k])
+        new.update(best=best_new, cursor=cursor, direction=jnp.where(go, direction, st["direction"]),
+                   trial=jnp.where(done_here, go, st["trial"]), pending=go,
+                   u_next=jnp.where(go, switch_to(u_base, next_d, direction), st["u_next"]))
+        final_code = jnp.where(jnp.isfinite(best_new["cost"]), best_new["code"], code)
+        new["code"] = jnp.where(stop, final_code, 0)
+        # out of iterations: the best converged position if there is one (a trial was running), else a failure
+        out_of_time = (new["code"] == 0) & (it >= max_iter)
+        have_best = jnp.isfinite(best_new["cost"]) & (best_new["code"] < 4)
+        for k in ("u", "cost", "J", "r"):
+            new[k] = jnp.where(out_of_time & have_best, best_new[k], new[k])
+        new["code"] = jnp.where(out_of_time, jnp.where(have_best, best_new["code"], 4), new["code"])
+        return new
 
-    st = jax.lax.while_loop(cond, body, state0)
-    return dict(u=st["u"], cost=st["cost"], J=st["J"], r=st["r"], iterations=st["it"], code=st["code"], m=m_valid)
+    def init(u0):
+        cost0, J0, r0 = evaluate(u0)
+        zero_i, false = jnp.asarray(0), jnp.asarray(False)
+        best0 = dict(u=u0, cost=jnp.asarray(jnp.inf), J=J0, r=r0, code=jnp.where(jnp.isfinite(cost0), 4, 6))
+        return dict(u=u0, cost=cost0, J=J0, r=r0, lam=jnp.asarray(1e-3), it=zero_i,
+                    code=jnp.where(jnp.isfinite(cost0), 0, 6), nu=jnp.asarray(2.0), locked=false, trial=false,
+                    cursor=zero_i, direction=jnp.asarray(0.0), pending=false, u_next=u0, best=best0)
+
+    def predicted_minimum(st):
+        """The cost at the Gauss-Newton optimum of the chain's local linear model."""
+        lo_b, hi_b = box(st["u"], st["locked"])
+        g = st["J"].T @ st["r"]
+        free = ~(((st["u"] <= lo_b) & (g > 0)) | ((st["u"] >= hi_b) & (g < 0)))
+        d, _, H, _ = gauss_newton(st["J"], st["r"], free, 1e-9)
+        return st["cost"] + g @ d + 0.5 * d @ (H @ d)
+
+    return init, body, predicted_minimum, m_valid
+
+
+#: Chain code of a chain stopped because another chain converged lower than it could reach.
+DROPPED = 7
+
+
+def _levenberg_marquardt(spec: Spec, u_starts, obs, soil, device, lo, hi):
+    """Levenberg-Marquardt chains from the rows of ``u_starts``, stepped together in one loop.
+
+    A chain still in its first descent is dropped (code ``DROPPED``) once another chain has converged to a
+    cost below the optimum of its own local Gauss-Newton model: it cannot win, and a vmapped loop would
+    otherwise run every batch entry for as long as its slowest chain. Returns the stacked final states.
+    """
+    init, step, predicted_minimum, m_valid = _lm_chain(spec, obs, soil, device, lo, hi)
+    converged_codes = jnp.asarray(_CONVERGED_CODES)
+
+    def active(st):
+        conv = jnp.isin(st["code"], converged_codes)
+        best = jnp.min(jnp.where(conv, st["cost"], jnp.inf))
+        first = (st["code"] == 0) & ~st["trial"] & ~jnp.isfinite(st["best"]["cost"])
+        dropped = first & (jax.vmap(predicted_minimum)(st) > best)
+        return (st["code"] == 0) & ~dropped, dropped
+
+    def body(st):
+        run, _ = active(st)
+        new = jax.vmap(step)(st)
+        return jax.tree.map(lambda a, b: jnp.where(run.reshape(run.shape + (1,) * (a.ndim - 1)), a, b), new, st)
+
+    st = jax.lax.while_loop(lambda s: jnp.any(active(s)[0]), body, jax.vmap(init)(u_starts))
+    code = jnp.where(active(st)[1], DROPPED, st["code"])
+    return dict(u=st["u"], cost=st["cost"], J=st["J"], r=st["r"], iterations=st["it"], code=code,
+                m=jnp.broadcast_to(m_valid, code.shape))
 
 
 def _first_order(spec: Spec, u0, obs, soil, device, lo, hi):
@@ -430,7 +567,7 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     u_starts = jnp.clip(u_starts, lo, hi)
     if spec.first_order is not None and spec.first_order_steps > 0:
         u_starts = jax.vmap(lambda u: _first_order(spec, u, obs, soil, device, lo, hi))(u_starts)
-    chains = jax.vmap(lambda u: _levenberg_marquardt(spec, u, obs, soil, device, lo, hi))(u_starts)
+    chains = _levenberg_marquardt(spec, u_starts, obs, soil, device, lo, hi)
     converged = jnp.isin(chains["code"], jnp.asarray(_CONVERGED_CODES))
     key = jnp.where(converged, chains["cost"], jnp.inf)
     best = jnp.where(jnp.any(converged), jnp.argmin(key), jnp.argmin(chains["cost"]))

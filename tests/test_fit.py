@@ -118,6 +118,53 @@ def test_poor_start_does_not_fall_into_the_near_field_trap():
         assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
 
 
+#: Soils, on-grid impact times and seeds where a plain LM needed 29-34 iterations (found by a scan).
+ON_GRID = [
+    (lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.44e8, K_p=1.2e8), 3.4e-3, 45),
+    (lf.SawToothNearField(E_dyn_l=1.2e8, E_dyn_u=1.8e8, K_p=2e8), 3.0e-3, 46),
+    (lf.SawToothNearField(E_dyn_l=1.2e8, E_dyn_u=1.8e8, K_p=2e8), 3.1e-3, 47),
+    (lf.SawToothNearField(E_dyn_l=6e7, E_dyn_u=1.5e8, K_p=6e7), 3.4e-3, 51),
+]
+
+
+def test_impact_exactly_on_a_sample_time():
+    """The cost jumps where the impact time crosses a sample time (the acceleration jumps at impact). An
+    impact that falls on a sample is the worst case: the minimum sits on the jump. The fit must still find
+    it, in few iterations (a plain LM zig-zagged towards the edge for ~30 iterations on these records)."""
+    recs = [reference_record(soil, fs=10_000, impact_time=t, seed=seed, name=f"grid{i}")
+            for i, (soil, t, seed) in enumerate(ON_GRID)]
+    batch = lf.fit_many(recs, soil=START, progress=False, chunk=len(recs))
+    for res, (truth, t, _) in zip(batch.results, ON_GRID):
+        assert res.converged, res.message
+        assert res.iterations <= 15, (res.record, res.iterations)
+        for k, tol in TOL.items():
+            assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, (res.record, k)
+        # the record's sample at the impact holds the post-impact value: the impact lies in the interval before it
+        assert t - 0.05e-4 <= res.impact_time_s[0] <= t + 1e-9, (res.record, res.impact_time_s[0])
+
+
+def test_chain_started_in_the_wrong_sample_interval_walks_back():
+    """A chain started one sample interval late converges inside that interval to a worse local minimum
+    (the first sample after impact cannot take the jump); the neighbour trial must find the right one."""
+    truth = SOILS["medium"]
+    t_true = 3.0e-3
+    rec = reference_record(truth, fs=10_000, impact_time=t_true, seed=7, name="late")
+    p = inverse.prepare(rec, soil=START)
+    T, P = p.spec.T, p.spec.n_theta
+    theta = [math.log(getattr(truth, k)) for k in ("E_dyn_l", "E_dyn_u", "K_p")]
+    t_rel = t_true - p.t_start[0]
+    late = np.array([theta + [t_rel + 0.4 * T, 0.5]])
+    out = inverse._levenberg_marquardt(p.spec, jnp.asarray(late), inverse._obs(p), p.soil, p.device,
+                                       jnp.asarray(p.lo), jnp.asarray(p.hi))
+    assert int(out["code"][0]) in inverse._CONVERGED_CODES
+    t_fit = float(out["u"][0, P])
+    assert t_rel - 0.05 * T <= t_fit <= t_rel + 1e-6 * T
+    # the residuals are the record's noise (1 % of peak); the late interval's minimum leaves the jump in them
+    sigma = 0.01 * np.max(np.abs(rec.channels["plate_acceleration_m_s2"] - 0.5))
+    rms = math.sqrt(2.0 * float(out["cost"][0]) / float(out["m"][0]))
+    assert rms < 1.15 * sigma, (rms, sigma)
+
+
 def test_several_drops_by_index_and_jointly():
     truth = SOILS["soft"]
     rec = reference_record(truth, fs=5_000, impact_time=2.4e-3, drops=3, spacing=0.25, seed=5, name="three")
