@@ -323,6 +323,9 @@ def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
 #: first simulated sample k0 = floor(t / T) + 1 is unambiguous (tau = k0 T - t in [EDGE T, (1 - EDGE) T]).
 EDGE = 1e-7
 
+#: A converged impact time this close to an edge of its sample interval [samples] is tried across that edge.
+TRIAL_ZONE = 0.25
+
 
 def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     """One Levenberg-Marquardt chain as ``(init, step, predicted_minimum)`` on a state dict (code 0: running).
@@ -334,8 +337,9 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     stops in the wrong sample interval. So each impact time starts free; once a rejected step crossed a
     sample time (or at the first convergence) every impact time is confined to its current sample interval,
     where the cost is smooth. After convergence each drop's impact time is tried once in the neighbouring
-    interval across its nearer edge (walking on while that lowers the cost and the time sits at the far
-    edge); a trial whose Gauss-Newton prediction cannot beat the best cost is dropped after one evaluation.
+    interval across its nearer edge if it lies within ``TRIAL_ZONE`` of it (walking on while that lowers the
+    cost and the time sits at the far edge); a trial whose Gauss-Newton prediction cannot beat the best cost
+    is dropped after one evaluation.
     """
     m_valid = jnp.sum(obs["mask"])
     scale = spec.scale()
@@ -431,9 +435,15 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         at_far = jnp.where(st["direction"] > 0, t_d >= (k0_d - 2 * EDGE) * T, t_d <= (k0_d - 1.0 + 2 * EDGE) * T)
         walk = st["trial"] & better & at_far
         cursor = jnp.where(st["trial"] & ~walk, d + 1, d)
-        next_d = jnp.minimum(cursor, Dt - 1)
         # restart from the best position (a failed trial returns there)
         u_base = jnp.where(walk | ~st["trial"], cur["u"], best_new["u"])
+        # the next drop to try: the walking one, else the first from the cursor whose impact time lies within
+        # TRIAL_ZONE samples of an edge (in the wrong interval the fit pulls the time to the edge, as close as it
+        # can get to the jump it cannot place)
+        frac = u_base[t_sl] / T - jnp.floor(u_base[t_sl] / T)
+        candidate = (jnp.minimum(frac, 1.0 - frac) < TRIAL_ZONE) & (jnp.arange(Dt) >= cursor)
+        cursor = jnp.where(walk, d, jnp.where(jnp.any(candidate), jnp.argmax(candidate), Dt))
+        next_d = jnp.minimum(cursor, Dt - 1)
         t_b = u_base[P + next_d]
         nearer = jnp.where(t_b - (jnp.floor(t_b / T)) * T > 0.5 * T, 1.0, -1.0)
         direction = jnp.where(walk, st["direction"], nearer)
@@ -442,7 +452,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         restore = done_here & st["trial"] & ~walk  # leave the failed trial: back to the best position
         for k in ("u", "cost", "J", "r"):
             new[k] = jnp.where(restore | stop, best_new[k], new[k])
-        new.update(best=best_new, cursor=cursor, direction=jnp.where(go, direction, st["direction"]),
+        new.update(best=best_new, cursor=jnp.where(done_here, cursor, d), direction=jnp.where(go, direction, st["direction"]),
                    trial=jnp.where(done_here, go, st["trial"]), pending=go,
                    u_next=jnp.where(go, switch_to(u_base, next_d, direction), st["u_next"]))
         final_code = jnp.where(jnp.isfinite(best_new["cost"]), best_new["code"], code)
