@@ -14,8 +14,11 @@ reference solver (tests/reference.py) on s_max.
   tolerance is chosen like scipy's.
 
 Also printed: the first call of lf.montecarlo including compilation, the cost of the elasticities (jvp)
-relative to the forward run, and the FLOP rate against the CPU's peak (from XLA's cost_analysis of one
-step, times the steps).
+relative to the forward run, and the FLOP rate against the CPU's peak (floating-point operations per
+sample-step counted in the optimised HLO of the time loop, times the steps and the measured rate).
+
+Ours shards over jax.devices(); this script asks XLA for one host device per core (as the lfwd command
+does), and times diffrax both on one device and sharded the same way, reporting its faster layout.
 
 Run:  python benchmarks/montecarlo.py [--samples 65536] [--scipy 20] [--diffrax 256]
 """
@@ -28,7 +31,12 @@ import sys
 import time
 from pathlib import Path
 
-import jax
+# ours shards the samples over jax.devices(): one XLA host device per core, as the lfwd command does (set
+# XLA_FLAGS=--xla_force_host_platform_device_count=1 to measure a single device)
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={os.cpu_count()}".strip()
+
+import jax  # noqa: E402
 import jax.numpy as jnp
 import numpy as np
 
@@ -92,43 +100,65 @@ def ours(args, st_base):
     return rows
 
 
-def step_flops(st, batch=4096):
-    """XLA's flop count of one vmapped step (+ running reductions) and of the whole program's fixed part."""
-    from functools import partial
+ARITHMETIC = ("add", "subtract", "multiply", "divide", "negate", "exponential", "sqrt", "power", "log")
+OTHER_VECTOR = ("select", "compare", "minimum", "maximum", "and", "or", "not", "clamp", "abs", "floor")
 
-    from lfwd_jax.evaluate import running_init, running_update
-    from lfwd_jax.solver import RECORD, _initial, _pattern, _step, propagators, split_tables
-    from lfwd_jax.system import assemble
 
-    opt = st.options
+def step_ops(st, batch=1024):
+    """Floating-point operations and all vector operations per sample and step, counted in the optimised HLO
+    of the compiled chunk program: the instructions of the time loop's body (fusions included) that act
+    elementwise on the samples, each counted once per sample. This is what runs per step (XLA's
+    cost_analysis counts a step outside the loop, with work that the loop does not repeat)."""
+    import re
 
-    def one_step(e):
-        soil = lf.SawToothNearField(E_dyn_l=e, E_dyn_u=2 * e, K_p=e)
-        dev = lf.Device()
-        s = assemble(dev, soil.coefficients(dev.plate_radius))
-        split = split_tables(propagators(s, opt), _pattern(s))
-        r0 = _initial(s, 0.0 * e, 0.0 * e, 0.0 * e)
-        acc = running_init(dict(zip(RECORD, r0)))
-        r1 = _step(s, opt, split, r0, 3)
-        acc = running_update(acc, dict(zip(RECORD, r0)), dict(zip(RECORD, r1)), opt.dt)
-        return r1, acc, split
+    from lfwd_jax.api import run_reduced
+    from lfwd_jax.montecarlo import _models
 
-    def setup(e):
-        soil = lf.SawToothNearField(E_dyn_l=e, E_dyn_u=2 * e, K_p=e)
-        dev = lf.Device()
-        s = assemble(dev, soil.coefficients(dev.plate_radius))
-        return propagators(s, opt)
+    opt = lf.Options(dt=st.options.dt, duration=st.options.duration)
+    theta = np.asarray(run_chunks(study(st.scenario, samples=batch))[0][:, : len(st.names)])
 
-    x = jnp.full(batch, 8e7)
+    def one(th):
+        device, soil = _models(st, list(th))
+        return run_reduced(device, soil, opt)["s_max_mm"]
 
-    def flops(f):
-        ca = jax.jit(jax.vmap(f)).lower(x).compile().cost_analysis()
-        ca = ca[0] if isinstance(ca, list) else ca
-        return ca["flops"] / batch
+    txt = jax.jit(jax.vmap(one)).lower(jnp.asarray(theta)).compile().as_text()
+    blocks, cur = {}, None
+    for line in txt.split("\n"):
+        m = re.match(r"^(ENTRY )?(%[\w.\-]+) ", line)
+        if m and line.rstrip().endswith("{"):
+            cur = m.group(2)
+            blocks[cur] = []
+        elif cur:
+            blocks[cur].append(line)
+    n_steps = opt.n_steps
+    body = None
+    for lines in blocks.values():
+        for line in lines:
+            if " while(" in line and f'"known_trip_count":{{"n":"{n_steps}"}}' in line:
+                body = re.search(r"body=(%[\w.\-]+)", line).group(1)
+    if body is None:
+        return float("nan"), float("nan")
 
-    total_step = flops(one_step)
-    fixed = flops(setup)
-    return total_step - fixed, fixed
+    def count(name, seen=()):
+        flops = vec = 0
+        for line in blocks.get(name, []):
+            m = re.search(r"= \S+ ([\w\-]+)\(", line)
+            if not m or f"[{batch}]" not in line.split("=")[1].split(" ")[1]:
+                called = re.search(r"calls=(%[\w.\-]+)", line)
+                if called and called.group(1) not in seen:
+                    f, v = count(called.group(1), seen + (called.group(1),))
+                    flops, vec = flops + f, vec + v
+                continue
+            op = m.group(1)
+            flops += op in ARITHMETIC
+            vec += op in ARITHMETIC or op in OTHER_VECTOR
+            called = re.search(r"calls=(%[\w.\-]+)", line)
+            if called and called.group(1) not in seen:
+                f, v = count(called.group(1), seen + (called.group(1),))
+                flops, vec = flops + f, vec + v
+        return flops, vec
+
+    return count(body)
 
 
 def peak_flops():
@@ -244,10 +274,25 @@ def diffrax_run(st, thetas, s_ref, n):
     t0 = time.perf_counter()
     f(th).block_until_ready()
     t_first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    smax = np.asarray(f(th).block_until_ready())
-    rate = n / (time.perf_counter() - t0)
-    return dict(tol=chosen, rate=rate, smax=smax, first=t_first)
+    # on one device, and sharded over all devices like ours; the faster one is reported
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    ndev = len(jax.devices())
+    layouts = {1: th}
+    if ndev > 1:
+        k = n // ndev * ndev
+        layouts[ndev] = jax.device_put(th[:k], NamedSharding(Mesh(np.array(jax.devices()), ("s",)), PartitionSpec("s")))
+    rate, devices = 0.0, 1
+    for nd, x in layouts.items():
+        f(x).block_until_ready()
+        t0 = time.perf_counter()
+        out = np.asarray(f(x).block_until_ready())
+        r = len(x) / (time.perf_counter() - t0)
+        if nd == 1:
+            smax = out
+        if r > rate:
+            rate, devices = r, nd
+    return dict(tol=chosen, rate=rate, smax=smax, first=t_first, devices=devices)
 
 
 # ------------------------------------------------------------------------------------------------ main
@@ -286,9 +331,9 @@ def main():
     # elasticities (3 parameters by jvp) against the forward run, per sample
     n_el = min(4096, args.samples)
     st_el = study(st.scenario, samples=n_el, chunk_size=n_el, dt=1e-4, duration=DURATION)
-    elasticities(st_el, samples=64, chunk_size=64)  # compile
+    elasticities(st_el, samples=1024)  # compile (the default chunk of 1024 samples)
     t0 = time.perf_counter()
-    elasticities(st_el, chunk_size=n_el)
+    elasticities(st_el)
     t_grad = (time.perf_counter() - t0) / n_el
     compiled_chunk(st_el)
     run_chunks(st_el)
@@ -318,30 +363,28 @@ def main():
     elif dx["tol"] is None:
         print("| diffrax | no tolerance reached 1e-3 | - | - | - |")
     else:
-        print(f"| diffrax Tsit5 + Events (vmapped, {args.diffrax}) | rtol = {dx['tol']:g} | {dx['rate']:,.0f} | "
+        print(f"| diffrax Tsit5 + Events (vmapped, {args.diffrax}, {dx['devices']} device(s)) | rtol = {dx['tol']:g} | {dx['rate']:,.0f} | "
               f"{dx['rate'] / sc_rate:,.1f}x | {acc(dx['smax']):.1e} |")
     print(f"| scipy solve_ivp LSODA + events (one by one, {args.scipy}) | rtol = {sc_tol} | {sc_rate:,.1f} | 1x | "
           f"{acc(sc_smax):.1e} |")
-    best = max(r["rate"] for r in ours_rows)
     if dx is not None and dx.get("tol") is not None:
         print(f"\nours / diffrax: {ours_rows[0]['rate'] / dx['rate']:.1f}x at dt = 1e-4 s "
               f"(diffrax first call incl. compile {dx['first']:.1f} s)")
     print(f"first call of lf.montecarlo (fresh process: import + trace + compile + 1000 samples): {first_call:.2f} s")
     print(f"compile of the chunk program: {ours_rows[0]['compile']:.2f} s (dt = 1e-4 s)")
-    print(f"elasticities (3 parameters, one jvp each) / forward, per sample: {t_grad / t_fwd:.2f}")
-    per_step, fixed = step_flops(ours_rows[0]["st"])
+    print(f"elasticities (3 parameters, one jvp each) / forward, per sample: {t_grad / t_fwd:.2f} "
+          f"({t_grad / t_fwd / 3:.2f} per parameter)")
+    flops, vec = step_ops(ours_rows[0]["st"])
     pk = peak_flops()
-    n_steps = ours_rows[0]["st"].options.n_steps
     for r in ours_rows:
         steps = int(round(DURATION / r["dt"]))
-        rate_flops = r["rate"] * (per_step * steps + fixed)
-        line = f"dt = {r['dt']:g}: {per_step:,.0f} flops/step (XLA cost_analysis) x {steps} steps + {fixed:,.0f} setup"
-        line += f" -> {rate_flops / 1e9:.1f} GFLOP/s"
+        rate_flops = r["rate"] * flops * steps
+        line = (f"dt = {r['dt']:g}: {flops:,.0f} flops and {vec:,.0f} vector operations per sample-step (optimised HLO "
+                f"of the time loop) x {steps} steps -> {rate_flops / 1e9:.1f} GFLOP/s")
         if pk:
-            line += f" = {100 * rate_flops / pk[3]:.1f} % of peak ({pk[0]} cores x {pk[1]:.2f} GHz x {pk[2]} flops/cycle = {pk[3] / 1e9:.0f} GFLOP/s)"
+            line += (f" = {100 * rate_flops / pk[3]:.1f} % of peak ({pk[0]} cores x {pk[1]:.2f} GHz x {pk[2]} "
+                     f"flops/cycle = {pk[3] / 1e9:.0f} GFLOP/s)")
         print(line)
-    del n_steps, best
-
 
 if __name__ == "__main__":
     main()

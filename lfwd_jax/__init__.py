@@ -6,7 +6,18 @@ stiffness and the near-field spring.
 >>> res = lf.simulate(lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=8e7))
 >>> print(res.summary())  # doctest: +SKIP
 """
-import jax as _jax
+import os as _os
+import sys as _sys
+
+if _os.path.basename(_sys.argv[0] if _sys.argv else "") in ("lfwd", "lfwd.exe") and "jax" not in _sys.modules:
+    # the lfwd command: one XLA host device per CPU core, so that Monte Carlo runs shard over all cores (JAX
+    # otherwise gives the CPU a single device, which uses about one core). Only before JAX starts, and only
+    # when XLA_FLAGS does not already set a device count.
+    _flags = _os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in _flags:
+        _os.environ["XLA_FLAGS"] = f"{_flags} --xla_force_host_platform_device_count={_os.cpu_count() or 1}".strip()
+
+import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)  # float64 throughout the simulator
 

@@ -70,5 +70,5 @@ def commit_outputs(writers, make_parents: bool = True) -> None:
 
 
 def write_atomic(path, fn) -> None:
-    """Write one file atomically with ``fn(tmp_path)``; the directory must exist."""
-    commit_outputs([(path, fn)], make_parents=False)
+    """Write one file atomically with ``fn(tmp_path)``, creating missing parent directories."""
+    commit_outputs([(path, fn)])

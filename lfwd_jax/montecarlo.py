@@ -609,7 +609,7 @@ class MonteCarloResult:
             save(fig, path)
         return fig
 
-    def elasticities(self, samples: int | None = None, wrt=None, chunk_size: int = 4096) -> dict:
+    def elasticities(self, samples: int | None = None, wrt=None, chunk_size: int = 1024) -> dict:
         """Per-sample elasticities d ln Evd / d ln theta (jacfwd), for the first ``samples`` samples.
 
         ``wrt``: dotted fields (``soil.K_p``, ``device.drop_height``), default the varied ones; any numeric
@@ -737,7 +737,7 @@ def _elasticity_program(st: Study, wrt):
     return _PROGRAMS[key]
 
 
-def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 4096) -> dict:
+def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> dict:
     """d ln Evd / d ln theta per sample (forward mode, vmapped) for the first ``samples`` samples.
 
     Only fields with positive values can be differentiated logarithmically (a zero precompression cannot).
