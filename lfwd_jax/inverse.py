@@ -337,9 +337,9 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     stops in the wrong sample interval. So each impact time starts free; once a rejected step crossed a
     sample time (or at the first convergence) every impact time is confined to its current sample interval,
     where the cost is smooth. After convergence each drop's impact time is tried once in the neighbouring
-    interval across its nearer edge if it lies within ``TRIAL_ZONE`` of it (walking on while that lowers the
-    cost and the time sits at the far edge); a trial whose Gauss-Newton prediction cannot beat the best cost
-    is dropped after one evaluation.
+    interval across its nearer edge if it lies within ``TRIAL_ZONE`` of it and a rejected step has not just
+    found that interval worse (walking on while that lowers the cost and the time sits at the far edge); a
+    trial whose Gauss-Newton prediction cannot beat the best cost is dropped after one evaluation.
     """
     m_valid = jnp.sum(obs["mask"])
     scale = spec.scale()
@@ -416,6 +416,9 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         # a rejected step that crossed a sample time: confine the impact times to their intervals from now on
         crossed = jnp.any(interval(u_lm) != interval(u))
         new["locked"] = st["locked"] | (~accept & crossed) | pending
+        # remember, per drop, the edge such a rejected step crossed: the interval beyond it was just found worse
+        side = jnp.sign(interval(u_lm) - interval(u))
+        new["rejected_side"] = jnp.where(~accept & ~st["locked"] & (side != 0), side, st["rejected_side"])
         # a trial in the neighbouring interval whose Gauss-Newton optimum cannot beat the best: drop it
         lo_n, hi_n = box(u_eval, True)
         g_n = J_new.T @ r_new
@@ -441,7 +444,9 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         # TRIAL_ZONE samples of an edge (in the wrong interval the fit pulls the time to the edge, as close as it
         # can get to the jump it cannot place)
         frac = u_base[t_sl] / T - jnp.floor(u_base[t_sl] / T)
-        candidate = (jnp.minimum(frac, 1.0 - frac) < TRIAL_ZONE) & (jnp.arange(Dt) >= cursor)
+        nearer_side = jnp.where(frac > 0.5, 1.0, -1.0)
+        candidate = ((jnp.minimum(frac, 1.0 - frac) < TRIAL_ZONE) & (nearer_side != new["rejected_side"])
+                     & (jnp.arange(Dt) >= cursor))
         cursor = jnp.where(walk, d, jnp.where(jnp.any(candidate), jnp.argmax(candidate), Dt))
         next_d = jnp.minimum(cursor, Dt - 1)
         t_b = u_base[P + next_d]
@@ -471,7 +476,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         best0 = dict(u=u0, cost=jnp.asarray(jnp.inf), J=J0, r=r0, code=jnp.where(jnp.isfinite(cost0), 4, 6))
         return dict(u=u0, cost=cost0, J=J0, r=r0, lam=jnp.asarray(1e-3), it=zero_i,
                     code=jnp.where(jnp.isfinite(cost0), 0, 6), nu=jnp.asarray(2.0), locked=false, trial=false,
-                    cursor=zero_i, direction=jnp.asarray(0.0), pending=false, u_next=u0, best=best0)
+                    rejected_side=jnp.zeros(Dt), cursor=zero_i, direction=jnp.asarray(0.0), pending=false, u_next=u0, best=best0)
 
     def predicted_minimum(st):
         """The cost at the Gauss-Newton optimum of the chain's local linear model."""
