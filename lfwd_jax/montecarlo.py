@@ -310,19 +310,30 @@ def _mesh():
     return Mesh(np.array(jax.devices()), ("samples",))
 
 
-#: Samples per vectorised pass on a single CPU device: the chunk is run as a loop over batches of this
-#: size (lax.map), so that the step's intermediate arrays stay in the core's cache. Measured on the 2-core
-#: CPU (dt = 1e-4 s, 65536 samples): 2048 per pass ran 1.8x faster than one pass over all 65536.
+#: Samples per vectorised pass on a CPU device: each device runs its share of the chunk as a loop over
+#: batches of this size (lax.map), so that the step's intermediate arrays stay in the core's cache. Measured
+#: on the 2-core CPU (dt = 1e-4 s, 65536 samples): 2048 per pass ran 1.8x faster than one pass over all 65536.
 CPU_BATCH = 2048
 
 
 def _batched(fn, n_args=1):
-    """jit of fn vmapped over the sample axis; on one CPU device a lax.map over CPU_BATCH-sized batches."""
+    """jit of fn vmapped over the sample axis; on CPU devices a lax.map over CPU_BATCH-sized batches, run by
+    every device on its own shard (shard_map) when there are several."""
     devices = jax.devices()
-    if len(devices) == 1 and devices[0].platform == "cpu":
+
+    def local(*xs):
         if n_args == 1:
-            return jax.jit(lambda x: jax.lax.map(fn, x, batch_size=CPU_BATCH))
-        return jax.jit(lambda *xs: jax.lax.map(lambda a: fn(*a), xs, batch_size=CPU_BATCH))
+            return jax.lax.map(fn, xs[0], batch_size=CPU_BATCH)
+        return jax.lax.map(lambda a: fn(*a), xs, batch_size=CPU_BATCH)
+
+    if all(d.platform == "cpu" for d in devices):
+        if len(devices) == 1:
+            return jax.jit(local)
+        from jax.sharding import PartitionSpec
+
+        spec = PartitionSpec("samples")
+        return jax.jit(jax.shard_map(local, mesh=_mesh(), in_specs=(spec,) * n_args, out_specs=spec,
+                                     check_vma=False))
     return jax.jit(jax.vmap(fn))
 
 
