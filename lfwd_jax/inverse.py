@@ -328,7 +328,8 @@ TRIAL_ZONE = 0.25
 
 
 def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
-    """One Levenberg-Marquardt chain as ``(init, step, predicted_minimum)`` on a state dict (code 0: running).
+    """One Levenberg-Marquardt chain as ``(init, step, predicted_minimum, m_valid)``: functions on a state dict
+    (code 0: running) and the number of valid samples.
 
     Bounds are handled by projection with an active set (a variable at a bound whose gradient points out of
     the box leaves the step). The impact times need more care: the first simulated sample changes when an
@@ -365,6 +366,10 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         hi_t = jnp.where(locked, jnp.minimum((k0 - EDGE) * T, hi[t_sl]), hi[t_sl])
         return lo.at[t_sl].set(lo_t), hi.at[t_sl].set(hi_t)
 
+    def free_of(u, g, lo_b, hi_b):
+        """Variables not held at a bound of the box by a gradient pointing out of it (the active set)."""
+        return ~(((u <= lo_b) & (g > 0)) | ((u >= hi_b) & (g < 0)))
+
     def gauss_newton(J, r, free, lam):
         """Damped step on the free variables, and the gradient and Hessian."""
         g = J.T @ r
@@ -385,8 +390,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     def body(st):
         J, r, u = st["J"], st["r"], st["u"]
         lo_b, hi_b = box(u, st["locked"])
-        g = J.T @ r
-        free = ~(((u <= lo_b) & (g > 0)) | ((u >= hi_b) & (g < 0)))
+        free = free_of(u, J.T @ r, lo_b, hi_b)
         delta, g, H, dH = gauss_newton(J, r, free, st["lam"])
         u_lm = jnp.clip(u + delta, lo_b, hi_b)
         pending = st["pending"]
@@ -422,8 +426,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         # a trial in the neighbouring interval whose Gauss-Newton optimum cannot beat the best: drop it
         lo_n, hi_n = box(u_eval, True)
         g_n = J_new.T @ r_new
-        free_n = ~(((u_eval <= lo_n) & (g_n > 0)) | ((u_eval >= hi_n) & (g_n < 0)))
-        d_n, _, H_n, _ = gauss_newton(J_new, r_new, free_n, 1e-9)
+        d_n, _, H_n, _ = gauss_newton(J_new, r_new, free_of(u_eval, g_n, lo_n, hi_n), 1e-9)
         hopeless = pending & (cost_new + g_n @ d_n + 0.5 * d_n @ (H_n @ d_n) >= st["best"]["cost"])
         done_here = (code > 0) | hopeless  # this chain position has converged (or stalled, or is abandoned)
         best = st["best"]
@@ -449,16 +452,15 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
                      & (jnp.arange(Dt) >= cursor))
         cursor = jnp.where(walk, d, jnp.where(jnp.any(candidate), jnp.argmax(candidate), Dt))
         next_d = jnp.minimum(cursor, Dt - 1)
-        t_b = u_base[P + next_d]
-        nearer = jnp.where(t_b - (jnp.floor(t_b / T)) * T > 0.5 * T, 1.0, -1.0)
-        direction = jnp.where(walk, st["direction"], nearer)
+        direction = jnp.where(walk, st["direction"], nearer_side[next_d])
         go = done_here & (cursor < Dt) & (it < max_iter)
         stop = done_here & ~go
         restore = done_here & st["trial"] & ~walk  # leave the failed trial: back to the best position
         for k in ("u", "cost", "J", "r"):
             new[k] = jnp.where(restore | stop, best_new[k], new[k])
-        new.update(best=best_new, cursor=jnp.where(done_here, cursor, d), direction=jnp.where(go, direction, st["direction"]),
-                   trial=jnp.where(done_here, go, st["trial"]), pending=go,
+        new.update(best=best_new, cursor=jnp.where(done_here, cursor, d),
+                   direction=jnp.where(go, direction, st["direction"]), trial=jnp.where(done_here, go, st["trial"]),
+                   pending=go,
                    u_next=jnp.where(go, switch_to(u_base, next_d, direction), st["u_next"]))
         final_code = jnp.where(jnp.isfinite(best_new["cost"]), best_new["code"], code)
         new["code"] = jnp.where(stop, final_code, 0)
@@ -476,14 +478,14 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         best0 = dict(u=u0, cost=jnp.asarray(jnp.inf), J=J0, r=r0, code=jnp.where(jnp.isfinite(cost0), 4, 6))
         return dict(u=u0, cost=cost0, J=J0, r=r0, lam=jnp.asarray(1e-3), it=zero_i,
                     code=jnp.where(jnp.isfinite(cost0), 0, 6), nu=jnp.asarray(2.0), locked=false, trial=false,
-                    rejected_side=jnp.zeros(Dt), cursor=zero_i, direction=jnp.asarray(0.0), pending=false, u_next=u0, best=best0)
+                    rejected_side=jnp.zeros(Dt), cursor=zero_i, direction=jnp.asarray(0.0), pending=false, u_next=u0,
+                    best=best0)
 
     def predicted_minimum(st):
         """The cost at the Gauss-Newton optimum of the chain's local linear model."""
         lo_b, hi_b = box(st["u"], st["locked"])
         g = st["J"].T @ st["r"]
-        free = ~(((st["u"] <= lo_b) & (g > 0)) | ((st["u"] >= hi_b) & (g < 0)))
-        d, _, H, _ = gauss_newton(st["J"], st["r"], free, 1e-9)
+        d, _, H, _ = gauss_newton(st["J"], st["r"], free_of(st["u"], g, lo_b, hi_b), 1e-9)
         return st["cost"] + g @ d + 0.5 * d @ (H @ d)
 
     return init, body, predicted_minimum, m_valid
