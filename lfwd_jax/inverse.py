@@ -380,6 +380,13 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         delta = -jnp.linalg.solve(A, jnp.where(free, g, 0.0))
         return jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0), g, H, dH
 
+    def gn_optimum(u, locked, J, r, cost):
+        """The cost at the optimum of the local linear model within the box (undamped Gauss-Newton)."""
+        lo_b, hi_b = box(u, locked)
+        g = J.T @ r
+        d, _, H, _ = gauss_newton(J, r, free_of(u, g, lo_b, hi_b), 1e-9)
+        return cost + g @ d + 0.5 * d @ (H @ d)
+
     def switch_to(u, d, direction):
         """u with the impact time of drop d moved just across the edge of its interval in ``direction``."""
         k0 = interval(u)[d]
@@ -424,10 +431,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         side = jnp.sign(interval(u_lm) - interval(u))
         new["rejected_side"] = jnp.where(~accept & ~st["locked"] & (side != 0), side, st["rejected_side"])
         # a trial in the neighbouring interval whose Gauss-Newton optimum cannot beat the best: drop it
-        lo_n, hi_n = box(u_eval, True)
-        g_n = J_new.T @ r_new
-        d_n, _, H_n, _ = gauss_newton(J_new, r_new, free_of(u_eval, g_n, lo_n, hi_n), 1e-9)
-        hopeless = pending & (cost_new + g_n @ d_n + 0.5 * d_n @ (H_n @ d_n) >= st["best"]["cost"])
+        hopeless = pending & (gn_optimum(u_eval, True, J_new, r_new, cost_new) >= st["best"]["cost"])
         done_here = (code > 0) | hopeless  # this chain position has converged (or stalled, or is abandoned)
         best = st["best"]
         better = (code > 0) & (code < 4) & (cur["cost"] < best["cost"])
@@ -483,10 +487,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
 
     def predicted_minimum(st):
         """The cost at the Gauss-Newton optimum of the chain's local linear model."""
-        lo_b, hi_b = box(st["u"], st["locked"])
-        g = st["J"].T @ st["r"]
-        d, _, H, _ = gauss_newton(st["J"], st["r"], free_of(st["u"], g, lo_b, hi_b), 1e-9)
-        return st["cost"] + g @ d + 0.5 * d @ (H @ d)
+        return gn_optimum(st["u"], st["locked"], st["J"], st["r"], st["cost"])
 
     return init, body, predicted_minimum, m_valid
 
@@ -783,6 +784,11 @@ CHANNEL_UNITS = {"plate_acceleration_m_s2": "m/s²", "plate_velocity_m_s": "m/s"
 def _unit_key(channel: str) -> str:
     return {"plate_acceleration_m_s2": "m_s2", "plate_velocity_m_s": "m_s", "plate_displacement_m": "m",
             "buffer_force_N": "N"}[channel]
+
+
+def _quantity(channel: str) -> str:
+    """The channel's name without its unit suffix, for labels (plate_acceleration_m_s2 -> plate acceleration)."""
+    return channel[: -len(_unit_key(channel)) - 1].replace("_", " ")
 
 
 def _finite(x):

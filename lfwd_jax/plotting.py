@@ -59,18 +59,10 @@ def plot_result(result, path=None, drop: int = 0):
     return _finish(fig, ax, path)
 
 
-def _channel_name(column: str) -> str:
-    """A record column's name without its unit suffix, for axis labels (plate_acceleration_m_s2 -> plate acceleration)."""
-    for suffix in ("_m_s2", "_m_s", "_m", "_N"):
-        if column.endswith(suffix):
-            column = column[: -len(suffix)]
-            break
-    return column.replace("_", " ")
-
-
 def plot_fit(res, path=None, drop: int = 0):
     """Four panels of a fit: measured vs fitted signal, residuals, plate displacement, soil force loop."""
     from .api import run
+    from .inverse import _quantity
     from .solver import Options
 
     t = res.time[drop]
@@ -80,7 +72,7 @@ def plot_fit(res, path=None, drop: int = 0):
     ax[0, 0].plot(t[m] * 1e3, res.measured[drop][m], ".", ms=2.5, color="0.45", label="measured")
     ax[0, 0].plot(t[m] * 1e3, res.fitted[drop][m], color="C3", lw=1.4, label="fitted model")
     ax[0, 0].axvline(res.impact_time_s[drop] * 1e3, color="C0", ls=":", lw=1, label="fitted impact time")
-    ax[0, 0].set(xlabel="record time [ms]", ylabel=f"{_channel_name(res.channel)} [{unit}]",
+    ax[0, 0].set(xlabel="record time [ms]", ylabel=f"{_quantity(res.channel)} [{unit}]",
                  title="Measured and fitted (down +)")
     ax[0, 0].legend()
     resid = res.measured[drop][m] - res.fitted[drop][m]
