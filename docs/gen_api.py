@@ -50,7 +50,11 @@ def _entry(name: str) -> str:
                     default = "required" if f.default is dataclasses.MISSING else repr(f.default)
                     lines.append(f"| `{f.name}` | `{default}` |")
                 lines.append("")
-        for mname, member in sorted(vars(obj).items()):
+        own = {}  # the class's own members and those it inherits from lfwd_jax classes (output mixins)
+        for klass in reversed(obj.__mro__):
+            if klass.__module__.startswith("lfwd_jax"):
+                own.update(vars(klass))
+        for mname, member in sorted(own.items()):
             if mname.startswith("_") or not (inspect.isfunction(member) or isinstance(member, property)):
                 continue
             doc = inspect.getdoc(member)

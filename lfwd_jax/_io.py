@@ -72,3 +72,25 @@ def commit_outputs(writers, make_parents: bool = True) -> None:
 def write_atomic(path, fn) -> None:
     """Write one file atomically with ``fn(tmp_path)``, creating missing parent directories."""
     commit_outputs([(path, fn)])
+
+
+class JsonOutput:
+    """``to_json``/``write_json_to`` for a result class with a ``summary_dict()`` (JSON-ready values)."""
+
+    def write_json_to(self, path) -> None:
+        """Write :meth:`summary_dict` to ``path`` as it is (see :meth:`to_json` for the atomic write)."""
+        import json
+
+        Path(path).write_text(json.dumps(self.summary_dict(), indent=2) + "\n")
+
+    def to_json(self, path) -> None:
+        """Write :meth:`summary_dict` as JSON (atomically; missing folders are created)."""
+        write_atomic(path, self.write_json_to)
+
+
+class CsvOutput:
+    """``to_csv`` for a result class with a ``write_csv_to(path)``."""
+
+    def to_csv(self, path) -> None:
+        """Write the table as CSV (atomically; missing folders are created)."""
+        write_atomic(path, self.write_csv_to)

@@ -49,7 +49,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._io import CsvOutput, JsonOutput
 from .api import check_inputs
+from .constants import EVD_STRESS
 from .device import Device
 from .errors import ParameterError
 from .records import CHANNELS, Record, RecordError, detect_drops, read_record
@@ -642,7 +644,8 @@ def _record_start_soil(soil, device, x, fs, series):
     v = np.cumsum(a) / fs
     z = np.cumsum(v) / fs
     s_est = max(float(np.max(z[: int(0.03 * fs)])), 1e-5)
-    K_eff = 7.07e3 / s_est  # the standard's reference force over the estimated settlement
+    force = EVD_STRESS * math.pi * float(device.plate_radius) ** 2  # the standard's reference load on the plate
+    K_eff = force / s_est  # over the estimated settlement
     nu = float(getattr(soil, "poisson", 0.3))
     E = K_eff / cone_stiffness(1.0, nu, float(device.plate_radius))
     guess = {"E_dyn": E, "E_dyn_l": E, "E_dyn_u": 2 * E, "K_p": 2 * K_eff}
@@ -654,7 +657,7 @@ def _record_start_soil(soil, device, x, fs, series):
 
 
 @dataclasses.dataclass(frozen=True)
-class FitResult:
+class FitResult(JsonOutput):
     """The outcome of :func:`fit`: estimates, intervals, correlation, quality and diagnostics.
 
     ``parameters``/``ci95``/``std`` map names to values in SI units. ``converged`` false means the fit
@@ -751,18 +754,6 @@ class FitResult:
 
     def __repr__(self) -> str:  # notebooks show the summary, not every array
         return self.summary()
-
-    def write_json_to(self, path) -> None:
-        import json
-
-        with open(path, "w") as fh:
-            json.dump(self.summary_dict(), fh, indent=2)
-            fh.write("\n")
-
-    def to_json(self, path) -> None:
-        from ._io import write_atomic
-
-        write_atomic(path, self.write_json_to)
 
     def plot(self, path=None):
         """Measured against fitted signal, residuals, plate displacement and the soil's force-displacement loop."""
@@ -1032,7 +1023,7 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
 
 
 @dataclasses.dataclass(frozen=True)
-class BatchResult:
+class BatchResult(CsvOutput):
     """Fits of many records: ``results`` (FitResult or None) and ``errors`` (message or None) per record."""
 
     names: list

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import ndtr, ndtri
 
-from ._io import commit_outputs, write_atomic
+from ._io import CsvOutput, JsonOutput, commit_outputs, write_atomic
 from .errors import ParameterError, ScenarioError
 from .evaluate import EVALUATION_KEYS
 from .solver import Options
@@ -526,7 +526,7 @@ def _progress(total, enabled):
 
 
 @dataclasses.dataclass
-class MonteCarloResult:
+class MonteCarloResult(JsonOutput, CsvOutput):
     """What :func:`montecarlo` returns.
 
     table: dict of (N,) numpy arrays: one per varied parameter (named as the CSV columns), then the figures
@@ -594,16 +594,6 @@ class MonteCarloResult:
         with open(path, "w", newline="") as fh:
             fh.write(",".join(names) + "\n")
             np.savetxt(fh, rows, fmt="%.17g", delimiter=",")
-
-    def write_json_to(self, path) -> None:
-        Path(path).write_text(json.dumps(self.summary_dict(), indent=2) + "\n")
-
-    def to_csv(self, path) -> None:
-        """Write the samples table (atomically)."""
-        write_atomic(path, self.write_csv_to)
-
-    def to_json(self, path) -> None:
-        write_atomic(path, self.write_json_to)
 
     def plot(self, path=None, keys=("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N")):
         """Histograms of the outputs; saved to ``path`` if given. Returns the figure."""

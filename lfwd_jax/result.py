@@ -3,13 +3,11 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import math
-from pathlib import Path
 
 import numpy as np
 
-from ._io import write_atomic
+from ._io import CsvOutput, JsonOutput
 from .evaluate import EVALUATION_KEYS, evd
 
 #: CSV columns after time_s: (column name, function of the series of one drop).
@@ -38,7 +36,7 @@ def _num(x):
 
 
 @dataclasses.dataclass(frozen=True)
-class Result:
+class Result(JsonOutput, CsvOutput):
     """What :func:`lfwd_jax.simulate` returns.
 
     series: dict of (drops, n_steps + 1) numpy arrays (SI units; z positive downward; displacements from
@@ -150,18 +148,6 @@ class Result:
             fmt = [(lambda v: str(int(round(v)))) if n in int_cols else (lambda v: repr(float(v))) for n in names]
             for row in rows:
                 w.writerow([f(v) for f, v in zip(fmt, row)])
-
-    def write_json_to(self, path) -> None:
-        """Write :meth:`summary_dict` to ``path`` as it is (see :meth:`to_json` for the atomic write)."""
-        Path(path).write_text(json.dumps(self.summary_dict(), indent=2) + "\n")
-
-    def to_csv(self, path) -> None:
-        """Write the time series (atomically)."""
-        write_atomic(path, self.write_csv_to)
-
-    def to_json(self, path) -> None:
-        """Write :meth:`summary_dict` (atomically)."""
-        write_atomic(path, self.write_json_to)
 
     def plot(self, path=None, drop: int = 0):
         """Waveforms and the soil's force-displacement loop; saved to ``path`` if given. Returns the figure."""
