@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import lfwd_jax as lf
-from lfwd_jax.montecarlo import _models, compiled_chunk, elasticities, run_chunks, study
+from lfwd_jax.montecarlo import OUTPUT_KEYS, _models, compiled_chunk, elasticities, run_chunks, study
 from scipy_baseline import simulate_scipy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -73,13 +73,27 @@ def scipy_params(st, theta):
     return p
 
 
-def reference_smax(st, thetas):
-    out = []
+#: Outputs of the samples table that the reference solver gives too: column -> (reference key, factor to the
+#: column's unit); s/v is formed from s_max and vp_max.
+REFERENCE_OUTPUTS = {
+    "s_max_mm": ("s_max", 1e3),
+    "s_over_v_ms": (None, 1e3),
+    "buffer_force_max_N": ("Fb_max", 1.0),
+    "plate_velocity_max_m_s": ("vp_max", 1.0),
+    "contact_duration_s": ("t_first_uplift", 1.0),
+    "permanent_set_mm": ("zpl_end", 1e3),
+}
+
+
+def reference_outputs(st, thetas):
+    """The reference solver's values of REFERENCE_OUTPUTS for each sample, in the table's units."""
+    out = {k: [] for k in REFERENCE_OUTPUTS}
     for th in thetas:
         device, soil = models_of(st, th)
         r = reference_solution(ref_params(device, soil), np.linspace(0, DURATION, 41), duration=DURATION)
-        out.append(r["s_max"])
-    return np.array(out)
+        for k, (key, f) in REFERENCE_OUTPUTS.items():
+            out[k].append(r["s_max"] / r["vp_max"] * f if key is None else r[key] * f)
+    return {k: np.array(v) for k, v in out.items()}
 
 
 # ------------------------------------------------------------------------------------------------ ours
@@ -96,7 +110,8 @@ def ours(args, st_base):
         t0 = time.perf_counter()
         table, _ = run_chunks(st)
         rate = args.samples / (time.perf_counter() - t0)
-        rows.append(dict(dt=dt, rate=rate, compile=t_compile, smax=table[:, len(st.names)] * 1e-3, st=st))
+        cols = dict(zip(st.columns + OUTPUT_KEYS, table.T))
+        rows.append(dict(dt=dt, rate=rate, compile=t_compile, smax=cols["s_max_mm"] * 1e-3, cols=cols, st=st))
     return rows
 
 
@@ -301,6 +316,8 @@ def diffrax_run(st, thetas, s_ref, n):
 FIRST_CALL = """
 import time; t0 = time.perf_counter()
 import lfwd_jax as lf
+if {cache!r}:
+    lf.enable_compilation_cache({cache!r})
 scen = lf.from_dict({scen!r})
 mc = lf.montecarlo(scen, samples=1000)
 print(time.perf_counter() - t0, mc.count)
@@ -321,12 +338,22 @@ def main():
     for r in ours_rows:
         print(f"ours dt = {r['dt']:g}: {r['rate']:,.0f} sims/s (compile {r['compile']:.2f} s)", flush=True)
     thetas = np.asarray(run_chunks(study(st.scenario, samples=max(n_ref, args.scipy, args.diffrax)))[0][:, :3])
-    s_ref = reference_smax(st, thetas[:n_ref])
+    ref = reference_outputs(st, thetas[:n_ref])
+    s_ref = ref["s_max_mm"] * 1e-3
 
-    # first call (fresh process, no persistent cache): import + trace + compile + 1000 samples
-    env = dict(os.environ, LFWD_CACHE_DIR="")
-    out = subprocess.run([sys.executable, "-c", FIRST_CALL.format(scen=SCENARIO)], capture_output=True, text=True, env=env)
-    first_call = float(out.stdout.split()[0]) if out.returncode == 0 else float("nan")
+    # first call (fresh process): import + trace + compile + 1000 samples, without a persistent compilation
+    # cache, and again in a second process once a fresh cache has been filled (what a rerun of the lfwd command sees)
+    def fresh_process(cache_dir):
+        code = FIRST_CALL.format(scen=SCENARIO, cache=cache_dir)
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        return float(out.stdout.split()[0]) if out.returncode == 0 else float("nan")
+
+    import tempfile
+
+    first_call = fresh_process("")
+    with tempfile.TemporaryDirectory() as cache:
+        fresh_process(cache)
+        first_cached = fresh_process(cache)
 
     # elasticities (3 parameters by jvp) against the forward run, per sample
     n_el = min(4096, args.samples)
@@ -370,7 +397,14 @@ def main():
     if dx is not None and dx.get("tol") is not None:
         print(f"\nours / diffrax: {ours_rows[0]['rate'] / dx['rate']:.1f}x at dt = 1e-4 s "
               f"(diffrax first call incl. compile {dx['first']:.1f} s)")
-    print(f"first call of lf.montecarlo (fresh process: import + trace + compile + 1000 samples): {first_call:.2f} s")
+    print(f"first call of lf.montecarlo (fresh process: import + trace + compile + 1000 samples): {first_call:.2f} s "
+          f"without a compilation cache, {first_cached:.2f} s with a filled persistent cache")
+    print(f"\nours against the reference solver, max |value / reference - 1| over the first {n_ref} samples:\n")
+    print("| dt | " + " | ".join(REFERENCE_OUTPUTS) + " |")
+    print("|---|" + "---|" * len(REFERENCE_OUTPUTS))
+    for r in ours_rows:
+        errs = [np.max(np.abs(r["cols"][k][:n_ref] / ref[k] - 1)) for k in REFERENCE_OUTPUTS]
+        print(f"| {r['dt']:g} s | " + " | ".join(f"{e:.1e}" for e in errs) + " |")
     print(f"compile of the chunk program: {ours_rows[0]['compile']:.2f} s (dt = 1e-4 s)")
     print(f"elasticities (3 parameters, one jvp each) / forward, per sample: {t_grad / t_fwd:.2f} "
           f"({t_grad / t_fwd / 3:.2f} per parameter)")

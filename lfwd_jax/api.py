@@ -44,6 +44,32 @@ def run_reduced(device: Device, soil, options: Options):
     return running_figures(acc, info, device.plate_radius)
 
 
+def enable_compilation_cache(path=None):
+    """Keep compiled programs in JAX's persistent compilation cache, so that a later process that runs the same
+    kind of simulation, fit or Monte Carlo skips most of the compilation (the ``lfwd`` command does this).
+
+    path: the cache folder; default ``$LFWD_CACHE_DIR``, else ``$XDG_CACHE_HOME/lfwd_jax``, else
+    ``~/.cache/lfwd_jax``. An empty ``LFWD_CACHE_DIR`` (or ``path=""``) switches it off. Returns the folder
+    used, or None when there is none (a folder that cannot be created only costs time, it is no error).
+    Call it before the first simulation of the process.
+    """
+    import os
+
+    if path is None:
+        path = os.environ.get("LFWD_CACHE_DIR")
+        if path is None:
+            path = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "lfwd_jax")
+    if not path:
+        return None
+    try:
+        os.makedirs(path, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    except Exception:  # noqa: BLE001
+        return None
+    return str(path)
+
+
 def check_inputs(device: Device, soil, options: Options) -> None:
     """The checks that need concrete numbers: types, and dt against the stiffest mode (ParameterError)."""
     if not isinstance(device, Device):

@@ -270,36 +270,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _enable_compilation_cache() -> None:
-    """Reuse compiled programs across command-line runs (JAX's persistent cache).
-
-    The cache lives in $LFWD_CACHE_DIR, else $XDG_CACHE_HOME/lfwd_jax, else ~/.cache/lfwd_jax; set
-    LFWD_CACHE_DIR to an empty string to switch it off.
-    """
-    import os
-
-    base = os.environ.get("LFWD_CACHE_DIR")
-    if base is None:
-        base = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "lfwd_jax")
-    if not base:
-        return
-    try:
-        os.makedirs(base, exist_ok=True)
-        import jax
-
-        jax.config.update("jax_compilation_cache_dir", base)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    except Exception:  # noqa: BLE001 - a cache that cannot be set up only costs time
-        return
-
-
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_INPUT
-    _enable_compilation_cache()
+    from .api import enable_compilation_cache
+
+    enable_compilation_cache()
     try:
         return args.func(args)
     except LFWDError as e:

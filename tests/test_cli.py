@@ -223,3 +223,26 @@ def test_staged_outputs_are_removed_on_failure(tmp_path):
     with pytest.raises(RuntimeError):
         commit_outputs([(tmp_path / "a.csv", lambda p: p.write_text("ok")), (tmp_path / "x" / "y" / "b.json", boom)])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_enable_compilation_cache_sets_jax_cache_folder(tmp_path):
+    """lf.enable_compilation_cache (what the lfwd command calls): the folder from the argument, from
+    $LFWD_CACHE_DIR, switched off by an empty value; the folder is created."""
+    code = (
+        "import jax, lfwd_jax as lf\n"
+        f"print(lf.enable_compilation_cache({str(tmp_path / 'a')!r}), jax.config.jax_compilation_cache_dir)\n"
+        "print(lf.enable_compilation_cache(''))\n"
+        "print(lf.enable_compilation_cache())\n"
+    )
+    env = dict(os.environ, LFWD_CACHE_DIR=str(tmp_path / "b"))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0].split() == [str(tmp_path / "a")] * 2
+    assert lines[1] == "None"
+    assert lines[2] == str(tmp_path / "b")
+    assert (tmp_path / "a").is_dir() and (tmp_path / "b").is_dir()
+    env["LFWD_CACHE_DIR"] = ""
+    out = subprocess.run([sys.executable, "-c", "import lfwd_jax as lf; print(lf.enable_compilation_cache())"],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert out.stdout.strip() == "None", out.stderr
