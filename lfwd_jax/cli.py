@@ -276,6 +276,9 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_INPUT
+    import matplotlib
+
+    matplotlib.use("Agg")  # figures go to files only (a command line needs no screen)
     from .api import enable_compilation_cache
 
     enable_compilation_cache()

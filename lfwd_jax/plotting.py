@@ -1,16 +1,16 @@
-"""Matplotlib figures (Agg backend, so they work without a screen)."""
+"""Matplotlib figures.
+
+The backend is left to matplotlib (inline in a notebook, Agg without a screen): importing this module does
+not change it, so a notebook keeps showing its figures. The ``lfwd`` command selects Agg itself.
+"""
 from __future__ import annotations
 
-import matplotlib
+from pathlib import Path
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from ._io import write_atomic  # noqa: E402
+from ._io import write_atomic
 
 
 def figure_writer(fig, path):

@@ -50,3 +50,9 @@ def test_notebook_runs(path, monkeypatch):
         error = ANSI.sub("", str(exc))
     if error is not None:
         pytest.fail(f"{path.name}: a cell failed\n{error}", pytrace=False)
+    # every cell that makes a figure shows it (importing lfwd_jax must not switch the notebook's backend away
+    # from inline, which would silently drop every figure after the first lfwd_jax plot)
+    for i, cell in enumerate(nb.cells):
+        if cell.cell_type == "code" and re.search(r"(^|\n)\s*fig\b[^=\n]*=[^=]|tornado\(", cell.source):
+            images = [o for o in cell.get("outputs", []) if "image/png" in o.get("data", {})]
+            assert images, f"{path.name}: cell {i - 1} makes a figure but shows none:\n{cell.source[:200]}"
