@@ -51,9 +51,12 @@ def commit_outputs(writers, make_parents: bool = True) -> None:
             for d in missing_parents(path) if make_parents else ():
                 d.mkdir()
                 created.append(d)
-            tmp = _stage(path)
-            staged.append((tmp, path))
-            fn(Path(tmp))
+            try:
+                tmp = _stage(path)
+                staged.append((tmp, path))
+                fn(Path(tmp))
+            except OSError as e:  # name the output the user asked for, not the temporary file beside it
+                raise OSError(e.errno, e.strerror or str(e), str(path)) from e
         for tmp, path in staged:
             os.replace(tmp, path)
         done = True

@@ -60,6 +60,9 @@ def cmd_simulate(args) -> int:
     commit_outputs(writers)
     if not args.quiet:
         print(result.summary())
+    else:
+        for w in result.warnings:
+            sys.stderr.write(f"lfwd: warning: {w}\n")
     return 0
 
 
@@ -219,7 +222,13 @@ def cmd_montecarlo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="lfwd", description="Simulate the dynamic load plate test (Light Falling Weight Device).")
+    p = _Parser(prog="lfwd", description="Simulate the dynamic load plate test (Light Falling Weight Device), "
+                "back-calculate soil parameters from records, run Monte Carlo studies. Reference: docs/cli.md.",
+                epilog="exit status: 0 success, 1 an output could not be written, 2 bad input, 3 a fit that did "
+                "not converge or records of a batch that failed (lfwd fit)")
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"lfwd_jax {__version__}")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
     s = sub.add_parser("simulate", help="simulate a scenario (TOML, SI units) and write the time series as CSV")
     s.add_argument("scenario", help="scenario TOML file")

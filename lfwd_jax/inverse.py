@@ -732,11 +732,13 @@ class FitResult(JsonOutput):
         lines = [f"Fit of {self.record} ({self.channel}, {self.n_samples} samples, model {getattr(self.soil, 'name', '?')})"]
         status = "converged" if self.converged else "FAILED"
         lines.append(f"  {status} after {self.iterations} iterations: {self.message}")
-        lines.append(f"  {'parameter':<14}{'estimate':>13}{'95% interval':>30}{'rel. sd':>10}")
+        lines.append(f"  {'parameter':<30}{'estimate':>13}{'95% interval':>30}{'rel. sd':>10}")
         for k, v in self.parameters.items():
             lo, hi = self.ci95[k]
             rel = self.std[k] / abs(v) if v else float("nan")
-            lines.append(f"  {k:<14}{v:>13.5g}   [{lo:>11.5g}, {hi:>11.5g}]{rel:>10.2%}")
+            unit, f = display_unit(k)
+            label = f"{k} [{unit}]" if unit else k
+            lines.append(f"  {label:<30}{v * f:>13.5g}   [{lo * f:>11.5g}, {hi * f:>11.5g}]{rel:>10.2%}")
         for i, (t, (a, b)) in enumerate(zip(self.impact_time_s, self.impact_time_ci95)):
             label = "impact time" + (f" {i + 1}" if len(self.impact_time_s) > 1 else "")
             lines.append(f"  {label:<14}{t * 1e3:>10.4f} ms   [{a * 1e3:>8.4f}, {b * 1e3:>8.4f}] ms")
@@ -766,6 +768,21 @@ class FitResult(JsonOutput):
         from .api import simulate
 
         return simulate(self.soil, self.device, **overrides)
+
+
+#: Units of the fittable fields (SI, as in the JSON) and the scale the printed summary uses.
+PARAMETER_UNITS = {
+    "E_dyn": ("MPa", 1e-6), "E_dyn_l": ("MPa", 1e-6), "E_dyn_u": ("MPa", 1e-6), "K_p": ("MN/m", 1e-6),
+    "K": ("MN/m", 1e-6), "C": ("kN s/m", 1e-3), "dM": ("kg", 1.0), "poisson": ("", 1.0), "density": ("kg/m³", 1.0),
+    "drop_mass": ("kg", 1.0), "guide_rod_mass": ("kg", 1.0), "plate_mass": ("kg", 1.0), "plate_radius": ("m", 1.0),
+    "drop_height": ("m", 1.0), "buffer_stiffness": ("kN/m", 1e-3), "buffer_damping": ("N s/m", 1.0),
+    "buffer_precompression": ("mm", 1e3),
+}
+
+
+def display_unit(name: str) -> tuple:
+    """(unit, factor from SI) in which the summary prints the parameter ``name`` (``device.`` prefix allowed)."""
+    return PARAMETER_UNITS.get(name.split(".", 1)[-1], ("", 1.0))
 
 
 CHANNEL_UNITS = {"plate_acceleration_m_s2": "m/s²", "plate_velocity_m_s": "m/s", "plate_displacement_m": "m",

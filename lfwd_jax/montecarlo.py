@@ -603,7 +603,7 @@ class MonteCarloResult(JsonOutput, CsvOutput):
         for ax, k in zip(np.atleast_1d(axes), keys):
             x = np.asarray(self.table[k], float)
             ax.hist(x[np.isfinite(x)], bins=min(60, max(10, self.count // 20)), color="tab:blue", alpha=0.8)
-            ax.set_xlabel(k)
+            ax.set_xlabel(_axis_label(k))
         np.atleast_1d(axes)[0].set_ylabel("samples")
         fig.suptitle(f"Monte Carlo, {self.count} samples")
         if path is not None:
@@ -626,6 +626,20 @@ class MonteCarloResult(JsonOutput, CsvOutput):
         if e is None:
             e = self.elasticities()
         return tornado_plot(e, path=path)
+
+
+#: Unit suffixes of the output columns, for axis labels ("buffer_force_max_N" -> "buffer force max [N]").
+_SUFFIX_UNITS = (("_MN_m2", "MN/m²"), ("_m_s2", "m/s²"), ("_m_s", "m/s"), ("_mm", "mm"), ("_ms", "ms"),
+                 ("_N", "N"), ("_s", "s"))
+
+
+def _axis_label(column: str) -> str:
+    """A readable axis label with the unit of an output column."""
+    name = column.replace("s_over_v", "s/v")
+    for suffix, unit in _SUFFIX_UNITS:
+        if name.endswith(suffix):
+            return f"{name[: -len(suffix)].replace('_', ' ')} [{unit}]"
+    return name.replace("_", " ")
 
 
 def _json(x):

@@ -97,7 +97,9 @@ def plot_fit(res, path=None, drop: int = 0):
                  title="Plate displacement of the fitted model")
     ax[1, 1].plot(zp * 1e3, Fs / 1e3, color="C4")
     ax[1, 1].set(xlabel="plate displacement [mm]", ylabel="soil force [kN]", title="Soil force-displacement loop (fitted)")
-    est = ", ".join(f"{k} = {v:.4g}" for k, v in res.parameters.items())
+    from .inverse import display_unit
+
+    est = ", ".join(f"{k} = {v * display_unit(k)[1]:.4g} {display_unit(k)[0]}".rstrip() for k, v in res.parameters.items())
     status = "" if res.converged else "  [NOT CONVERGED]"
     fig.suptitle(f"{res.record}: {est}{status}")
     return _finish(fig, ax, path)

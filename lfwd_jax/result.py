@@ -29,6 +29,24 @@ CSV_COLUMNS = (
 SUMMARY_KEYS = ("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N", "contact_duration_s")
 
 
+#: s_max [mm] of a first drop outside this range is reported as implausible (unit slip, wrong device).
+S_MAX_PLAUSIBLE_MM = (0.02, 20.0)
+
+
+def _fields(obj) -> dict:
+    """The numeric fields of a device or soil pytree, as JSON-safe floats (the inputs of a run)."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, (bool, str)) or v is None:
+            continue
+        try:
+            out[f.name] = _num(v)
+        except (TypeError, ValueError):
+            continue
+    return out
+
+
 def _num(x):
     """A JSON-safe float: None for nan/inf."""
     x = float(x)
@@ -40,7 +58,12 @@ class Result(JsonOutput, CsvOutput):
     """What :func:`lfwd_jax.simulate` returns.
 
     series: dict of (drops, n_steps + 1) numpy arrays (SI units; z positive downward; displacements from
-    the plate's rest position at the start of each drop; time from each drop's first impact).
+    the plate's rest position at the start of each drop; time from each drop's first impact), keyed by the
+    model's symbols (``lfwd_jax.SERIES``): zp, vp, ap plate displacement [m], velocity [m/s], acceleration
+    [m/s^2]; z0, v0 weight; zn, vn cone node; Fb buffer force [N]; dFb its rate [N/s]; Fs soil force [N];
+    contact, weight (contact flag or weight); branch (0 loading, 1 unloading); zpl plastic offset [m];
+    event (code of the switch in the step). :meth:`column` gives them by their CSV names
+    (``res.column("plate_acceleration_m_s2")``).
     evaluation: dict of (drops,) arrays, keys in ``lfwd_jax.evaluate.EVALUATION_KEYS``.
     """
 
@@ -49,6 +72,13 @@ class Result(JsonOutput, CsvOutput):
     options: object
     series: dict
     evaluation: dict
+
+    def column(self, name: str) -> np.ndarray:
+        """A series by its CSV column name (e.g. ``"plate_acceleration_m_s2"``), (drops, n_steps + 1)."""
+        columns = dict(CSV_COLUMNS)
+        if name not in columns:
+            raise KeyError(f"{name!r}: CSV columns are {', '.join(columns)}")
+        return np.asarray(columns[name](self.series))
 
     @property
     def time(self) -> np.ndarray:
@@ -90,6 +120,9 @@ class Result(JsonOutput, CsvOutput):
         if test is not None:
             out["test"] = test
         out["soil_model"] = self.soil.name
+        out["soil"] = _fields(self.soil)
+        out["device"] = _fields(self.device)
+        out["warnings"] = self.warnings
         out["dt_s"] = self.options.dt
         out["duration_s"] = self.options.duration
         out["switching"] = self.options.switching
@@ -111,7 +144,28 @@ class Result(JsonOutput, CsvOutput):
                 f"test ({test['preload_drops']} + {test['measuring_drops']} drops): s = {test['s_mean_mm']:.4f} mm, "
                 f"Evd = {test['Evd_MN_m2']:.2f} MN/m2, s/v = {test['s_over_v_ms']:.3f} ms"
             )
+        s = np.asarray(self.evaluation["s_max_mm"], float)
+        if self.drops > 1 and np.all(np.abs(s / s[0] - 1) < 1e-9):
+            lines.append("(every drop alike: each starts at rest on the plastic offset the last one left, and the "
+                         "model has no hardening; see docs/model.md, Drop sequences)")
+        lines += [f"warning: {w}" for w in self.warnings]
         return "\n".join(lines)
+
+    @property
+    def warnings(self) -> list:
+        """Plausibility warnings: values that suggest a unit slip or an unusual soil (the run itself is valid)."""
+        out = []
+        s = float(self.evaluation["s_max_mm"][0])
+        if math.isfinite(s) and not S_MAX_PLAUSIBLE_MM[0] <= s <= S_MAX_PLAUSIBLE_MM[1]:
+            out.append(f"s_max = {s:.4g} mm is far outside the range of a load plate test "
+                       f"({S_MAX_PLAUSIBLE_MM[0]:g}-{S_MAX_PLAUSIBLE_MM[1]:g} mm): moduli are in Pa (8e7, not 80) and "
+                       "stiffnesses in N/m")
+        El, Eu = getattr(self.soil, "E_dyn_l", None), getattr(self.soil, "E_dyn_u", None)
+        if El is not None and Eu is not None and float(Eu) < float(El):
+            out.append(f"E_dyn_u = {float(Eu):.4g} Pa < E_dyn_l = {float(El):.4g} Pa: the unloading branch is softer "
+                       "than the loading one, so the plate heaves back (negative permanent set); the paper's soils "
+                       "have E_dyn_u >= E_dyn_l")
+        return out
 
     def __repr__(self) -> str:  # notebooks show the summary
         return self.summary()
