@@ -128,8 +128,8 @@ def read_record(path, require: str | None = "plate_acceleration_m_s2") -> Record
 def parse_record(text: str, name: str = "record", require: str | None = "plate_acceleration_m_s2") -> Record:
     """Parse the CSV text of a record (see :func:`read_record`)."""
     where = f"record {name}"
-    metadata, rows = {}, []
-    for line in text.splitlines():
+    metadata, rows, file_lines = {}, [], []
+    for number, line in enumerate(text.splitlines(), start=1):
         stripped = line.strip()
         if not stripped:
             continue
@@ -140,6 +140,7 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
                 metadata[key.strip()] = value.strip()
             continue
         rows.append(line)
+        file_lines.append(number)
     if not rows:
         raise RecordError(where, "is empty (no header row and no samples)")
     reader = csv.reader(io.StringIO("\n".join(rows)))
@@ -153,7 +154,8 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
         raise RecordError(where, f"has no column {require!r} (channel columns present: {', '.join(present)})")
     cols = {h: i for i, h in enumerate(header)}
     data = {c: [] for c in ["time_s"] + present}
-    for lineno, row in enumerate(reader, start=2):
+    for k, row in enumerate(reader, start=1):
+        lineno = f"{k} (line {file_lines[k]} of the file)" if k < len(file_lines) else str(k)
         if len(row) != len(header):
             raise RecordError(where, f"data row {lineno} has {len(row)} fields, the header has {len(header)}")
         for c in data:
@@ -161,7 +163,7 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
             try:
                 data[c].append(float(cell))
             except ValueError:
-                raise RecordError(f"{where}: {c}", f"row {lineno} is not a number: {cell!r}") from None
+                raise RecordError(f"{where}: {c}", f"data row {lineno} is not a number: {cell!r}") from None
     arrays = {c: np.asarray(v, dtype=np.float64) for c, v in data.items()}
     t = arrays.pop("time_s")
     for c, a in [("time_s", t)] + list(arrays.items()):

@@ -139,3 +139,43 @@ def test_record_round_trip(tmp_path):
     np.testing.assert_array_equal(back.channels["plate_acceleration_m_s2"], rec.channels["plate_acceleration_m_s2"])
     assert back.fs == pytest.approx(10_000.0)
     assert back.band_limit == (8.0, 100.0)
+
+
+@pytest.mark.parametrize("section, expect", [
+    ("bogus = 3", "fit.bogus: unknown key"),
+    ('parameters = "E_dyn_l,E_dyn_x"', "unknown parameter 'E_dyn_x'"),
+    ("parameters = 5", "fit.parameters"),
+    ("window = -1", "fit.window"),
+    ('band_limit = [8]', "fit.band_limit"),
+    ("joint = 1", "fit.joint"),
+])
+def test_bad_fit_section_is_a_one_line_error(section, expect, records, tmp_path, capsys):
+    scen = tmp_path / "s.toml"
+    scen.write_text(f'[soil]\nmodel = "sawtooth"\nE_dyn_l = 8e7\nE_dyn_u = 1.6e8\n[fit]\n{section}\n')
+    js = tmp_path / "out.json"
+    rc, out, err = _run(["fit", str(records / "site0.csv"), "--scenario", str(scen), "--json", str(js)], capsys)
+    assert rc == 2, err
+    assert len(err.strip().splitlines()) == 1 and expect in err, err
+    assert not js.exists()
+
+
+def test_fit_section_gives_defaults_that_options_override(tmp_path):
+    """The scenario's [fit] section sets the fit's options; the command line overrides them."""
+    from lfwd_jax.cli import _fit_kwargs, build_parser
+    from lfwd_jax.scenario import load
+
+    scen = tmp_path / "s.toml"
+    scen.write_text('[soil]\nmodel = "sawtooth"\nE_dyn_l = 8e7\nE_dyn_u = 1.6e8\n'
+                    '[fit]\nparameters = ["E_dyn_l"]\nwindow = 0.03\nband_limit = false\nstarts = 8\ndt_max = 5e-5\n')
+    s = load(scen)
+    args = build_parser().parse_args(["fit", "r.csv", "--scenario", str(scen)])
+    kw = _fit_kwargs(args, s)
+    assert kw["parameters"] == "E_dyn_l" and kw["window"] == 0.03 and kw["band_limit"] is None
+    assert kw["starts"] == 8 and kw["dt_max"] == 5e-5
+    args = build_parser().parse_args(["fit", "r.csv", "--scenario", str(scen), "--fit", "E_dyn_l,E_dyn_u",
+                                      "--window", "0.05", "--band-limit", "8,100"])
+    kw = _fit_kwargs(args, s)
+    assert kw["parameters"] == "E_dyn_l,E_dyn_u" and kw["window"] == 0.05 and kw["band_limit"] == (8.0, 100.0)
+    args = build_parser().parse_args(["fit", "r.csv"])  # no scenario: the built-in defaults
+    kw = _fit_kwargs(args, None)
+    assert kw["window"] == 0.04 and "parameters" not in kw and "band_limit" not in kw
