@@ -1,0 +1,58 @@
+"""Result conveniences: plausibility warnings, inputs recorded in the JSON, series by CSV name, unit labels."""
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pytest
+
+import lfwd_jax as lf
+from lfwd_jax.inverse import display_unit
+
+OPTS = dict(duration=0.03, dt=2e-5)
+
+
+@pytest.fixture(scope="module")
+def results():
+    soils = {
+        "standard": lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=8e7),
+        "mpa": lf.SawToothNearField(E_dyn_l=80.0, E_dyn_u=160.0, K_p=80.0),  # moduli typed in MPa
+        "softer_unloading": lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=4e7, K_p=8e7),
+    }
+    return {k: lf.simulate(s, **OPTS) for k, s in soils.items()}
+
+
+def test_plausibility_warnings(results):
+    assert results["standard"].warnings == []
+    w = results["mpa"].warnings
+    assert len(w) == 1 and "outside the range of a load plate test" in w[0]
+    assert results["mpa"].evaluation["s_max_mm"][0] > 20  # what the warning is about
+    w = results["softer_unloading"].warnings
+    assert len(w) == 1 and "E_dyn_u" in w[0]
+    assert results["softer_unloading"].evaluation["permanent_set_mm"][0] < 0  # the plate heaves back
+    assert "warning: " in results["mpa"].summary()
+    assert results["mpa"].summary_dict()["warnings"] == results["mpa"].warnings
+
+
+def test_json_records_the_inputs(results):
+    d = results["standard"].summary_dict()
+    assert d["soil"]["E_dyn_l"] == 8e7 and d["soil"]["K_p"] == 8e7 and d["soil"]["poisson"] == 0.3
+    dev = lf.Device()
+    assert d["device"]["drop_mass"] == dev.drop_mass and d["device"]["plate_radius"] == dev.plate_radius
+
+
+def test_series_by_csv_column_name(results):
+    r = results["standard"]
+    np.testing.assert_array_equal(r.column("plate_acceleration_m_s2"), r.series["ap"])
+    np.testing.assert_array_equal(r.column("loading_branch"), 1.0 - r.series["branch"])
+    with pytest.raises(KeyError, match="CSV columns are"):
+        r.column("plate_jerk")
+
+
+def test_unit_labels():
+    mc = importlib.import_module("lfwd_jax.montecarlo")
+    assert mc._axis_label("buffer_force_max_N") == "buffer force max [N]"
+    assert mc._axis_label("Evd_MN_m2") == "Evd [MN/m²]"
+    assert mc._axis_label("s_over_v_ms") == "s/v [ms]"
+    assert mc._axis_label("plate_acceleration_max_m_s2") == "plate acceleration max [m/s²]"
+    assert display_unit("E_dyn_l") == ("MPa", 1e-6) and display_unit("device.drop_height") == ("m", 1.0)
