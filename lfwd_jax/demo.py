@@ -36,7 +36,9 @@ def run_demo(out_dir="lfwd_demo", quiet: bool = False, samples: int = 2000) -> d
     t0 = time.perf_counter()
     device = Device()
 
-    say("1. The standard test on the demo soil (3 pre-load + 3 measuring drops)")
+    say("1. The standard test on the demo soil (3 pre-load + 3 measuring drops): saw-tooth + near field, "
+        f"E_dyn_l = {float(DEMO_SOIL.E_dyn_l) / 1e6:g} MPa, E_dyn_u = {float(DEMO_SOIL.E_dyn_u) / 1e6:g} MPa, "
+        f"K_p = {float(DEMO_SOIL.K_p) / 1e6:g} MN/m; dt = 50 µs (its figures agree with a 10 µs run to 1e-6 or better)")
     sim = api.simulate(DEMO_SOIL, device, Options(dt=5e-5, duration=0.04, drops=6))
     say(sim.summary())
 
