@@ -50,7 +50,8 @@ def run_demo(out_dir="lfwd_demo", quiet: bool = False, samples: int = 2000) -> d
     fit = inverse.fit(rec, soil=DEMO_START, device=device)
     say(fit.summary())
     truth = {k: float(getattr(DEMO_SOIL, k)) for k in fit.parameters}
-    say("   truth: " + ", ".join(f"{k} = {v:.4g}" for k, v in truth.items()))
+    say("  truth: " + ", ".join(f"{k} = {v * inverse.display_unit(k)[1]:.4g} {inverse.display_unit(k)[0]}"
+                                for k, v in truth.items()))
 
     writers = [
         (out / "demo_record.csv", lambda tmp: rec.write(tmp, atomic=False)),

@@ -145,7 +145,7 @@ class Result(JsonOutput, CsvOutput):
                 f"Evd = {test['Evd_MN_m2']:.2f} MN/m2, s/v = {test['s_over_v_ms']:.3f} ms"
             )
         s = np.asarray(self.evaluation["s_max_mm"], float)
-        if self.drops > 1 and np.all(np.abs(s / s[0] - 1) < 1e-9):
+        if self.drops > 1 and np.all(np.abs(s / s[0] - 1) < 1e-6):  # alike as printed
             lines.append("(every drop alike: each starts at rest on the plastic offset the last one left, and the "
                          "model has no hardening; see docs/model.md, Drop sequences)")
         lines += [f"warning: {w}" for w in self.warnings]
