@@ -49,7 +49,9 @@ from .system import (
     N_DRIVEN,
     N_STATE,
     System,
+    driven_mode_field,
     driven_mode_matrix,
+    mode_field,
     mode_matrix,
     node_acceleration,
     reversal_offset,
@@ -178,8 +180,11 @@ def _reachable(nearfield: bool, rigid: bool, driven: bool = False) -> np.ndarray
         m=10.0, M=20.0, k=3e5, c=100.0, z0pre=0.001, v1=3.0, K_l=2e7, K_u=3e7, C_l=3e4, C_u=4e4, K_p=5e7,
         nearfield=nearfield, rigid=rigid,
     )
-    matrices = _driven_mode_matrices(probe) if driven else _mode_matrices(probe)
     n = N_DRIVEN if driven else N_AUG
+    # the mode matrices of the probe read off column by column from the (linear) fields, in plain numpy
+    # floats: no JAX operation, so nothing is compiled (op by op, that cost about a second per process)
+    fields = [driven_mode_field(probe, b) for _, b in _modes()] if driven else [mode_field(probe, c, b) for c, b in _modes()]
+    matrices = [np.column_stack([np.asarray(f(np.eye(n)[j]), dtype=float) for j in range(n)]) for f in fields]
     reach = np.zeros((N_STATE, n), bool)
     for A in np.abs(np.asarray(matrices)) > 0:
         R = np.eye(n, dtype=bool) | A

@@ -58,10 +58,14 @@ class System:
 
     def K(self, branch):
         """Cone stiffness K_i of the branch (0 loading, 1 unloading)."""
+        if isinstance(branch, (int, float)):  # a fixed mode: no select (and no JAX op on plain numbers)
+            return self.K_u if branch > 0.5 else self.K_l
         return jnp.where(branch > 0.5, self.K_u, self.K_l)
 
     def C(self, branch):
         """Cone damping C_i of the branch (eq 2/3 with E_dyn,i; MODEL_NOTES item 7)."""
+        if isinstance(branch, (int, float)):
+            return self.C_u if branch > 0.5 else self.C_l
         return jnp.where(branch > 0.5, self.C_u, self.C_l)
 
 
@@ -127,17 +131,35 @@ def node_acceleration(s: System, vp, vn, dvp, branch):
     return dvp
 
 
+def mode_field(s: System, contact, branch):
+    """The right-hand side y -> dy/dt (a tuple) of the augmented mode (contact, branch),
+    y = [z0, v0, zp, vp, zn, 1, zpl]: :func:`vector_field` with the constant and the offset riding along."""
+
+    def field(y):
+        d = vector_field(s, *y[:5], y[6], contact, branch, one=y[5])
+        return (d["dz0"], d["dv0"], d["dzp"], d["dvp"], d["dzn"], 0.0 * y[5], 0.0 * y[6])
+
+    return field
+
+
+def driven_mode_field(s: System, branch):
+    """The right-hand side of the load-driven mode, y = [z0, v0, zp, vp, zn, 1, zpl, F, dF/dt] (a tuple)."""
+
+    def field(y):
+        d = vector_field(s, *y[:5], y[6], 0.0, branch, one=y[5], force=y[7])
+        zero = 0.0 * y[5]
+        return (d["dz0"], d["dv0"], d["dzp"], d["dvp"], d["dzn"], zero, zero, y[8], zero)
+
+    return field
+
+
 def mode_matrix(s: System, contact, branch):
     """The 7 x 7 matrix Abar of dy/dt = Abar y, y = [z0, v0, zp, vp, zn, 1, zpl], for one mode.
 
     Read off as the Jacobian of :func:`vector_field` (exact: the field is linear in y).
     """
-
-    def field(y):
-        d = vector_field(s, *y[:5], y[6], contact, branch, one=y[5])
-        return jnp.stack([d["dz0"], d["dv0"], d["dzp"], d["dvp"], d["dzn"], 0.0 * y[5], 0.0 * y[6]])
-
-    return jax.jacfwd(field)(jnp.zeros(N_AUG))
+    field = mode_field(s, contact, branch)
+    return jax.jacfwd(lambda y: jnp.stack(field(y)))(jnp.zeros(N_AUG))
 
 
 def driven_mode_matrix(s: System, branch):
@@ -147,13 +169,8 @@ def driven_mode_matrix(s: System, branch):
     exact propagator of a step covers the forcing too. Read off as the Jacobian of :func:`vector_field`
     with ``force=F``; the weight's rows are zero.
     """
-
-    def field(y):
-        d = vector_field(s, *y[:5], y[6], 0.0, branch, one=y[5], force=y[7])
-        zero = 0.0 * y[5]
-        return jnp.stack([d["dz0"], d["dv0"], d["dzp"], d["dvp"], d["dzn"], zero, zero, y[8], zero])
-
-    return jax.jacfwd(field)(jnp.zeros(N_DRIVEN))
+    field = driven_mode_field(s, branch)
+    return jax.jacfwd(lambda y: jnp.stack(field(y)))(jnp.zeros(N_DRIVEN))
 
 
 def reversal_offset(s: System, branch, z_y, zpl):
