@@ -64,7 +64,7 @@ def enable_compilation_cache(path=None):
     try:
         os.makedirs(path, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", str(path))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # small programs too (each costs ~50 ms)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)  # the small checks too, not eager ops
     except Exception:  # noqa: BLE001
         return None
     return str(path)
