@@ -881,6 +881,67 @@ def _settings(starts, refine, max_iter, window, dt_max):
         raise ParameterError("fit.dt_max", f"must be in [1e-6, 1e-3] s, got {dt_max!r}")
 
 
+#: Keys of a scenario's [fit] section (defaults of :func:`fit`, :func:`fit_many` and
+#: ``lfwd fit``; keyword arguments and command-line options override them): key -> (type, help).
+FIT_SECTION = {
+    "parameters": ("list of names", "parameters to fit, as --fit"),
+    "channel": ("string", "record column, as --channel"),
+    "drop": ("integer >= 0", "drop of a multi-drop record, as --drop"),
+    "joint": ("true/false", "fit all drops together, as --joint"),
+    "band_limit": ("[low, high] Hz or false", "as --band-limit / --no-band-limit"),
+    "window": ("number > 0 [s]", "as --window"),
+    "starts": ("integer >= 1", "as --starts"),
+    "dt_max": ("number [s]", "largest simulation step of the fit (default 1e-4 s)"),
+}
+
+
+def fit_section(scenario) -> dict:
+    """The fit options of the scenario's [fit] section, checked (one-line errors naming fit.<key>)."""
+    from .scenario import Scenario
+
+    section = scenario.extra.get("fit", {}) if isinstance(scenario, Scenario) else {}
+    if not isinstance(section, dict):
+        raise ParameterError("fit", "must be a table of fit options")
+    kw = {}
+    for key, value in section.items():
+        if key not in FIT_SECTION:
+            raise ParameterError(f"fit.{key}", f"unknown key; allowed: {', '.join(FIT_SECTION)}")
+        kind = FIT_SECTION[key][0]
+        bad = ParameterError(f"fit.{key}", f"must be a {kind}, got {value!r}")
+        if key == "parameters":
+            if isinstance(value, str):
+                value = [v.strip() for v in value.split(",") if v.strip()]
+            if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+                raise bad
+            value = ",".join(value)
+        elif key == "channel" and not isinstance(value, str):
+            raise bad
+        elif key == "joint" and not isinstance(value, bool):
+            raise bad
+        elif key in ("drop", "starts"):
+            if isinstance(value, bool) or not isinstance(value, int) or value < (0 if key == "drop" else 1):
+                raise bad
+        elif key in ("window", "dt_max"):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise bad
+            value = float(value)
+        elif key == "band_limit":
+            if value is False:
+                value = None
+            elif (isinstance(value, list) and len(value) == 2
+                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+                value = tuple(float(v) for v in value)
+            else:
+                raise bad
+        kw[key] = value
+    return kw
+
+
+def fit_options(scenario, kwargs: dict) -> dict:
+    """The keyword arguments of a fit: those given, over the scenario's [fit] section (then prepare's defaults)."""
+    return {**fit_section(scenario), **kwargs}
+
+
 def _model_setup(scenario, soil, device):
     from .scenario import Scenario
 
@@ -1035,7 +1096,10 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
 
     >>> res = lf.fit("record.csv", lf.load("scenario.toml"))  # doctest: +SKIP
     >>> print(res.summary())  # doctest: +SKIP
+
+    The scenario's ``[fit]`` section (:data:`FIT_SECTION`) gives defaults for these arguments.
     """
+    kwargs = fit_options(scenario, kwargs)
     return _run_batch([prepare(record, scenario, **kwargs)])[0]
 
 
@@ -1104,10 +1168,12 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
     """Fit many records (a site survey): vmapped in chunks of ``chunk`` records of the same sampling rate.
 
     A record that cannot be read or fitted gets its error in the result; every other record is still fitted.
-    A progress bar (tqdm) is shown when ``progress`` and the output is a terminal.
+    A progress bar (tqdm) is shown when ``progress`` and the output is a terminal. The scenario's ``[fit]``
+    section gives defaults for the keyword arguments, as in :func:`fit`.
     """
     from tqdm.auto import tqdm
 
+    kwargs = fit_options(scenario, kwargs)
     names = [r.name if isinstance(r, Record) else str(r) for r in records]
     results, errors = [None] * len(names), [None] * len(names)
     # settings that do not depend on a record are checked once: a bad one is not a bad record

@@ -160,9 +160,19 @@ def test_bad_fit_section_is_a_one_line_error(section, expect, records, tmp_path,
 
 
 def test_fit_section_gives_defaults_that_options_override(tmp_path):
-    """The scenario's [fit] section sets the fit's options; the command line overrides them."""
-    from lfwd_jax.cli import _fit_kwargs, build_parser
+    """The scenario's [fit] section sets the fit's options (inverse.fit_options, which fit and fit_many
+    apply); the command line overrides them; given by neither, prepare's default holds."""
+    import inspect
+
+    from lfwd_jax import inverse
+    from lfwd_jax.cli import build_parser
+    from lfwd_jax.cli import _fit_kwargs as given
     from lfwd_jax.scenario import load
+
+    def _fit_kwargs(args, scen):
+        return inverse.fit_options(scen, given(args))
+
+    window_default = inspect.signature(inverse.prepare).parameters["window"].default
 
     scen = tmp_path / "s.toml"
     scen.write_text('[soil]\nmodel = "sawtooth"\nE_dyn_l = 8e7\nE_dyn_u = 1.6e8\n'
@@ -178,4 +188,4 @@ def test_fit_section_gives_defaults_that_options_override(tmp_path):
     assert kw["parameters"] == "E_dyn_l,E_dyn_u" and kw["window"] == 0.05 and kw["band_limit"] == (8.0, 100.0)
     args = build_parser().parse_args(["fit", "r.csv"])  # no scenario: the built-in defaults
     kw = _fit_kwargs(args, None)
-    assert kw["window"] == 0.04 and "parameters" not in kw and "band_limit" not in kw
+    assert kw.get("window", window_default) == 0.04 and "parameters" not in kw and "band_limit" not in kw
