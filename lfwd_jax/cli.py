@@ -66,72 +66,15 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-#: Keys of a scenario's [fit] section (defaults of ``lfwd fit``; its options override them): key -> (type, help).
-FIT_SECTION = {
-    "parameters": ("list of names", "parameters to fit, as --fit"),
-    "channel": ("string", "record column, as --channel"),
-    "drop": ("integer >= 0", "drop of a multi-drop record, as --drop"),
-    "joint": ("true/false", "fit all drops together, as --joint"),
-    "band_limit": ("[low, high] Hz or false", "as --band-limit / --no-band-limit"),
-    "window": ("number > 0 [s]", "as --window"),
-    "starts": ("integer >= 1", "as --starts"),
-    "dt_max": ("number [s]", "largest simulation step of the fit (default 1e-4 s)"),
-}
-
-
-def _fit_section(scen) -> dict:
-    """The fit options of the scenario's [fit] section, checked (one-line errors naming fit.<key>)."""
+def _fit_kwargs(args) -> dict:
+    """Keyword arguments of inverse.fit from the options given on the command line (they override the
+    scenario's [fit] section, which inverse.fit reads; anything given by neither keeps fit's default)."""
     from .errors import ParameterError
 
-    section = {} if scen is None else scen.extra.get("fit", {})
-    if not isinstance(section, dict):
-        raise ParameterError("fit", "must be a table of fit options")
-    kw = {}
-    for key, value in section.items():
-        if key not in FIT_SECTION:
-            raise ParameterError(f"fit.{key}", f"unknown key; allowed: {', '.join(FIT_SECTION)}")
-        kind = FIT_SECTION[key][0]
-        bad = ParameterError(f"fit.{key}", f"must be a {kind}, got {value!r}")
-        if key == "parameters":
-            if isinstance(value, str):
-                value = [v.strip() for v in value.split(",") if v.strip()]
-            if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
-                raise bad
-            value = ",".join(value)
-        elif key == "channel" and not isinstance(value, str):
-            raise bad
-        elif key == "joint" and not isinstance(value, bool):
-            raise bad
-        elif key in ("drop", "starts"):
-            if isinstance(value, bool) or not isinstance(value, int) or value < (0 if key == "drop" else 1):
-                raise bad
-        elif key in ("window", "dt_max"):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-                raise bad
-            value = float(value)
-        elif key == "band_limit":
-            if value is False:
-                value = None
-            elif (isinstance(value, list) and len(value) == 2
-                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
-                value = tuple(float(v) for v in value)
-            else:
-                raise bad
-        kw[key] = value
-    return kw
-
-
-def _fit_kwargs(args, scen=None) -> dict:
-    """Keyword arguments of inverse.fit: the command's options over the scenario's [fit] section over the
-    built-in defaults."""
-    from .errors import ParameterError
-
-    kw = _fit_section(scen)
     given = dict(parameters=args.fit, channel=args.channel, window=args.window, starts=args.starts, drop=args.drop)
-    kw.update({k: v for k, v in given.items() if v is not None})
+    kw = {k: v for k, v in given.items() if v is not None}
     if args.joint:
         kw["joint"] = True
-    kw.setdefault("window", 0.04)
     kw["driven"] = args.driven
     if args.no_band_limit:
         kw["band_limit"] = None
@@ -161,7 +104,7 @@ def cmd_fit(args) -> int:
     if args.plot and len(args.records) > 1:
         raise ParameterError("--plot", "needs a single record (use --out-dir for one figure per record)")
     scen = sc.load(args.scenario) if args.scenario else None
-    kw = _fit_kwargs(args, scen)
+    kw = _fit_kwargs(args)
     single = len(args.records) == 1
     if single:
         res = inverse.fit(args.records[0], scen, **kw)
@@ -345,9 +288,11 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_INPUT
-    import matplotlib
+    import os
 
-    matplotlib.use("Agg")  # figures go to files only (a command line needs no screen)
+    # figures go to files only (a command line needs no screen); read by matplotlib when a command first plots,
+    # so that commands which do not plot do not pay for importing it
+    os.environ["MPLBACKEND"] = "Agg"
     from .api import enable_compilation_cache
 
     enable_compilation_cache()
