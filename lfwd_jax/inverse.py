@@ -56,6 +56,7 @@ from .device import Device
 from .errors import ParameterError
 from .records import CHANNELS, Record, RecordError, detect_drops, read_record
 from .soil import SOIL_MODELS, cone_stiffness
+from .units import split_unit
 from .solver import Options, check_resolution, simulate_shifted
 from .system import assemble
 
@@ -695,12 +696,12 @@ class FitResult(JsonOutput):
 
     @property
     def unit(self) -> str:
-        return CHANNEL_UNITS[self.channel]
+        return split_unit(self.channel)[2]
 
     def summary_dict(self) -> dict:
         """The JSON document (keys in RESULT_KEYS plus details); only finite numbers, None otherwise."""
         f = _finite
-        rms_key = f"rms_residual_{_unit_key(self.channel)}"
+        rms_key = f"rms_residual_{split_unit(self.channel)[1]}"
         d = {
             "record": self.record,
             "channel": self.channel,
@@ -783,20 +784,6 @@ PARAMETER_UNITS = {
 def display_unit(name: str) -> tuple:
     """(unit, factor from SI) in which the summary prints the parameter ``name`` (``device.`` prefix allowed)."""
     return PARAMETER_UNITS.get(name.split(".", 1)[-1], ("", 1.0))
-
-
-CHANNEL_UNITS = {"plate_acceleration_m_s2": "m/s²", "plate_velocity_m_s": "m/s", "plate_displacement_m": "m",
-                 "buffer_force_N": "N"}
-
-
-def _unit_key(channel: str) -> str:
-    return {"plate_acceleration_m_s2": "m_s2", "plate_velocity_m_s": "m_s", "plate_displacement_m": "m",
-            "buffer_force_N": "N"}[channel]
-
-
-def _quantity(channel: str) -> str:
-    """The channel's name without its unit suffix, for labels (plate_acceleration_m_s2 -> plate acceleration)."""
-    return channel[: -len(_unit_key(channel)) - 1].replace("_", " ")
 
 
 def _finite(x):

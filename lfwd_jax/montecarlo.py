@@ -598,12 +598,13 @@ class MonteCarloResult(JsonOutput, CsvOutput):
     def plot(self, path=None, keys=("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N")):
         """Histograms of the outputs; saved to ``path`` if given. Returns the figure."""
         from .plotting import plt, save
+        from .units import axis_label
 
         fig, axes = plt.subplots(1, len(keys), figsize=(3.2 * len(keys), 2.8), constrained_layout=True)
         for ax, k in zip(np.atleast_1d(axes), keys):
             x = np.asarray(self.table[k], float)
             ax.hist(x[np.isfinite(x)], bins=min(60, max(10, self.count // 20)), color="tab:blue", alpha=0.8)
-            ax.set_xlabel(_axis_label(k))
+            ax.set_xlabel(axis_label(k))
         np.atleast_1d(axes)[0].set_ylabel("samples")
         fig.suptitle(f"Monte Carlo, {self.count} samples")
         if path is not None:
@@ -626,20 +627,6 @@ class MonteCarloResult(JsonOutput, CsvOutput):
         if e is None:
             e = self.elasticities()
         return tornado_plot(e, path=path)
-
-
-#: Unit suffixes of the output columns, for axis labels ("buffer_force_max_N" -> "buffer force max [N]").
-_SUFFIX_UNITS = (("_MN_m2", "MN/m²"), ("_m_s2", "m/s²"), ("_m_s", "m/s"), ("_mm", "mm"), ("_ms", "ms"),
-                 ("_N", "N"), ("_s", "s"))
-
-
-def _axis_label(column: str) -> str:
-    """A readable axis label with the unit of an output column."""
-    name = column.replace("s_over_v", "s/v")
-    for suffix, unit in _SUFFIX_UNITS:
-        if name.endswith(suffix):
-            return f"{name[: -len(suffix)].replace('_', ' ')} [{unit}]"
-    return name.replace("_", " ")
 
 
 def _json(x):

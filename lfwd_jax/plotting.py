@@ -62,7 +62,7 @@ def plot_result(result, path=None, drop: int = 0):
 def plot_fit(res, path=None, drop: int = 0):
     """Four panels of a fit: measured vs fitted signal, residuals, plate displacement, soil force loop."""
     from .api import run
-    from .inverse import _quantity
+    from .units import axis_label
     from .solver import Options
 
     t = res.time[drop]
@@ -72,7 +72,7 @@ def plot_fit(res, path=None, drop: int = 0):
     ax[0, 0].plot(t[m] * 1e3, res.measured[drop][m], ".", ms=2.5, color="0.45", label="measured")
     ax[0, 0].plot(t[m] * 1e3, res.fitted[drop][m], color="C3", lw=1.4, label="fitted model")
     ax[0, 0].axvline(res.impact_time_s[drop] * 1e3, color="C0", ls=":", lw=1, label="fitted impact time")
-    ax[0, 0].set(xlabel="record time [ms]", ylabel=f"{_quantity(res.channel)} [{unit}]",
+    ax[0, 0].set(xlabel="record time [ms]", ylabel=axis_label(res.channel),
                  title="Measured and fitted (down +)")
     ax[0, 0].legend()
     resid = res.measured[drop][m] - res.fitted[drop][m]

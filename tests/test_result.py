@@ -1,8 +1,6 @@
 """Result conveniences: plausibility warnings, inputs recorded in the JSON, series by CSV name, unit labels."""
 from __future__ import annotations
 
-import importlib
-
 import numpy as np
 import pytest
 
@@ -50,9 +48,14 @@ def test_series_by_csv_column_name(results):
 
 
 def test_unit_labels():
-    mc = importlib.import_module("lfwd_jax.montecarlo")
-    assert mc._axis_label("buffer_force_max_N") == "buffer force max [N]"
-    assert mc._axis_label("Evd_MN_m2") == "Evd [MN/m²]"
-    assert mc._axis_label("s_over_v_ms") == "s/v [ms]"
-    assert mc._axis_label("plate_acceleration_max_m_s2") == "plate acceleration max [m/s²]"
+    from lfwd_jax.units import axis_label, split_unit
+
+    assert axis_label("buffer_force_max_N") == "buffer force max [N]"
+    assert axis_label("Evd_MN_m2") == "Evd [MN/m²]"
+    assert axis_label("s_over_v_ms") == "s/v [ms]"
+    assert axis_label("plate_acceleration_max_m_s2") == "plate acceleration max [m/s²]"
+    # the fitted channels: the unit of the residuals and the suffix of the JSON's rms key
+    assert split_unit("plate_acceleration_m_s2") == ("plate acceleration", "m_s2", "m/s²")
+    assert split_unit("plate_displacement_m")[1:] == ("m", "m") and split_unit("buffer_force_N")[1:] == ("N", "N")
+    assert split_unit("plate_velocity_m_s")[1:] == ("m_s", "m/s")
     assert display_unit("E_dyn_l") == ("MPa", 1e-6) and display_unit("device.drop_height") == ("m", 1.0)
