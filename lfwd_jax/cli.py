@@ -288,11 +288,9 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_INPUT
-    import os
+    import matplotlib
 
-    # figures go to files only (a command line needs no screen); read by matplotlib when a command first plots,
-    # so that commands which do not plot do not pay for importing it
-    os.environ["MPLBACKEND"] = "Agg"
+    matplotlib.use("Agg")  # figures go to files only (a command line needs no screen)
     from .api import enable_compilation_cache
 
     enable_compilation_cache()
