@@ -9,13 +9,18 @@ stiffness and the near-field spring.
 import os as _os
 import sys as _sys
 
-if _os.path.basename(_sys.argv[0] if _sys.argv else "") in ("lfwd", "lfwd.exe") and "jax" not in _sys.modules:
-    # the lfwd command: one XLA host device per CPU core, so that Monte Carlo runs shard over all cores (JAX
-    # otherwise gives the CPU a single device, which uses about one core). Only before JAX starts, and only
-    # when XLA_FLAGS does not already set a device count.
-    _flags = _os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in _flags:
-        _os.environ["XLA_FLAGS"] = f"{_flags} --xla_force_host_platform_device_count={_os.cpu_count() or 1}".strip()
+from . import _xla  # environment strings only; imports no JAX
+
+if not _xla.backends_started(_sys.modules):
+    # XLA reads XLA_FLAGS when JAX starts its first backend, so these are set only before that:
+    # - time loops compiled as one function each instead of one dispatch per kernel and step (see _xla.py);
+    # - the lfwd command: one XLA host device per CPU core, so that Monte Carlo runs shard over all cores
+    #   (JAX otherwise gives the CPU a single device, which uses about one core).
+    # Values the user already gives in XLA_FLAGS are kept.
+    _flags = _xla.with_small_loop_threshold(_os.environ.get("XLA_FLAGS", ""))
+    if _os.path.basename(_sys.argv[0] if _sys.argv else "") in ("lfwd", "lfwd.exe"):
+        _flags = _xla.with_device_count(_flags, _os.cpu_count() or 1)
+    _os.environ["XLA_FLAGS"] = _flags
 
 import jax as _jax  # noqa: E402
 

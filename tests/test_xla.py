@@ -1,0 +1,92 @@
+"""The XLA settings made at import (lfwd_jax/_xla.py): how they merge with the user's XLA_FLAGS, when they
+are applied, and that they change only the speed, not the numbers."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import lfwd_jax as lf
+from lfwd_jax import _xla
+
+ROOT = Path(__file__).resolve().parents[1]
+OPTION = f"{_xla.SMALL_LOOP_KEY}={_xla.SMALL_LOOP_BYTES}"
+
+
+def test_threshold_is_added_to_empty_and_to_other_flags():
+    assert _xla.with_small_loop_threshold("") == f"--xla_backend_extra_options={OPTION}"
+    flags = _xla.with_small_loop_threshold("--xla_force_host_platform_device_count=4")
+    assert flags == f"--xla_force_host_platform_device_count=4 --xla_backend_extra_options={OPTION}"
+
+
+def test_threshold_merges_into_given_extra_options():
+    flags = "--xla_cpu_enable_fast_math=false --xla_backend_extra_options=xla_cpu_disable_loop_unrolling=true --foo=1"
+    merged = _xla.with_small_loop_threshold(flags)
+    assert merged == ("--xla_cpu_enable_fast_math=false "
+                      f"--xla_backend_extra_options=xla_cpu_disable_loop_unrolling=true,{OPTION} --foo=1")
+    assert merged.count("--xla_backend_extra_options") == 1
+
+
+def test_a_threshold_the_user_gives_is_kept():
+    flags = f"--xla_backend_extra_options={_xla.SMALL_LOOP_KEY}=1024"
+    assert _xla.with_small_loop_threshold(flags) == flags
+
+
+def test_device_count_only_when_not_given():
+    assert _xla.with_device_count("", 2) == "--xla_force_host_platform_device_count=2"
+    given = "--xla_force_host_platform_device_count=4"
+    assert _xla.with_device_count(given, 2) == given
+
+
+def test_backends_started():
+    assert not _xla.backends_started({})
+    jax.numpy.ones(1).block_until_ready()  # a backend now exists
+    assert _xla.backends_started(sys.modules)
+
+
+def _python(code, xla_flags=None):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("XLA_FLAGS", None)
+    if xla_flags is not None:
+        env["XLA_FLAGS"] = xla_flags
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.strip().splitlines()[-1]
+
+
+def test_import_sets_the_flag_only_before_jax_starts():
+    seen = _python("import os, lfwd_jax; print(os.environ.get('XLA_FLAGS', ''))")
+    assert seen == f"--xla_backend_extra_options={OPTION}"
+    # a backend already started: XLA no longer reads the flags, so they are left alone
+    late = "import os, jax.numpy as jnp; jnp.ones(2).block_until_ready(); import lfwd_jax; print(repr(os.environ.get('XLA_FLAGS')))"
+    assert _python(late) == "None"
+
+
+FIGURES = """
+import json, jax, lfwd_jax as lf
+opt = lf.Options(dt=1e-4, duration=0.04)
+def s_max(E):
+    soil = lf.SawToothNearField(E_dyn_l=E, E_dyn_u=2.0 * E, K_p=E)
+    return lf.run(lf.Device(), soil, opt, keep=("zp",))[1]["s_max_mm"][0]
+print(json.dumps([float(jax.jit(s_max)(8e7)), float(jax.jit(jax.grad(s_max))(8e7))]))
+"""
+
+
+def test_same_numbers_as_with_xla_default_threshold():
+    """The whole-loop compilation is an execution strategy: s_max and its gradient equal XLA's default
+    (threshold 1024 bytes, one dispatch per kernel) to round-off."""
+    default = json.loads(_python(FIGURES, f"--xla_backend_extra_options={_xla.SMALL_LOOP_KEY}=1024"))
+    opt = lf.Options(dt=1e-4, duration=0.04)
+
+    def s_max(E):
+        soil = lf.SawToothNearField(E_dyn_l=E, E_dyn_u=2.0 * E, K_p=E)
+        return lf.run(lf.Device(), soil, opt, keep=("zp",))[1]["s_max_mm"][0]
+
+    ours = [float(jax.jit(s_max)(8e7)), float(jax.jit(jax.grad(s_max))(8e7))]
+    assert OPTION in os.environ["XLA_FLAGS"]
+    np.testing.assert_allclose(ours, default, rtol=1e-12)
