@@ -311,20 +311,37 @@ def _mesh():
 
 
 #: Samples per vectorised pass on a CPU device: each device runs its share of the chunk as a loop over
-#: batches of this size (lax.map), so that the step's intermediate arrays stay in the core's cache. Measured
-#: on the 2-core CPU (dt = 1e-4 s, 65536 samples): 2048 per pass ran 1.8x faster than one pass over all 65536.
-CPU_BATCH = 2048
+#: blocks of exactly this many samples (the share padded to whole blocks), so that the step's arrays stay in
+#: the core's cache and every sample is computed by the same program whatever the device count and chunk
+#: size (bit for bit: XLA compiles the time loop whole, see lfwd_jax/_xla.py, and its code depends on the
+#: array shape). Measured on the 2-core CPU (dt = 1e-4 s, 16384 samples, 2 devices): 27,300 sims/s at
+#: 32-128, 25,500 at 256, 21,300 at 2048.
+CPU_BATCH = 64
+
+
+def _in_blocks(fn, xs):
+    """fn vmapped over the leading axis of the arrays ``xs``, evaluated as a lax.map over blocks of
+    CPU_BATCH samples (padded with copies of the last sample, which are dropped)."""
+    n = xs[0].shape[0]
+    blocks = -(-n // CPU_BATCH)
+    pad = blocks * CPU_BATCH - n
+
+    def split(x):
+        if pad:
+            x = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (pad,) + x.shape[1:])])
+        return x.reshape((blocks, CPU_BATCH) + x.shape[1:])
+
+    out = jax.lax.map(lambda a: jax.vmap(fn)(*a), tuple(split(x) for x in xs))
+    return jax.tree.map(lambda y: y.reshape((blocks * CPU_BATCH,) + y.shape[2:])[:n], out)
 
 
 def _batched(fn, n_args=1):
-    """jit of fn vmapped over the sample axis; on CPU devices a lax.map over CPU_BATCH-sized batches, run by
+    """jit of fn vmapped over the sample axis; on CPU devices a loop over CPU_BATCH-sample blocks, run by
     every device on its own shard (shard_map) when there are several."""
     devices = jax.devices()
 
     def local(*xs):
-        if n_args == 1:
-            return jax.lax.map(fn, xs[0], batch_size=CPU_BATCH)
-        return jax.lax.map(lambda a: fn(*a), xs, batch_size=CPU_BATCH)
+        return _in_blocks(fn, xs)
 
     if all(d.platform == "cpu" for d in devices):
         if len(devices) == 1:
