@@ -306,8 +306,9 @@ def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
 
     This is ``jax.jacfwd`` with the primal batched along with the tangents (each of the P + D tangent lanes
     recomputes the primal): every operation of the step then has the same batched shape and XLA fuses the
-    tangent program as well as the forward one. The plain jacfwd (unbatched primal, batched tangents) costs
-    several times more on the CPU, where the scan's small kernels dominate (same numbers either way).
+    tangent program as well as the forward one. The plain jacfwd (unbatched primal, batched tangents) gives
+    the same numbers but costs more: measured with benchmarks/fit.py (200 records) 46 ms per record and a 39 s
+    first call, against 23-27 ms and 22 s this way.
     """
     D = spec.drops
     k = spec.n_theta + spec.n_time
