@@ -21,6 +21,10 @@ if not _xla.backends_started(_sys.modules):
     if _os.path.basename(_sys.argv[0] if _sys.argv else "") in ("lfwd", "lfwd.exe"):
         _flags = _xla.with_device_count(_flags, _os.cpu_count() or 1)
     _os.environ["XLA_FLAGS"] = _flags
+elif _xla.SMALL_LOOP_KEY not in _os.environ.get("XLA_FLAGS", ""):
+    import warnings as _warnings
+
+    _warnings.warn(_xla.LATE_IMPORT, stacklevel=2)
 
 import jax as _jax  # noqa: E402
 

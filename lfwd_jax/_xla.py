@@ -28,6 +28,12 @@ import re
 SMALL_LOOP_KEY = "xla_cpu_small_while_loop_byte_threshold"
 SMALL_LOOP_BYTES = 1 << 40
 
+#: The warning when lfwd_jax is imported after JAX has started a backend without the setting.
+LATE_IMPORT = (
+    "lfwd_jax was imported after JAX started, so XLA runs its time loops kernel by kernel (3-5x slower single "
+    "runs and fits); import lfwd_jax before running other JAX code, or see docs/performance.md"
+)
+
 _EXTRA = re.compile(r"--xla_backend_extra_options=(\S*)")
 
 

@@ -63,8 +63,15 @@ def test_import_sets_the_flag_only_before_jax_starts():
     seen = _python("import os, lfwd_jax; print(os.environ.get('XLA_FLAGS', ''))")
     assert seen == f"--xla_backend_extra_options={OPTION}"
     # a backend already started: XLA no longer reads the flags, so they are left alone
-    late = "import os, jax.numpy as jnp; jnp.ones(2).block_until_ready(); import lfwd_jax; print(repr(os.environ.get('XLA_FLAGS')))"
-    assert _python(late) == "None"
+    late = ("import os, warnings, jax.numpy as jnp; jnp.ones(2).block_until_ready()\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always'); import lfwd_jax\n"
+            "print(repr(os.environ.get('XLA_FLAGS')), [str(x.message).split(',')[0] for x in w])")
+    assert _python(late) == "None ['lfwd_jax was imported after JAX started']"
+    # ... but no warning when the user gave the threshold: then the choice is theirs
+    given = f"--xla_backend_extra_options={_xla.SMALL_LOOP_KEY}=1024"
+    quiet = late.replace("import os,", "import os; os.environ['XLA_FLAGS'] = %r; import" % given)
+    assert _python(quiet) == f"{given!r} []"
 
 
 FIGURES = """
