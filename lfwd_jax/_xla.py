@@ -30,7 +30,7 @@ SMALL_LOOP_BYTES = 1 << 40
 
 #: The warning when lfwd_jax is imported after JAX has started a backend without the setting.
 LATE_IMPORT = (
-    "lfwd_jax was imported after JAX started, so XLA runs its time loops kernel by kernel (3-5x slower single "
+    "lfwd_jax was imported after JAX started, so XLA runs its time loops kernel by kernel (3-6x slower single "
     "runs and fits); import lfwd_jax before running other JAX code, or see docs/performance.md"
 )
 
