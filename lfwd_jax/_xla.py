@@ -1,8 +1,8 @@
 """The XLA settings lfwd_jax makes before JAX starts: environment strings only, no JAX import here.
 
-XLA reads ``XLA_FLAGS`` once, when JAX creates its first backend, so :func:`tuned_flags` is applied by
-``lfwd_jax/__init__.py`` only while no backend exists yet; after that it would change nothing in this
-process.
+XLA reads ``XLA_FLAGS`` once, when JAX creates its first backend, so ``lfwd_jax/__init__.py`` applies
+:func:`with_small_loop_threshold` (and, for the ``lfwd`` command, :func:`with_device_count`) only while no
+backend exists yet (:func:`backends_started`); after that it would change nothing in this process.
 
 Small-loop threshold. XLA's CPU runtime runs a program as a sequence of "thunks", one per fused kernel,
 with a dispatch cost for each. A ``lax.scan`` over time steps then pays that cost for every kernel of every
@@ -10,10 +10,10 @@ step: about 130 kernels for a forward-mode step and 48 for a plain one, which ma
 a single record's fit bound by dispatch rather than by arithmetic. XLA compiles a while loop whose cost
 analysis counts fewer bytes than ``xla_cpu_small_while_loop_byte_threshold`` (default 1024) into one
 function instead (SmallWhileLoopHoistingPass). lfwd_jax raises the threshold so that its time loops are
-compiled that way. Measured on the 2-core CI machine (`docs/fit.md`, `docs/montecarlo.md`): one 40 ms run
-1.6 -> 0.5 ms, its forward-mode derivative 7 -> 1.2 ms, one record's fit 149 -> 27 ms; the large vmapped
-Monte Carlo chunks, already bound by arithmetic, are unchanged. The results are the same numbers
-(tests/test_xla.py compares them with XLA's default).
+compiled that way. Measured on the project's 2-core development machine (docs/performance.md): one 40 ms
+run 1.6 -> 0.5 ms, its forward-mode derivative 7 -> 1.2 ms, one record's fit 149 -> 27 ms; wide vmapped
+batches, already bound by arithmetic, gain little (Monte Carlo therefore runs in narrow 64-sample blocks).
+The results are the same to round-off (tests/test_xla.py compares them with XLA's default).
 
 A threshold the user gives in ``XLA_FLAGS`` is kept: to restore XLA's default, set
 ``XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024``. XLA ignores keys of

@@ -11,7 +11,6 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import lfwd_jax as lf
 from lfwd_jax import _xla
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,26 +73,23 @@ def test_import_sets_the_flag_only_before_jax_starts():
     assert _python(quiet) == f"{given!r} []"
 
 
+#: s_max of a 40 ms run and its gradient; run here and, with XLA's default threshold, in a subprocess.
 FIGURES = """
-import json, jax, lfwd_jax as lf
+import jax, lfwd_jax as lf
 opt = lf.Options(dt=1e-4, duration=0.04)
 def s_max(E):
     soil = lf.SawToothNearField(E_dyn_l=E, E_dyn_u=2.0 * E, K_p=E)
     return lf.run(lf.Device(), soil, opt, keep=("zp",))[1]["s_max_mm"][0]
-print(json.dumps([float(jax.jit(s_max)(8e7)), float(jax.jit(jax.grad(s_max))(8e7))]))
+figures = [float(jax.jit(s_max)(8e7)), float(jax.jit(jax.grad(s_max))(8e7))]
 """
 
 
 def test_same_numbers_as_with_xla_default_threshold():
     """The whole-loop compilation is an execution strategy: s_max and its gradient equal XLA's default
     (threshold 1024 bytes, one dispatch per kernel) to round-off."""
-    default = json.loads(_python(FIGURES, f"--xla_backend_extra_options={_xla.SMALL_LOOP_KEY}=1024"))
-    opt = lf.Options(dt=1e-4, duration=0.04)
-
-    def s_max(E):
-        soil = lf.SawToothNearField(E_dyn_l=E, E_dyn_u=2.0 * E, K_p=E)
-        return lf.run(lf.Device(), soil, opt, keep=("zp",))[1]["s_max_mm"][0]
-
-    ours = [float(jax.jit(s_max)(8e7)), float(jax.jit(jax.grad(s_max))(8e7))]
+    default = json.loads(_python(FIGURES + "import json; print(json.dumps(figures))",
+                                 f"--xla_backend_extra_options={_xla.SMALL_LOOP_KEY}=1024"))
+    here: dict = {}
+    exec(FIGURES, here)
     assert OPTION in os.environ["XLA_FLAGS"]
-    np.testing.assert_allclose(ours, default, rtol=1e-12)
+    np.testing.assert_allclose(here["figures"], default, rtol=1e-12)
