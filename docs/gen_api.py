@@ -15,7 +15,7 @@ import lfwd_jax as lf
 OUT = Path(__file__).with_name("api.md")
 
 SECTIONS = (
-    ("Simulation", ("simulate", "run", "run_reduced", "check_inputs", "Options", "Result", "enable_compilation_cache")),
+    ("Simulation", ("simulate", "run", "run_reduced", "run_reduced_many", "check_inputs", "Options", "Result", "enable_compilation_cache")),
     ("Monte Carlo", ("montecarlo", "MonteCarloResult")),
     ("Device", ("Device", "STANDARD_DEVICE")),
     ("Soil models", ("Cone", "SawTooth", "NearField", "SawToothNearField", "Lumped", "Rigid", "SoilCoefficients", "SOIL_MODELS")),

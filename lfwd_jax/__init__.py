@@ -30,7 +30,7 @@ import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)  # float64 throughout the simulator
 
-from .api import check_inputs, enable_compilation_cache, run, run_reduced, simulate  # noqa: E402
+from .api import check_inputs, enable_compilation_cache, run, run_reduced, run_reduced_many, simulate  # noqa: E402
 from .device import STANDARD_DEVICE, Device  # noqa: E402
 from .driven import DRIVEN_SERIES, run_driven, simulate_driven  # noqa: E402
 from .errors import LFWDError, ParameterError, ScenarioError  # noqa: E402
@@ -53,7 +53,8 @@ __all__ = [
     "displayed_settlement", "DRIVEN_SERIES", "enable_compilation_cache", "evaluate_drops", "EVALUATION_KEYS",
     "evd", "fit", "fit_many", "FitResult", "from_dict", "integrate", "LFWDError", "load", "Lumped",
     "montecarlo", "MonteCarloResult", "NearField", "Options", "ParameterError", "read_record", "Record",
-    "RecordError", "Result", "Rigid", "run", "run_driven", "run_reduced", "SawTooth", "SawToothNearField",
+    "RecordError", "Result", "Rigid", "run", "run_driven", "run_reduced", "run_reduced_many", "SawTooth",
+    "SawToothNearField",
     "Scenario", "ScenarioError", "SERIES", "simulate", "simulate_driven", "SOIL_MODELS", "SoilCoefficients",
     "STANDARD_DEVICE", "synthetic_record", "System", "write_record",
 ]

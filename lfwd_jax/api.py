@@ -8,7 +8,7 @@ import numpy as np
 
 from .device import Device
 from .errors import ParameterError
-from .evaluate import evaluate_drops, running_figures, running_init, running_update
+from .evaluate import evaluate_drops, running_figures, running_grid, running_init, running_quiet, running_update
 from .soil import SOIL_MODELS
 from .solver import SERIES, Options, check_resolution, reduce_system, simulate_system
 from .system import assemble
@@ -41,6 +41,36 @@ def run_reduced(device: Device, soil, options: Options):
     """
     system = assemble(device, soil.coefficients(device.plate_radius))
     acc, info = reduce_system(system, options, running_init, partial(running_update, dt=options.dt))
+    return running_figures(acc, info, device.plate_radius)
+
+
+@partial(jax.jit, static_argnames=("sparse",))
+def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True):
+    """:func:`run_reduced` for B samples at once: Device and soil leaves of shape (B,) (or scalars), no vmap.
+
+    The B drops advance together in one scan, and a step runs the event code (switch location, peak
+    refinement) only when one of them has a switch or a peak in it; the other steps, most of a drop, take
+    the short path of :func:`lfwd_jax.solver.reduce_system`. Each sample's figures are those of
+    :func:`run_reduced` (to round-off) and do not depend on the other samples of the batch. This is what
+    ``lf.montecarlo`` runs, in batches of 64. Returns a dict of (drops, B) arrays.
+
+    Derivatives: forward mode (``jax.jvp``, ``jacfwd``) is what the Monte Carlo elasticities use. Reverse
+    mode (``jax.grad``) works too, but its program takes about a minute to compile; for gradients of a few
+    samples use :func:`run_reduced`. Under ``vmap`` it still works but loses the short path: batch the
+    leaves instead.
+
+    ``sparse=False``: every step runs the event code for all samples (what suits a GPU); the propagators are
+    still computed batched (:func:`lfwd_jax.solver.expm_fixed` with ``looped``).
+    """
+    leaves = jax.tree.leaves((device, soil))
+    batch = np.broadcast_shapes(*[np.shape(x) for x in leaves])
+    if len(batch) != 1:
+        raise ParameterError("device/soil", f"run_reduced_many needs leaves of shape (B,) or scalars, got shape {batch}")
+    widen = lambda x: jax.numpy.broadcast_to(jax.numpy.asarray(x, jax.numpy.float64), batch)  # noqa: E731
+    device, soil = jax.tree.map(widen, (device, soil))
+    system = jax.tree.map(widen, assemble(device, soil.coefficients(device.plate_radius)))  # constants too
+    quiet = (partial(running_quiet, dt=options.dt), running_grid) if sparse else None
+    acc, info = reduce_system(system, options, running_init, partial(running_update, dt=options.dt), quiet=quiet)
     return running_figures(acc, info, device.plate_radius)
 
 

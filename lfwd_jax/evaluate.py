@@ -125,13 +125,14 @@ def running_init(r):
 def running_update(acc, r0, r1, dt):
     """Fold the step from grid point r0 to r1 into the accumulator (masks exactly as in evaluate_drops)."""
     first1 = acc["first"] & (r1["event"] != 3)
-    samples = jnp.stack([acc["first"], first1])
+    samples = jnp.stack([acc["first"], first1], axis=-1)  # time last: works for batched records too
     step_ok = first1 & (r1["event"] == 0)
     in_contact = (r1["contact"] > 0.5) & (r0["contact"] > 0.5)
 
     def peak(x, dx, valid=None):
-        v = None if valid is None else valid[None]
-        return refined_max(jnp.stack([r0[x], r1[x]]), jnp.stack([r0[dx], r1[dx]]), dt, valid=v, samples=samples)
+        v = None if valid is None else valid[..., None]
+        pair = lambda k: jnp.stack([r0[k], r1[k]], axis=-1)  # noqa: E731
+        return refined_max(pair(x), pair(dx), dt, valid=v, samples=samples)
 
     new = dict(
         s=peak("zp", "vp"),
@@ -142,6 +143,36 @@ def running_update(acc, r0, r1, dt):
     )
     out = {k: jnp.maximum(acc[k], new[k]) for k in _PEAKS}
     out["first"] = first1
+    return out
+
+
+def running_quiet(acc, r0, r1, dt):
+    """True where :func:`running_update` of a step without a switch reduces to :func:`running_grid`: for each
+    refined peak (zp with vp, vp with ap, Fb with dFb) the rate does not turn inside the step, or the step
+    cannot raise the running maximum, or the first impact is over.
+
+    The bound: on [0, 1] the cubic Hermite interpolant p = h00 x0 + h10 d0 + h01 x1 + h11 d1 has
+    h00 + h01 = 1 (both >= 0) and |h10|, |h11| <= 4/27, so p <= max(x0, x1) + 4/27 (|d0| + |d1|) (slopes
+    d = rate dt). Below the running maximum such a step changes nothing.
+    """
+    def cannot_raise(key, x, dx):
+        turns = (r0[dx] > 0) & (r1[dx] <= 0)
+        bound = jnp.maximum(r0[x], r1[x]) + 4.0 / 27.0 * (jnp.abs(r0[dx]) + jnp.abs(r1[dx])) * dt
+        return jnp.logical_not(turns) | (bound < acc[key])
+
+    quiet = cannot_raise("s", "zp", "vp") & cannot_raise("v", "vp", "ap") & cannot_raise("Fb", "Fb", "dFb")
+    return quiet | jnp.logical_not(acc["first"])
+
+
+def running_grid(acc, r1):
+    """:func:`running_update` for a quiet step (no switch, no peak inside it): fold the grid point r1.
+
+    Exact: the accumulator already holds the step's first grid point, so the maximum over both grid points
+    equals the maximum with the last one."""
+    first = acc["first"]
+    grid = {"s": r1["zp"], "v": r1["vp"], "Fb": r1["Fb"], "Fs": r1["Fs"], "a": r1["ap"]}
+    out = {k: jnp.maximum(acc[k], jnp.where(first, grid[k], -jnp.inf)) for k in _PEAKS}
+    out["first"] = first
     return out
 
 

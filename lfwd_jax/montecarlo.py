@@ -18,10 +18,12 @@ How it works
   values do not depend on the chunk size or on the device count. Correlation is a Gaussian copula: the
   normals are multiplied by the Cholesky factor of the given correlation matrix, then each is mapped to its
   marginal (uniform and truncated normal through the normal CDF).
-- Simulation. :func:`lfwd_jax.api.run_reduced`: the solver's own step in a scan that keeps the evaluation
-  figures as running maxima (no time series), one drop of ``montecarlo.duration`` at ``montecarlo.dt``.
-  The propagators are exact between switches and switches are located inside the step, so a coarse dt
-  costs little accuracy (docs/montecarlo.md).
+- Simulation. :func:`lfwd_jax.api.run_reduced_many`: the solver's own step in one scan for a block of
+  samples, keeping the evaluation figures as running maxima (no time series), one drop of
+  ``montecarlo.duration`` at ``montecarlo.dt``. On CPU devices only the samples with a switch or a peak in a
+  step run the event code there (``reduce_system``'s sparse mode). The propagators are exact between
+  switches and switches are located inside the step, so a coarse dt costs little accuracy
+  (docs/montecarlo.md).
 - Chunks. Samples are processed ``chunk_size`` at a time (the last chunk is padded, so one program serves
   all chunks); each chunk is sharded over ``jax.devices()`` on the sample axis. :func:`run_chunks` writes
   each finished chunk to a parts directory, from which an interrupted run resumes.
@@ -288,11 +290,14 @@ def _models(st: Study, theta, names=None):
     return device, soil_m
 
 
-def _figures(st: Study, theta, names=None):
-    from .api import run_reduced
+def _figures_many(st: Study, thetas, names=None):
+    """The figures of a batch of samples, thetas (B, d): one scan for all of them
+    (:func:`lfwd_jax.api.run_reduced_many`; its sparse event path on CPU devices). A dict of (B,) arrays."""
+    from .api import run_reduced_many
 
-    device, soil = _models(st, theta, names)
-    ev = run_reduced(device, soil, st.options)
+    device, soil = _models(st, [thetas[:, j] for j in range(thetas.shape[1])], names)
+    sparse = all(d.platform == "cpu" for d in jax.devices())
+    ev = run_reduced_many(device, soil, st.options, sparse=sparse)
     return {k: v[0] for k, v in ev.items()}
 
 
@@ -320,7 +325,7 @@ CPU_BATCH = 64
 
 
 def _in_blocks(fn, xs):
-    """fn vmapped over the leading axis of the arrays ``xs``, evaluated as a lax.map over blocks of
+    """fn of a batch (arrays with a leading sample axis) evaluated as a lax.map over blocks of exactly
     CPU_BATCH samples (padded with copies of the last sample, which are dropped)."""
     n = xs[0].shape[0]
     blocks = -(-n // CPU_BATCH)
@@ -331,13 +336,31 @@ def _in_blocks(fn, xs):
             x = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (pad,) + x.shape[1:])])
         return x.reshape((blocks, CPU_BATCH) + x.shape[1:])
 
-    out = jax.lax.map(lambda a: jax.vmap(fn)(*a), tuple(split(x) for x in xs))
+    parts = tuple(split(x) for x in xs)
+
+    def block(b):
+        b = _outside_whole_loops(b)
+        return fn(*(p[b] for p in parts))
+
+    out = jax.lax.map(block, jnp.arange(blocks))
     return jax.tree.map(lambda y: y.reshape((blocks * CPU_BATCH,) + y.shape[2:])[:n], out)
 
 
+def _outside_whole_loops(i):
+    """The integer ``i``, passed through a sort (a no-op for its value).
+
+    XLA's CPU backend compiles a while loop whose body holds no sort as one function (see
+    :mod:`lfwd_jax._xla`). That is what makes the time loop fast, but for the loop over blocks around it
+    it only costs compile time: the whole nest compiled as one function took 21 s instead of 4.3 s (the
+    chunk program, 16 blocks, the same speed). A sort in the block loop's body keeps that loop apart.
+    """
+    return jnp.sort(jnp.stack([i, i]))[0]
+
+
 def _batched(fn, n_args=1):
-    """jit of fn vmapped over the sample axis; on CPU devices a loop over CPU_BATCH-sample blocks, run by
-    every device on its own shard (shard_map) when there are several."""
+    """jit of ``fn``, a function of a batch of samples (arrays with a leading sample axis); on CPU devices a
+    loop over CPU_BATCH-sample blocks, run by every device on its own shard (shard_map) when there are
+    several. Elsewhere the whole sharded batch in one call."""
     devices = jax.devices()
 
     def local(*xs):
@@ -351,7 +374,7 @@ def _batched(fn, n_args=1):
         spec = PartitionSpec("samples")
         return jax.jit(jax.shard_map(local, mesh=_mesh(), in_specs=(spec,) * n_args, out_specs=spec,
                                      check_vma=False))
-    return jax.jit(jax.vmap(fn))
+    return jax.jit(fn)
 
 
 def _chunk_program(st: Study):
@@ -359,12 +382,12 @@ def _chunk_program(st: Study):
     key = ("chunk",) + _key(st)
     if key not in _PROGRAMS:
 
-        def one(i):
-            theta = _parameters(st, i)
-            f = _figures(st, theta)
-            return theta, jnp.stack([f[k] for k in OUTPUT_KEYS])
+        def batch(i):
+            theta = jax.vmap(lambda k: _parameters(st, k))(i)
+            f = _figures_many(st, theta)
+            return theta, jnp.stack([f[k] for k in OUTPUT_KEYS], axis=1)
 
-        _PROGRAMS[key] = _batched(one)
+        _PROGRAMS[key] = _batched(batch)
     return _PROGRAMS[key]
 
 
@@ -737,22 +760,21 @@ def _elasticity_program(st: Study, wrt):
         names = st.names + extra
         cols = jnp.asarray([names.index(n) for n in wrt])
 
-        def one(i, j):
-            """Elasticity of sample i with respect to wrt[j]: one forward-mode tangent (jvp) per pair.
-
-            (A vmapped jacfwd would batch all tangents inside the scan; XLA compiles that ~4x slower.)
-            """
-            theta = _parameters(st, i)
-            full = jnp.concatenate([theta, jnp.asarray([base[n] for n in extra], jnp.float64)])
+        def batch(i, j):
+            """Elasticities of samples i with respect to wrt[j]: one forward-mode tangent (jvp) per pair,
+            the pairs of a block in one scan (a jacfwd would carry all tangents of every sample; XLA compiles
+            that ~4x slower)."""
+            theta = jax.vmap(lambda k: _parameters(st, k))(i)
+            full = jnp.concatenate([theta, jnp.broadcast_to(jnp.asarray([base[n] for n in extra], jnp.float64),
+                                                            (theta.shape[0], len(extra)))], axis=1)
 
             def log_evd(log_x):
-                x = jnp.exp(log_x)
-                return jnp.log(_figures(st, x, names)["Evd_MN_m2"])
+                return jnp.log(_figures_many(st, jnp.exp(log_x), names)["Evd_MN_m2"])
 
-            direction = (jnp.arange(len(names)) == cols[j]).astype(jnp.float64)
+            direction = (jnp.arange(len(names))[None, :] == cols[j][:, None]).astype(jnp.float64)
             return jax.jvp(log_evd, (jnp.log(full),), (direction,))[1]  # d ln Evd / d ln x
 
-        _PROGRAMS[key] = _batched(one, n_args=2)
+        _PROGRAMS[key] = _batched(batch, n_args=2)
     return _PROGRAMS[key]
 
 

@@ -134,21 +134,37 @@ class Options:
 TAYLOR_ORDER = 12
 
 
-def expm_fixed(Abar, h, squarings: int):
+def expm_fixed(Abar, h, squarings: int, looped: bool = False):
     """exp(Abar h) by a Taylor series of order 12 at h / 2^squarings, then squaring (fixed cost).
 
     The squaring works on E = exp(X) - I, E <- 2 E + E E, so that the small increments are not lost
     against the identity (round-off then stays near machine precision instead of growing with the
     number of squarings).
+
+    ``looped``: the Horner and squaring passes as ``fori_loop`` s instead of unrolled. The same arithmetic;
+    XLA's CPU backend then compiles each pass as one function, which for a batch of matrices (many
+    samples at once) is 2.6x faster than dispatching its ~100 small kernels one by one (64 samples: 0.63
+    against 1.65 ms), while for a single matrix the unrolled form is faster (0.06 against 0.14 ms).
     """
     X = Abar * (h / 2.0**squarings)
-    eye = jnp.eye(Abar.shape[-1], dtype=X.dtype)
+    eye = jnp.broadcast_to(jnp.eye(Abar.shape[-1], dtype=X.dtype), X.shape)
+
+    def horner(kk, P):  # (exp(X) - I) X^-1 = I + X/2! + X^2/3! + ..., from the highest order down
+        return eye + (X @ P) / kk
+
+    def square(E):
+        return 2.0 * E + E @ E
+
+    if looped:
+        P = jax.lax.fori_loop(0, TAYLOR_ORDER - 1, lambda i, P: horner(TAYLOR_ORDER - i, P), eye)
+        E = jax.lax.fori_loop(0, squarings, lambda i, E: square(E), X @ P)
+        return eye + E
     P = eye
-    for kk in range(TAYLOR_ORDER, 1, -1):  # Horner for (exp(X) - I) X^-1 = I + X/2! + X^2/3! + ...
-        P = eye + (X @ P) / kk
+    for kk in range(TAYLOR_ORDER, 1, -1):
+        P = horner(kk, P)
     E = X @ P
     for _ in range(squarings):
-        E = 2.0 * E + E @ E
+        E = square(E)
     return eye + E
 
 
@@ -156,10 +172,11 @@ def _modes():
     return ((0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0))  # (contact, branch), index 2 contact + branch
 
 
-def propagators(system: System, options: Options):
-    """Phi for the four modes, as a (4, 5, 7) array (the rows of the constant and zpl are trivial)."""
+def propagators(system: System, options: Options, looped: bool = False):
+    """Phi for the four modes, as a (4, 5, 7) array (the rows of the constant and zpl are trivial).
+    ``looped``: see :func:`expm_fixed` (for batches of systems)."""
     return jnp.stack(
-        [expm_fixed(mode_matrix(system, c, b), options.dt, options.squarings)[:N_STATE] for c, b in _modes()]
+        [expm_fixed(mode_matrix(system, c, b), options.dt, options.squarings, looped)[:N_STATE] for c, b in _modes()]
     )
 
 
@@ -196,9 +213,9 @@ def _reachable(nearfield: bool, rigid: bool, driven: bool = False) -> np.ndarray
 
 def split_tables(tables, pattern):
     """The nonzero propagator entries as separate scalars, {(i, j): (flight_l, flight_u, contact_l,
-    contact_u)}: split once outside the scan, so the step does no slicing."""
+    contact_u)}: split once outside the scan, so the step does no slicing. ``tables`` is (..., 4, 5, 7)."""
     rows, cols = pattern.shape
-    return {(i, j): tuple(tables[m, i, j] for m in range(4)) for i in range(rows) for j in range(cols) if pattern[i, j]}
+    return {(i, j): tuple(tables[..., m, i, j] for m in range(4)) for i in range(rows) for j in range(cols) if pattern[i, j]}
 
 
 def _coefficients(split, contact, branch):
@@ -395,6 +412,44 @@ def _smooth_weight(s: System, options: Options, y, contact, delta, nsep, tau):
     return jnp.where(contact > 0.5, w_contact, w_flight)
 
 
+def _detect(s: System, options: Options, y, y1, contact, branch, delta, nsep):
+    """The switching functions at both ends of a step taken in the mode (contact, branch), and which of them
+    crossed in it: ``(d0, d1, delta1, sw0, sw1, hits)``, with the rates d0, d1 at both ends, the buffer
+    compression delta1 at the end and ``hits`` the (force, stop, gap, reversal) flags."""
+    one = jax.lax.stop_gradient(y[5])
+    d0 = _keep(_rates(s, y, contact, branch), one)
+    d1 = _keep(_rates(s, y1, contact, branch), one)
+    in_contact = contact > 0.5
+    delta0 = jnp.where(in_contact, y[0] - y[2], delta)
+    delta1 = jnp.where(in_contact, y1[0] - y1[2], _relax(s, delta, options.dt))
+    sw0 = _switching(s, y, d0, branch, delta0)
+    sw1 = _switching(s, y1, d1, branch, delta1)
+    can_recontact = jnp.logical_not(in_contact)
+    if options.catch:
+        can_recontact = can_recontact & (nsep < 0.5)
+    active = (in_contact, in_contact, can_recontact, jnp.asarray(not s.rigid))
+    hits = []
+    for q, ((a0, _), (a1, _), act) in enumerate(zip(sw0, sw1, active)):
+        if q == 2:  # the gap opens only at second order after a zero-force uplift: ignore round-off
+            hits.append(act & (a1 < -GAP_TOL) & (a1 < a0))
+        else:
+            hits.append(act & (a1 < 0))
+    return d0, d1, delta1, sw0, sw1, tuple(hits)
+
+
+def _quiet_step(s: System, options: Options, split, r):
+    """The step of :func:`_step` for the case that no switch falls in it (masked switching only):
+    ``(record, quiet)``. Where ``quiet`` is true the record is the one :func:`_step` returns, value for value
+    (the same expressions); where it is false a switch crossed and :func:`_step` must be taken instead."""
+    y, contact, branch, delta, nsep, t_sep, t_switch = _unpack(r)
+    one = jax.lax.stop_gradient(y[5])
+    y1 = _keep(_propagate(_coefficients(split, contact, branch), y), one)
+    _, _, delta1, _, _, hits = _detect(s, options, y, y1, contact, branch, delta, nsep)
+    quiet = jnp.logical_not(hits[0] | hits[1] | hits[2] | hits[3])
+    zero = 0.0 * contact
+    return _record(s, y1, contact, branch, delta1, nsep, t_sep, t_switch, zero, contact), quiet
+
+
 def _step(s: System, options: Options, split, r, n):
     """One step of the scan (masked or smooth switching); returns the next record."""
     y, contact, branch, delta, nsep, t_sep, t_switch = _unpack(r)
@@ -408,23 +463,9 @@ def _step(s: System, options: Options, split, r, n):
         y1 = _keep(tuple(w * a + (1.0 - w) * b for a, b in zip(yc, yf)), one)
     else:
         y1 = _keep(_propagate(_coefficients(split, contact, branch), y), one)
-    d0 = _keep(_rates(s, y, contact, branch), one)
-    d1 = _keep(_rates(s, y1, contact, branch), one)
-    in_contact = contact > 0.5
-    delta0 = jnp.where(in_contact, y[0] - y[2], delta)
-    delta1 = jnp.where(in_contact, y1[0] - y1[2], _relax(s, delta, dt))
-    sw0 = _switching(s, y, d0, branch, delta0)
-    sw1 = _switching(s, y1, d1, branch, delta1)
-    can_recontact = jnp.logical_not(in_contact)
-    if options.catch:
-        can_recontact = can_recontact & (nsep < 0.5)
-    active = (in_contact, in_contact, can_recontact, jnp.asarray(not s.rigid))
+    d0, d1, delta1, sw0, sw1, hits = _detect(s, options, y, y1, contact, branch, delta, nsep)
     thetas = []
-    for q, ((a0, r0), (a1, r1), act) in enumerate(zip(sw0, sw1, active)):
-        if q == 2:  # the gap opens only at second order after a zero-force uplift: ignore round-off
-            hit = act & (a1 < -GAP_TOL) & (a1 < a0)
-        else:
-            hit = act & (a1 < 0)
+    for (a0, r0), (a1, r1), hit in zip(sw0, sw1, hits):
         th = _located(hit, a0, r0 * dt, a1, r1 * dt)
         thetas.append(_keep(jnp.where(hit, th, 2.0), one))
     th_force, th_stop, th_gap, th_rev = thetas
@@ -527,13 +568,15 @@ def simulate_shifted(system: System, options: Options, tau, keep: tuple = ("ap",
     return series
 
 
-def _drops(system: System, options: Options, one_drop):
+def _drops(system: System, options: Options, one_drop, tables=None):
     """Scan ``one_drop(split, zp0, zpl0, branch0) -> (last_record_dict, out)`` over ``options.drops`` drops.
 
     Between drops the system settles at zero soil force on its final branch (plate and node at the branch's
     plastic offset), and the weight is lifted and dropped again. Returns the stacked ``(out, info)``.
+    ``tables``: the propagators when they are computed by the caller (batched systems).
     """
-    split = split_tables(propagators(system, options), _pattern(system))
+    tables = propagators(system, options) if tables is None else tables
+    split = split_tables(tables, _pattern(system))
 
     def drop(c, _):
         zp0, zpl0, branch0 = c
@@ -576,14 +619,53 @@ def simulate_system(system: System, options: Options, keep: tuple = SERIES):
     return _drops(system, options, one_drop)
 
 
-def reduce_system(system: System, options: Options, init, update):
+class _Lanes:
+    """The (B,) leaves of a pytree (bool leaves too) packed into one (B, leaves) float64 array, so that the
+    lanes of all of them are gathered at once: ``_Lanes(tree).take(idx)`` is ``tree`` restricted to the
+    lanes ``idx`` (clipped to the range). One gather instead of one per leaf, and no scatter anywhere: XLA's
+    CPU backend compiles a time loop as one function only when it holds no scatter (docs/performance.md)."""
+
+    def __init__(self, tree):
+        leaves, self.treedef = jax.tree.flatten(tree)
+        self.dtypes = [jnp.result_type(x) for x in leaves]
+        self.packed = self.pack(tree)
+
+    @staticmethod
+    def pack(tree):  # (B, leaves): a lane's values are contiguous, so a gather copies rows
+        return jnp.stack([jnp.asarray(x, jnp.float64) for x in jax.tree.leaves(tree)], axis=1)
+
+    def unpack(self, packed):
+        return jax.tree.unflatten(self.treedef, [packed[:, i].astype(d) for i, d in enumerate(self.dtypes)])
+
+    def take(self, idx):
+        # the barrier materialises the gathered rows once: XLA would otherwise fuse the gather into each of
+        # the ~130 kernels of a step that reads them and repeat it there (measured: 5x the cost of the step)
+        return self.unpack(jax.lax.optimization_barrier(jnp.take(self.packed, idx, axis=0, mode="clip")))
+
+
+#: Samples that take the full step together in :func:`reduce_system`'s sparse mode (one AVX-512 vector).
+EVENT_GROUP = 8
+
+
+def reduce_system(system: System, options: Options, init, update, quiet=None):
     """Like :func:`simulate_system`, but keep no series: fold every step into running figures instead.
 
     ``init(record)`` and ``update(acc, record_before, record_after)`` see the records of the grid points as
     dicts (keys ``RECORD``; z0, zp, zn, zpl from the plate's rest position at the start of the drop), so that
     memory does not grow with the number of steps. Uses the same step as :func:`simulate_system`: the
     figures equal those evaluated from its series. Returns ``(acc, info)`` stacked over the drops.
+
+    Sparse mode: many samples at once (``system`` with leaves of shape (B,), no ``vmap``), ``quiet =
+    (is_quiet, quiet_update)`` and masked switching. Every sample first takes :func:`_quiet_step` and is
+    folded by ``quiet_update(acc, r1)``, which must give what ``update`` gives where ``is_quiet(acc, r0,
+    r1)`` holds. The samples where a switch crossed or ``is_quiet`` fails ("loud") then take the full step,
+    EVENT_GROUP at a time: gathered, stepped and put back by a select, each group behind a ``lax.cond`` so
+    that empty groups cost nothing (most steps of a drop have no switch and no peak). Every sample's result
+    comes from the same code whatever the other samples of the batch, so it does not depend on them. Under
+    ``vmap`` the ``cond`` would turn into a select of both branches: batch the leaves instead.
     """
+    batched = jnp.ndim(system.m) == 1
+    sparse = quiet is not None and options.switching == "masked"
 
     def shifted(r, zp0):
         d = dict(zip(RECORD, r))
@@ -592,16 +674,56 @@ def reduce_system(system: System, options: Options, init, update):
         return d
 
     def one_drop(split, zp0, zpl0, branch0):
+        def step_and_fold(s, split_s, r, acc, zp0_s, n):
+            r_new = _step(s, options, split_s, r, n)
+            return r_new, update(acc, shifted(r, zp0_s), shifted(r_new, zp0_s))
+
+        def full(r, acc, n):
+            return step_and_fold(system, split, r, acc, zp0, n)
+
         def body(c, n):
             r, acc = c
-            r_new = _step(system, options, split, r, n)
-            return (r_new, update(acc, shifted(r, zp0), shifted(r_new, zp0))), None
+            if not sparse:
+                return full(r, acc, n), None
+            is_quiet, quiet_update = quiet
+            rq, ok = _quiet_step(system, options, split, r)
+            ok = ok & is_quiet(acc, shifted(r, zp0), shifted(rq, zp0))
+            acc_q = quiet_update(acc, shifted(rq, zp0))
+            # the samples with a switch or a peak in the step take the full step, gathered EVENT_GROUP at a
+            # time: every sample's result comes from the same program whatever its neighbours
+            width = ok.shape[0]
+            group = min(EVENT_GROUP, width)
+            loud = jnp.logical_not(ok)
+            count = jnp.sum(loud)
+            rank = jnp.cumsum(loud.astype(jnp.int32)) - 1  # the loud samples numbered 0, 1, ... in lane order
 
+            inputs = _Lanes((r, acc))
+            quiet_out = _Lanes((rq, acc_q))
+
+            def one_group(out, g):  # out: the packed (records, accumulators) of all samples; g: the group
+                def run(out):
+                    first = g * group
+                    idx = jnp.sum(rank[None, :] < first + jnp.arange(group)[:, None], axis=1)  # lanes of the group
+                    s_k, split_k, zp0_k = constants.take(idx)
+                    r_k, acc_k = inputs.take(idx)
+                    new = _Lanes.pack(step_and_fold(s_k, split_k, r_k, acc_k, zp0_k, n))
+                    back = jnp.take(new, jnp.clip(rank - first, 0, group - 1), axis=0, mode="clip")
+                    mine = loud & (rank >= first) & (rank < first + group)  # gathers and selects, no scatter
+                    return jnp.where(mine[:, None], back, out)
+
+                return jax.lax.cond(g * group < count, run, lambda out: out, out), None
+
+            out, _ = jax.lax.scan(one_group, quiet_out.packed, jnp.arange(-(-width // group)))
+            return quiet_out.unpack(out), None
+
+        if sparse:
+            constants = _Lanes((system, split, zp0))  # packed once per drop, outside the time loop
         r0 = _initial(system, zp0, zpl0, branch0)
         (last, acc), _ = jax.lax.scan(body, (r0, init(shifted(r0, zp0))), jnp.arange(options.n_steps))
         return dict(zip(RECORD, last)), acc
 
-    return _drops(system, options, one_drop)
+    tables = jax.vmap(lambda s: propagators(s, options, looped=True))(system) if batched else None
+    return _drops(system, options, one_drop, tables)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -1,0 +1,122 @@
+"""``lf.run_reduced_many``: many drops in one scan, with the event code run only for the samples that need it.
+
+Checked against the per-sample path ``lf.run_reduced`` (itself tested against ``lf.run`` and the
+event-located reference solver in test_montecarlo.py and test_reference.py): the same figures for every
+soil model, for several drops and for a caught weight; the same figures whatever the other samples of the
+batch are (exactly); the dense variant; forward- and reverse-mode derivatives against central differences.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lfwd_jax as lf
+from lfwd_jax.api import run_reduced, run_reduced_many
+from lfwd_jax.solver import EVENT_GROUP
+
+OPT = lf.Options(dt=1e-4, duration=0.04)
+KEYS = ("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "plate_velocity_max_m_s", "buffer_force_max_N",
+        "soil_force_max_N", "plate_acceleration_max_m_s2", "contact_duration_s", "n_uplifts", "permanent_set_mm")
+
+
+def _batch(model, n, seed, **fixed):
+    """n soils of type ``model`` with moduli and K_p spread over a factor of about 3, poisson on both sides
+    of 1/3; the first EVENT_GROUP + 3 samples are one and the same, so that more than a group switches in the
+    same step."""
+    rng = np.random.default_rng(seed)
+    fields = {f.name for f in dataclasses.fields(model)}
+    values = {}
+    for name, (lo, hi) in {"E_dyn": (4e7, 1.5e8), "E_dyn_l": (4e7, 1.2e8), "E_dyn_u": (1.2e8, 3e8),
+                           "K_p": (5e7, 2e8), "poisson": (0.2, 0.45)}.items():
+        if name in fields and name not in fixed:
+            v = rng.uniform(lo, hi, n)
+            v[: EVENT_GROUP + 3] = v[0]
+            values[name] = v
+    for name in fields - set(values):
+        f = next(f for f in dataclasses.fields(model) if f.name == name)
+        if f.metadata.get("static"):
+            continue
+        default = fixed.get(name, f.default)
+        values[name] = np.full(n, float(default))
+    members = [model(**{k: float(v[i]) for k, v in values.items()}) for i in range(n)]
+    stacked = model(**{k: jnp.asarray(v) for k, v in values.items()})
+    return members, stacked
+
+
+def _per_sample(device, members, options):
+    return [{k: np.asarray(v) for k, v in run_reduced(device, s, options).items()} for s in members]
+
+
+def _assert_equal_figures(many, singles, rtol=1e-9):
+    for i, ev in enumerate(singles):
+        for k in KEYS:
+            a, b = np.asarray(many[k])[:, i], ev[k]
+            np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-300, err_msg=f"sample {i}, {k}")
+
+
+CASES = {
+    "sawtooth+nearfield": (lf.SawToothNearField, {}, OPT),
+    "nearfield": (lf.NearField, {}, OPT),
+    "sawtooth, 3 drops": (lf.SawTooth, {}, OPT.replace(drops=3)),
+    "cone, caught": (lf.Cone, {}, OPT.replace(catch=True, duration=0.05)),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_many_equals_per_sample(case):
+    model, fixed, options = CASES[case]
+    device = lf.Device()
+    members, stacked = _batch(model, 20, seed=len(case), **fixed)
+    many = jax.jit(lambda s: run_reduced_many(device, s, options))(stacked)
+    singles = _per_sample(device, members[EVENT_GROUP:], options)  # the repeated sample once, and the others
+    _assert_equal_figures({k: np.asarray(v)[:, EVENT_GROUP:] for k, v in many.items()}, singles)
+    for k in KEYS:  # the samples that switched together in one step got the same numbers
+        v = np.asarray(many[k])[:, : EVENT_GROUP + 3]
+        np.testing.assert_array_equal(v, np.broadcast_to(v[:, :1], v.shape), err_msg=k)
+    s_max = np.asarray(many["s_max_mm"])[0]
+    assert np.unique(s_max).size > 5  # the batch is not degenerate
+
+
+def test_sparse_equals_dense_and_neighbours_do_not_matter():
+    device = lf.Device()
+    members, stacked = _batch(lf.SawToothNearField, 20, seed=3)
+    f = jax.jit(lambda s, sparse: run_reduced_many(device, s, OPT, sparse=sparse), static_argnums=1)
+    sparse, dense = f(stacked, True), f(stacked, False)
+    for k in KEYS:
+        np.testing.assert_allclose(np.asarray(sparse[k]), np.asarray(dense[k]), rtol=1e-12, atol=1e-300, err_msg=k)
+    # the last 9 samples again, in reverse order and beside other neighbours: bit for bit the same numbers
+    _, others = _batch(lf.SawToothNearField, 20, seed=4)
+    order = np.arange(19, 10, -1)
+    mixed = jax.tree.map(lambda a, b: jnp.concatenate([a[order], b[9:]]), stacked, others)
+    again = f(mixed, True)
+    for k in KEYS:
+        np.testing.assert_array_equal(np.asarray(again[k])[:, :9], np.asarray(sparse[k])[:, order], err_msg=k)
+
+
+def test_derivatives_against_central_differences():
+    device = lf.Device()
+    _, stacked = _batch(lf.SawToothNearField, 12, seed=5)
+
+    def log_evd(scale):  # d ln Evd / d ln E_dyn_l of every sample, and of their sum
+        soil = dataclasses.replace(stacked, E_dyn_l=stacked.E_dyn_l * jnp.exp(scale))
+        return jnp.log(run_reduced_many(device, soil, OPT)["Evd_MN_m2"][0])
+
+    zero = jnp.zeros(12)
+    _, tangent = jax.jit(lambda x, t: jax.jvp(log_evd, (x,), (t,)))(zero, jnp.ones(12))
+    grad = jax.jit(jax.grad(lambda x: jnp.sum(log_evd(x))))(zero)
+    h = 1e-4
+    f = jax.jit(log_evd)
+    fd = (np.asarray(f(zero + h)) - np.asarray(f(zero - h))) / (2 * h)
+    np.testing.assert_allclose(np.asarray(tangent), fd, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(grad), fd, atol=2e-5)  # each sample depends on its own scale only
+    assert np.all(np.abs(fd) > 0.1)
+
+
+def test_leaves_of_different_batch_shapes_are_an_error():
+    soil = lf.SawToothNearField(E_dyn_l=jnp.ones((2, 3)) * 8e7, E_dyn_u=1.6e8, K_p=8e7)
+    with pytest.raises(lf.ParameterError, match="device/soil"):
+        run_reduced_many(lf.Device(), soil, OPT)
