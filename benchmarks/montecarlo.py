@@ -1,11 +1,12 @@
-"""Monte Carlo throughput: ours (vmapped, sharded over jax.devices()) against scipy and diffrax, in one run.
+"""Monte Carlo throughput: ours (blocks of 64, sharded over jax.devices()) against scipy and diffrax, in one run.
 
 All three simulate the same full saw-tooth + near-field model (standard device) over 40 ms records for the
 same sampled parameters (E_dyn_l, E_dyn_u lognormal, K_p uniform), and are scored against the event-located
 reference solver (tests/reference.py) on s_max.
 
-- ours: ``lfwd_jax.montecarlo`` chunk program (run_reduced: the solver's step, figures as running maxima,
-  no series), dt = 1e-4 s (and 2e-4 s);
+- ours: ``lfwd_jax.montecarlo`` chunk program (run_reduced_many: the solver's step for a block of 64
+  samples in one scan, the event code only for the samples with a switch or a peak in the step, figures as
+  running maxima, no series), dt = 1e-4 s (and 2e-4 s);
 - scipy: ``solve_ivp`` with located terminal events, phase by phase, sample by sample
   (benchmarks/scipy_baseline.py), at the loosest rtol in 1e-3 ... 1e-10 that gets s_max within 1e-3;
 - diffrax (optional; skipped if not installed): Tsit5 + PID step control with diffrax Events (uplift,
@@ -14,8 +15,10 @@ reference solver (tests/reference.py) on s_max.
   tolerance is chosen like scipy's.
 
 Also printed: the first call of lf.montecarlo including compilation, the cost of the elasticities (jvp)
-relative to the forward run, and the FLOP rate against the CPU's peak (floating-point operations per
-sample-step counted in the optimised HLO of the time loop, times the steps and the measured rate).
+relative to the forward run, and the FLOP rate against the CPU's peak: the floating-point operations per
+sample-step that run (the quiet step counted in the optimised HLO of the time loop, plus the full step's
+count for the share of samples that run it, measured on the samples' series), times the steps and the
+measured rate.
 
 Ours shards over jax.devices(); this script asks XLA for one host device per core (as the lfwd command
 does), and times diffrax both on one device and sharded the same way, reporting its faster layout.
@@ -119,24 +122,12 @@ ARITHMETIC = ("add", "subtract", "multiply", "divide", "negate", "exponential", 
 OTHER_VECTOR = ("select", "compare", "minimum", "maximum", "and", "or", "not", "clamp", "abs", "floor")
 
 
-def step_ops(st, batch=1024):
-    """Floating-point operations and all vector operations per sample and step, counted in the optimised HLO
-    of the compiled chunk program: the instructions of the time loop's body (fusions included) that act
-    elementwise on the samples, each counted once per sample. This is what runs per step (XLA's
-    cost_analysis counts a step outside the loop, with work that the loop does not repeat)."""
+def loop_ops(txt, n_steps, lanes):
+    """(floating-point operations, all vector operations) per sample and step in the time loop of the
+    optimised HLO text ``txt``: the instructions of the loop's body (fusions included, nested loops and
+    branches not) that act elementwise on ``lanes`` samples, each counted once per sample."""
     import re
 
-    from lfwd_jax.api import run_reduced
-    from lfwd_jax.montecarlo import _models
-
-    opt = lf.Options(dt=st.options.dt, duration=st.options.duration)
-    theta = np.asarray(run_chunks(study(st.scenario, samples=batch))[0][:, : len(st.names)])
-
-    def one(th):
-        device, soil = _models(st, list(th))
-        return run_reduced(device, soil, opt)["s_max_mm"]
-
-    txt = jax.jit(jax.vmap(one)).lower(jnp.asarray(theta)).compile().as_text()
     blocks, cur = {}, None
     for line in txt.split("\n"):
         m = re.match(r"^(ENTRY )?(%[\w.\-]+) ", line)
@@ -145,7 +136,6 @@ def step_ops(st, batch=1024):
             blocks[cur] = []
         elif cur:
             blocks[cur].append(line)
-    n_steps = opt.n_steps
     body = None
     for lines in blocks.values():
         for line in lines:
@@ -158,22 +148,69 @@ def step_ops(st, batch=1024):
         flops = vec = 0
         for line in blocks.get(name, []):
             m = re.search(r"= \S+ ([\w\-]+)\(", line)
-            if not m or f"[{batch}]" not in line.split("=")[1].split(" ")[1]:
-                called = re.search(r"calls=(%[\w.\-]+)", line)
-                if called and called.group(1) not in seen:
-                    f, v = count(called.group(1), seen + (called.group(1),))
-                    flops, vec = flops + f, vec + v
-                continue
-            op = m.group(1)
-            flops += op in ARITHMETIC
-            vec += op in ARITHMETIC or op in OTHER_VECTOR
             called = re.search(r"calls=(%[\w.\-]+)", line)
             if called and called.group(1) not in seen:
                 f, v = count(called.group(1), seen + (called.group(1),))
                 flops, vec = flops + f, vec + v
+            if not m or f"[{lanes}]" not in line.split("=")[1].split(" ")[1]:
+                continue
+            op = m.group(1)
+            flops += op in ARITHMETIC
+            vec += op in ARITHMETIC or op in OTHER_VECTOR
         return flops, vec
 
     return count(body)
+
+
+def step_ops(st, batch=1024):
+    """Operations per sample and step of the solver's full step (event code included): counted in the
+    vmapped ``run_reduced``, whose time loop runs it for every sample at every step."""
+    from lfwd_jax.api import run_reduced
+    from lfwd_jax.montecarlo import _models
+
+    opt = lf.Options(dt=st.options.dt, duration=st.options.duration)
+    theta = np.asarray(run_chunks(study(st.scenario, samples=batch))[0][:, : len(st.names)])
+
+    def one(th):
+        device, soil = _models(st, list(th))
+        return run_reduced(device, soil, opt)["s_max_mm"]
+
+    return loop_ops(jax.jit(jax.vmap(one)).lower(jnp.asarray(theta)).compile().as_text(), opt.n_steps, batch)
+
+
+def sparse_work(st, full, blocks=8):
+    """Operations per sample and step that the Monte Carlo program executes: its quiet step for all samples
+    (counted in its own time loop) plus the full step (``full``, per sample) for the groups of EVENT_GROUP
+    samples that run it. How many groups run is measured on ``blocks`` blocks of the study's samples: a
+    sample runs the full step where its series (``lf.run``) has a switch, or a peak of zp, vp or Fb (the
+    test of ``reduce_system``'s quiet step and ``evaluate.running_quiet``). Returns (flops, vector ops,
+    groups per block and step)."""
+    from lfwd_jax.api import run_reduced_many
+    from lfwd_jax.montecarlo import CPU_BATCH, _models
+    from lfwd_jax.solver import EVENT_GROUP
+
+    opt = lf.Options(dt=st.options.dt, duration=st.options.duration)
+    n = blocks * CPU_BATCH
+    theta = np.asarray(run_chunks(study(st.scenario, samples=n))[0][:, : len(st.names)])
+
+    def many(th):
+        device, soil = _models(st, [th[:, j] for j in range(th.shape[1])])
+        return run_reduced_many(device, soil, opt)["s_max_mm"]
+
+    txt = jax.jit(many).lower(jnp.asarray(theta[:CPU_BATCH])).compile().as_text()
+    quiet = loop_ops(txt, opt.n_steps, CPU_BATCH)
+
+    def series(th):
+        device, soil = _models(st, list(th))
+        return lf.run(device, soil, opt, keep=("event", "vp", "ap", "dFb"))[0]
+
+    s = {k: np.asarray(v)[:, 0] for k, v in jax.jit(jax.vmap(series))(jnp.asarray(theta)).items()}
+    turns = lambda x: (x[:, :-1] > 0) & (x[:, 1:] <= 0)  # noqa: E731
+    loud = (s["event"][:, 1:] != 0) | turns(s["vp"]) | turns(s["ap"]) | turns(s["dFb"])
+    count = loud.reshape(blocks, CPU_BATCH, -1).sum(axis=1)
+    groups = float(np.mean(np.ceil(count / EVENT_GROUP)))
+    share = groups * EVENT_GROUP / CPU_BATCH
+    return quiet[0] + share * full[0], quiet[1] + share * full[1], groups
 
 
 def peak_flops():
@@ -383,7 +420,7 @@ def main():
     print("| method | setting | sims/s | vs scipy | max rel. error of s_max |")
     print("|---|---|---|---|---|")
     for r in ours_rows:
-        print(f"| lfwd_jax (vmapped, {len(jax.devices())} device(s)) | dt = {r['dt']:g} s | {r['rate']:,.0f} | "
+        print(f"| lfwd_jax (blocks of 64, sparse events, {len(jax.devices())} device(s)) | dt = {r['dt']:g} s | {r['rate']:,.0f} | "
               f"{r['rate'] / sc_rate:,.0f}x | {acc(r['smax']):.1e} |")
     if dx is None:
         print("| diffrax | not installed | - | - | - |")
@@ -408,17 +445,22 @@ def main():
     print(f"compile of the chunk program: {ours_rows[0]['compile']:.2f} s (dt = 1e-4 s)")
     print(f"elasticities (3 parameters, one jvp each) / forward, per sample: {t_grad / t_fwd:.2f} "
           f"({t_grad / t_fwd / 3:.2f} per parameter)")
-    flops, vec = step_ops(ours_rows[0]["st"])
+    full = step_ops(ours_rows[0]["st"])
+    print(f"full step (event code): {full[0]:,.0f} flops and {full[1]:,.0f} vector operations per sample-step "
+          f"(optimised HLO of the time loop of the vmapped run_reduced)")
     pk = peak_flops()
     for r in ours_rows:
+        flops, vec, groups = sparse_work(r["st"], full)
         steps = int(round(DURATION / r["dt"]))
         rate_flops = r["rate"] * flops * steps
-        line = (f"dt = {r['dt']:g}: {flops:,.0f} flops and {vec:,.0f} vector operations per sample-step (optimised HLO "
-                f"of the time loop) x {steps} steps -> {rate_flops / 1e9:.1f} GFLOP/s")
+        line = (f"dt = {r['dt']:g}: {groups:.2f} groups of the full step per block and step; executed "
+                f"{flops:,.0f} flops and {vec:,.0f} vector operations per sample-step x {steps} steps -> "
+                f"{rate_flops / 1e9:.1f} GFLOP/s")
         if pk:
             line += (f" = {100 * rate_flops / pk[3]:.1f} % of peak ({pk[0]} cores x {pk[1]:.2f} GHz x {pk[2]} "
                      f"flops/cycle = {pk[3] / 1e9:.0f} GFLOP/s)")
         print(line)
+
 
 if __name__ == "__main__":
     main()
