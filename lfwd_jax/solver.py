@@ -638,9 +638,7 @@ class _Lanes:
         return jax.tree.unflatten(self.treedef, [packed[:, i].astype(d) for i, d in enumerate(self.dtypes)])
 
     def take(self, idx):
-        # the barrier materialises the gathered rows once: XLA would otherwise fuse the gather into each of
-        # the ~130 kernels of a step that reads them and repeat it there (measured: 5x the cost of the step)
-        return self.unpack(jax.lax.optimization_barrier(jnp.take(self.packed, idx, axis=0, mode="clip")))
+        return self.unpack(jnp.take(self.packed, idx, axis=0, mode="clip"))
 
 
 #: Samples that take the full step together in :func:`reduce_system`'s sparse mode (one AVX-512 vector).
