@@ -1,9 +1,10 @@
 """``lf.run_reduced_many``: many drops in one scan, with the event code run only for the samples that need it.
 
 Checked against the per-sample path ``lf.run_reduced`` (itself tested against ``lf.run`` and the
-event-located reference solver in test_montecarlo.py and test_reference.py): the same figures for every
-soil model, for several drops and for a caught weight; the same figures whatever the other samples of the
-batch are (exactly); the dense variant; forward- and reverse-mode derivatives against central differences.
+event-located reference solver in test_montecarlo.py and test_reference.py): the same figures for the cone,
+saw-tooth, near-field and lumped soils, for several drops, a caught weight and smooth switching (which takes
+the full step everywhere); the same figures whatever the other samples of the batch are (exactly); the
+dense variant; forward- and reverse-mode derivatives against central differences.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def _batch(model, n, seed, **fixed):
     fields = {f.name for f in dataclasses.fields(model)}
     values = {}
     for name, (lo, hi) in {"E_dyn": (4e7, 1.5e8), "E_dyn_l": (4e7, 1.2e8), "E_dyn_u": (1.2e8, 3e8),
-                           "K_p": (5e7, 2e8), "poisson": (0.2, 0.45)}.items():
+                           "K_p": (5e7, 2e8), "poisson": (0.2, 0.45), "K": (1e7, 6e7), "C": (1e4, 6e4)}.items():
         if name in fields and name not in fixed:
             v = rng.uniform(lo, hi, n)
             v[: EVENT_GROUP + 3] = v[0]
@@ -63,6 +64,8 @@ CASES = {
     "nearfield": (lf.NearField, {}, OPT),
     "sawtooth, 3 drops": (lf.SawTooth, {}, OPT.replace(drops=3)),
     "cone, caught": (lf.Cone, {}, OPT.replace(catch=True, duration=0.05)),
+    "sawtooth, smooth switching (no short path)": (lf.SawTooth, {}, OPT.replace(switching="smooth")),
+    "lumped": (lf.Lumped, {}, OPT),
 }
 
 
