@@ -349,8 +349,8 @@ def _in_blocks(fn, xs):
 def _outside_whole_loops(i):
     """The integer ``i``, passed through a sort (a no-op for its value).
 
-    XLA's CPU backend compiles a while loop whose body holds no sort as one function (see
-    :mod:`lfwd_jax._xla`). That is what makes the time loop fast, but for the loop over blocks around it
+    XLA's CPU backend compiles a while loop whose body holds no sort as one function (:mod:`lfwd_jax._xla`,
+    docs/performance.md). That is what makes the time loop fast, but for the loop over blocks around it
     it only costs compile time: the whole nest compiled as one function took 21 s instead of 4.3 s (the
     chunk program, 16 blocks, the same speed). A sort in the block loop's body keeps that loop apart.
     """
