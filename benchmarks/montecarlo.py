@@ -182,9 +182,10 @@ def sparse_work(st, full, blocks=8):
     """Operations per sample and step that the Monte Carlo program executes: its quiet step for all samples
     (counted in its own time loop) plus the full step (``full``, per sample) for the groups of EVENT_GROUP
     samples that run it. How many groups run is measured on ``blocks`` blocks of the study's samples: a
-    sample runs the full step where its series (``lf.run``) has a switch, or a peak of zp, vp or Fb (the
-    test of ``reduce_system``'s quiet step and ``evaluate.running_quiet``). Returns (flops, vector ops,
-    groups per block and step)."""
+    sample runs the full step where its series (``lf.run``) has a switch, or a peak of zp, vp or Fb that
+    may raise its running maximum before the first re-contact (the tests of ``solver._quiet_step`` and
+    ``evaluate.running_quiet``). Returns (flops, vector ops, groups per block and step). The accumulator (which holds refined peaks) is at least the grid's running
+    maximum, so the count of groups is an upper bound, by little."""
     from lfwd_jax.api import run_reduced_many
     from lfwd_jax.montecarlo import CPU_BATCH, _models
     from lfwd_jax.solver import EVENT_GROUP
@@ -202,11 +203,19 @@ def sparse_work(st, full, blocks=8):
 
     def series(th):
         device, soil = _models(st, list(th))
-        return lf.run(device, soil, opt, keep=("event", "vp", "ap", "dFb"))[0]
+        return lf.run(device, soil, opt, keep=("event", "zp", "vp", "ap", "Fb", "dFb"))[0]
 
     s = {k: np.asarray(v)[:, 0] for k, v in jax.jit(jax.vmap(series))(jnp.asarray(theta)).items()}
-    turns = lambda x: (x[:, :-1] > 0) & (x[:, 1:] <= 0)  # noqa: E731
-    loud = (s["event"][:, 1:] != 0) | turns(s["vp"]) | turns(s["ap"]) | turns(s["dFb"])
+    dt = opt.dt
+
+    def may_raise(x, dx):  # evaluate.running_quiet's test, with the grid's running maximum for the accumulator
+        turns = (s[dx][:, :-1] > 0) & (s[dx][:, 1:] <= 0)
+        bound = np.maximum(s[x][:, :-1], s[x][:, 1:]) + 4 / 27 * (np.abs(s[dx][:, :-1]) + np.abs(s[dx][:, 1:])) * dt
+        return turns & ~(bound < np.maximum.accumulate(s[x], axis=1)[:, :-1])
+
+    first = np.cumsum(s["event"] == 3, axis=1)[:, :-1] == 0
+    peaks = may_raise("zp", "vp") | may_raise("vp", "ap") | may_raise("Fb", "dFb")
+    loud = (s["event"][:, 1:] != 0) | (first & peaks)
     count = loud.reshape(blocks, CPU_BATCH, -1).sum(axis=1)
     groups = float(np.mean(np.ceil(count / EVENT_GROUP)))
     share = groups * EVENT_GROUP / CPU_BATCH
