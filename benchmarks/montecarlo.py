@@ -184,8 +184,9 @@ def sparse_work(st, full, blocks=8):
     samples that run it. How many groups run is measured on ``blocks`` blocks of the study's samples: a
     sample runs the full step where its series (``lf.run``) has a switch, or a peak of zp, vp or Fb that
     may raise its running maximum before the first re-contact (the tests of ``solver._quiet_step`` and
-    ``evaluate.running_quiet``). Returns (flops, vector ops, groups per block and step). The accumulator (which holds refined peaks) is at least the grid's running
-    maximum, so the count of groups is an upper bound, by little."""
+    ``evaluate.running_quiet``). Returns (flops, vector ops, groups per block and step). The accumulator
+    (which holds refined peaks) is at least the grid's running maximum, so the count of groups is an upper
+    bound, by little."""
     from lfwd_jax.api import run_reduced_many
     from lfwd_jax.montecarlo import CPU_BATCH, _models
     from lfwd_jax.solver import EVENT_GROUP
@@ -206,16 +207,14 @@ def sparse_work(st, full, blocks=8):
         return lf.run(device, soil, opt, keep=("event", "zp", "vp", "ap", "Fb", "dFb"))[0]
 
     s = {k: np.asarray(v)[:, 0] for k, v in jax.jit(jax.vmap(series))(jnp.asarray(theta)).items()}
-    dt = opt.dt
+    # evaluate.running_quiet itself, on all steps at once, with the grid's running maximum for the accumulator
+    from lfwd_jax.evaluate import running_quiet
 
-    def may_raise(x, dx):  # evaluate.running_quiet's test, with the grid's running maximum for the accumulator
-        turns = (s[dx][:, :-1] > 0) & (s[dx][:, 1:] <= 0)
-        bound = np.maximum(s[x][:, :-1], s[x][:, 1:]) + 4 / 27 * (np.abs(s[dx][:, :-1]) + np.abs(s[dx][:, 1:])) * dt
-        return turns & ~(bound < np.maximum.accumulate(s[x], axis=1)[:, :-1])
-
-    first = np.cumsum(s["event"] == 3, axis=1)[:, :-1] == 0
-    peaks = may_raise("zp", "vp") | may_raise("vp", "ap") | may_raise("Fb", "dFb")
-    loud = (s["event"][:, 1:] != 0) | (first & peaks)
+    r0 = {k: v[:, :-1] for k, v in s.items()}
+    r1 = {k: v[:, 1:] for k, v in s.items()}
+    acc = {k: np.maximum.accumulate(s[x], axis=1)[:, :-1] for k, x in (("s", "zp"), ("v", "vp"), ("Fb", "Fb"))}
+    acc["first"] = np.cumsum(s["event"] == 3, axis=1)[:, :-1] == 0
+    loud = (s["event"][:, 1:] != 0) | ~np.asarray(running_quiet(acc, r0, r1, opt.dt))
     count = loud.reshape(blocks, CPU_BATCH, -1).sum(axis=1)
     groups = float(np.mean(np.ceil(count / EVENT_GROUP)))
     share = groups * EVENT_GROUP / CPU_BATCH

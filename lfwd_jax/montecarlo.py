@@ -296,8 +296,7 @@ def _figures_many(st: Study, thetas, names=None):
     from .api import run_reduced_many
 
     device, soil = _models(st, [thetas[:, j] for j in range(thetas.shape[1])], names)
-    sparse = all(d.platform == "cpu" for d in jax.devices())
-    ev = run_reduced_many(device, soil, st.options, sparse=sparse)
+    ev = run_reduced_many(device, soil, st.options, sparse=_on_cpu())
     return {k: v[0] for k, v in ev.items()}
 
 
@@ -322,6 +321,11 @@ def _mesh():
 #: array shape). Measured on the 2-core CPU (dt = 1e-4 s, 16384 samples, 2 devices): 27,300 sims/s at
 #: 32-128, 25,500 at 256, 21,300 at 2048.
 CPU_BATCH = 64
+
+
+def _on_cpu() -> bool:
+    """True when every JAX device is a CPU (blocks of CPU_BATCH samples, the sparse event path)."""
+    return all(d.platform == "cpu" for d in jax.devices())
 
 
 def _in_blocks(fn, xs):
@@ -361,13 +365,11 @@ def _batched(fn, n_args=1):
     """jit of ``fn``, a function of a batch of samples (arrays with a leading sample axis); on CPU devices a
     loop over CPU_BATCH-sample blocks, run by every device on its own shard (shard_map) when there are
     several. Elsewhere the whole sharded batch in one call."""
-    devices = jax.devices()
-
     def local(*xs):
         return _in_blocks(fn, xs)
 
-    if all(d.platform == "cpu" for d in devices):
-        if len(devices) == 1:
+    if _on_cpu():
+        if len(jax.devices()) == 1:
             return jax.jit(local)
         from jax.sharding import PartitionSpec
 
@@ -378,7 +380,7 @@ def _batched(fn, n_args=1):
 
 
 def _chunk_program(st: Study):
-    """jit(vmap(i -> (theta_i, figures_i))), the sample axis sharded over jax.devices()."""
+    """jit of the batch i -> (theta_i, figures_i) of sample indices, the sample axis sharded over jax.devices()."""
     key = ("chunk",) + _key(st)
     if key not in _PROGRAMS:
 

@@ -685,8 +685,9 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
                 return full(r, acc, n), None
             is_quiet, quiet_update = quiet
             rq, ok = _quiet_step(system, options, split, r)
-            ok = ok & is_quiet(acc, shifted(r, zp0), shifted(rq, zp0))
-            acc_q = quiet_update(acc, shifted(rq, zp0))
+            rq_shifted = shifted(rq, zp0)
+            ok = ok & is_quiet(acc, shifted(r, zp0), rq_shifted)
+            acc_q = quiet_update(acc, rq_shifted)
             # the samples with a switch or a peak in the step take the full step, gathered EVENT_GROUP at a
             # time: every sample's result comes from the same program whatever its neighbours
             width = ok.shape[0]
