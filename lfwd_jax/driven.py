@@ -40,7 +40,6 @@ from .errors import ParameterError
 from .soil import SOIL_MODELS, Rigid
 from .solver import (
     _coefficients,
-    _driven_mode_matrices,
     _keep,
     _located,
     _modes,
@@ -51,6 +50,7 @@ from .solver import (
     _reversal_function,
     _state_at,
     expm_fixed,
+    numeric_mode_matrices,
     split_tables,
 )
 from .system import N_AUG, N_STATE, System, assemble, driven_mode_matrix
@@ -189,7 +189,7 @@ def check_driven_inputs(soil, force, fs, device: Device, substeps, keep) -> tupl
 
 def _check_step(system: System, h: float, fs: float, samples_per_period: float = 20.0) -> None:
     try:
-        A = np.asarray(_driven_mode_matrices(system))[:, :N_STATE, :N_STATE][:, 2:, 2:]  # plate and node
+        A = numeric_mode_matrices(system, driven=True)[:, :N_STATE, :N_STATE][:, 2:, 2:]  # plate and node
         lam = np.linalg.eigvals(A)
     except Exception:  # noqa: BLE001 - abstract values: nothing to check
         return

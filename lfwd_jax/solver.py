@@ -198,17 +198,28 @@ def _reachable(nearfield: bool, rigid: bool, driven: bool = False) -> np.ndarray
         nearfield=nearfield, rigid=rigid,
     )
     n = N_DRIVEN if driven else N_AUG
-    # the mode matrices of the probe read off column by column from the (linear) fields, in plain numpy
-    # floats: no JAX operation, so nothing is compiled (op by op, that cost about a second per process)
-    fields = [driven_mode_field(probe, b) for _, b in _modes()] if driven else [mode_field(probe, c, b) for c, b in _modes()]
-    matrices = [np.column_stack([np.asarray(f(np.eye(n)[j]), dtype=float) for j in range(n)]) for f in fields]
     reach = np.zeros((N_STATE, n), bool)
-    for A in np.abs(np.asarray(matrices)) > 0:
+    for A in np.abs(numeric_mode_matrices(probe, driven)) > 0:
         R = np.eye(n, dtype=bool) | A
         for _ in range(n):
             R = R | ((R.astype(int) @ A.astype(int)) > 0)
         reach |= R[:N_STATE]
     return reach
+
+
+def numeric_mode_matrices(system: System, driven: bool = False) -> np.ndarray:
+    """The four mode matrices of a system with concrete scalar leaves, (4, 7, 7) in the order of ``_modes``
+    ((4, 9, 9) for the load-driven mode: loading, unloading, loading, unloading).
+
+    Read off column by column from the (linear) fields in plain numpy floats, the same equations as
+    :func:`~lfwd_jax.system.mode_matrix`: no JAX operation, so nothing is compiled (jitted, the read-off cost
+    about half a second of compilation in every process that checks its inputs). Raises for abstract
+    (traced) or non-scalar leaves.
+    """
+    s = jax.tree.map(lambda x: float(np.asarray(x)), system)
+    n = N_DRIVEN if driven else N_AUG
+    fields = [driven_mode_field(s, b) for _, b in _modes()] if driven else [mode_field(s, c, b) for c, b in _modes()]
+    return np.asarray([np.column_stack([np.asarray(f(np.eye(n)[j]), dtype=float) for j in range(n)]) for f in fields])
 
 
 def split_tables(tables, pattern):
@@ -729,22 +740,9 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
 # checks that need concrete numbers (run by the Python API before compiling)
 
 
-@jax.jit
-def _mode_matrices(system: System):
-    """The four 7 x 7 mode matrices, (4, 7, 7), compiled once (eager evaluation is slow)."""
-    return jnp.stack([mode_matrix(system, c, b) for c, b in _modes()])
-
-
-@jax.jit
-def _driven_mode_matrices(system: System):
-    """The load-driven mode matrices, (4, 9, 9) in the order of ``_modes`` (contact is irrelevant there:
-    loading, unloading, loading, unloading)."""
-    return jnp.stack([driven_mode_matrix(system, b) for _, b in _modes()])
-
-
 def mode_rates(system: System) -> tuple[float, float]:
     """(largest damped angular frequency |Im lambda| [rad/s], fastest rate |lambda| [1/s]) over the modes."""
-    lam = np.linalg.eigvals(np.asarray(_mode_matrices(system))[:, :N_STATE, :N_STATE])
+    lam = np.linalg.eigvals(numeric_mode_matrices(system)[:, :N_STATE, :N_STATE])
     return float(np.max(np.abs(lam.imag))), float(np.max(np.abs(lam)))
 
 
