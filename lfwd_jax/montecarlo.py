@@ -361,21 +361,40 @@ def _outside_whole_loops(i):
     return jnp.sort(jnp.stack([i, i]))[0]
 
 
+#: XLA options of the Monte Carlo programs on CPU devices: XLA's LLVM IR fusion emitters instead of its
+#: newer MLIR ones (default since about JAX 0.5). Those are slower to compile the large time loop of
+#: ``run_reduced_many`` and its code is no faster; measured in docs/performance.md. The same arithmetic:
+#: the table is bit for bit the same with and without.
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def _cpu_compiler_options():
+    """CPU_COMPILER_OPTIONS where this jaxlib knows them (a probe compile, once), else None."""
+    if "cpu_options" not in _PROGRAMS:
+        try:
+            jax.jit(lambda x: x + 1.0, compiler_options=CPU_COMPILER_OPTIONS).lower(1.0).compile()
+            _PROGRAMS["cpu_options"] = CPU_COMPILER_OPTIONS
+        except Exception:  # noqa: BLE001 - an unknown option: XLA's defaults
+            _PROGRAMS["cpu_options"] = None
+    return _PROGRAMS["cpu_options"]
+
+
 def _batched(fn, n_args=1):
     """jit of ``fn``, a function of a batch of samples (arrays with a leading sample axis); on CPU devices a
     loop over CPU_BATCH-sample blocks, run by every device on its own shard (shard_map) when there are
-    several. Elsewhere the whole sharded batch in one call."""
+    several, compiled with CPU_COMPILER_OPTIONS. Elsewhere the whole sharded batch in one call."""
     def local(*xs):
         return _in_blocks(fn, xs)
 
     if _on_cpu():
+        options = _cpu_compiler_options()
         if len(jax.devices()) == 1:
-            return jax.jit(local)
+            return jax.jit(local, compiler_options=options)
         from jax.sharding import PartitionSpec
 
         spec = PartitionSpec("samples")
         return jax.jit(jax.shard_map(local, mesh=_mesh(), in_specs=(spec,) * n_args, out_specs=spec,
-                                     check_vma=False))
+                                     check_vma=False), compiler_options=options)
     return jax.jit(fn)
 
 
