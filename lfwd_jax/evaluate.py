@@ -102,6 +102,7 @@ def evaluate_drops(series, info, dt, plate_radius):
 
     s_max = refined_max(series["zp"], series["vp"], dt, samples=first)
     v_max = refined_max(series["vp"], series["ap"], dt, valid=step_ok, samples=first)
+    v_max = jnp.maximum(v_max, jnp.max(masked(series["vp_event"]), axis=-1))  # at a switch (a kink of vp)
     in_contact = (series["contact"][..., 1:] > 0.5) & (series["contact"][..., :-1] > 0.5)
     Fb_max = refined_max(series["Fb"], series["dFb"], dt, valid=step_ok & in_contact, samples=first)
     Fs_max = jnp.max(masked(series["Fs"]), axis=-1)
@@ -136,7 +137,7 @@ def running_update(acc, r0, r1, dt):
 
     new = dict(
         s=peak("zp", "vp"),
-        v=peak("vp", "ap", step_ok),
+        v=jnp.maximum(peak("vp", "ap", step_ok), jnp.where(first1, r1["vp_event"], -jnp.inf)),
         Fb=peak("Fb", "dFb", step_ok & in_contact),
         Fs=jnp.where(first1, r1["Fs"], -jnp.inf),
         a=jnp.where(first1, r1["ap"], -jnp.inf),

@@ -68,11 +68,12 @@ EVENTS = ("none", "uplift_force", "uplift_stop", "recontact", "reversal")
 
 #: Layout of the record packed at each grid point: the carried state, then what is observed there.
 CARRY_KEYS = ("z0", "v0", "zp", "vp", "zn", "one", "zpl", "contact", "branch", "delta", "nsep", "t_sep", "t_switch")
-OBS_KEYS = ("a0", "ap", "vn", "Fb", "dFb", "Fs", "event", "weight")
+OBS_KEYS = ("a0", "ap", "vn", "Fb", "dFb", "Fs", "event", "weight", "vp_event")
 RECORD = CARRY_KEYS + OBS_KEYS
 
 #: Everything a run can record at each grid point (see :func:`simulate_system`).
-SERIES = ("z0", "v0", "zp", "vp", "zn", "a0", "ap", "vn", "Fb", "dFb", "Fs", "contact", "weight", "branch", "zpl", "event")
+SERIES = ("z0", "v0", "zp", "vp", "zn", "a0", "ap", "vn", "Fb", "dFb", "Fs", "contact", "weight", "branch", "zpl", "event",
+          "vp_event")
 
 
 @pytree_dataclass
@@ -319,14 +320,16 @@ def _keep(tree, one):
     return jax.tree.map(lambda x: x / one, tree)
 
 
-def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, weight):
+def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, weight, vp_event=None):
     """The packed record of one grid point: carried state followed by what is observed there.
 
     ``weight`` is the contact weight the forces are computed with (the contact flag itself when masked).
+    ``vp_event``: the plate velocity at the switch located in the step that ends here (default: vp). At an
+    uplift the plate's acceleration jumps, so its velocity can peak there, between two grid points.
     """
     d = _keep(_rates(s, y, weight, branch), jax.lax.stop_gradient(y[5]))
     obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=weight * d["dFb"], Fs=d["Fs"], event=event,
-               weight=weight)
+               weight=weight, vp_event=y[3] if vp_event is None else vp_event)
     values = tuple(y) + (contact, branch, delta, nsep, t_sep, t_switch) + tuple(obs[k] for k in OBS_KEYS)
     return tuple(jnp.asarray(v, jnp.float64) for v in values)
 
@@ -337,11 +340,15 @@ def _unpack(r):
 
 
 def _impulse_shift(s: System, y, i1, i2):
-    """Apply a buffer-force impulse i1 [N s] with first moment i2 [N s^2] (weight up, plate down)."""
+    """Apply a buffer-force impulse i1 [N s] with first moment i2 [N s^2] (weight up, plate down).
+
+    Without a near field the cone's node is the plate (zn = zp, dzn/dt = vp), so it moves with it: the
+    saw-tooth reversals take their plastic offset from zn (eqs 6/7)."""
     z0, v0, zp, vp, zn, one, zpl = y
     if s.rigid:
         return (z0 - i2 / s.m, v0 - i1 / s.m, zp, vp, zn, one, zpl)
-    return (z0 - i2 / s.m, v0 - i1 / s.m, zp + i2 / s.M, vp + i1 / s.M, zn, one, zpl)
+    zn_new = zn if s.nearfield else zn + i2 / s.M
+    return (z0 - i2 / s.m, v0 - i1 / s.m, zp + i2 / s.M, vp + i1 / s.M, zn_new, one, zpl)
 
 
 def _reversal_tail(s: System, y_end, yt, d_t, contact, branch, zpl_new, T):
@@ -509,7 +516,16 @@ def _step(s: System, options: Options, split, r, n):
     y_rev = _reversal(s, y_ev, yt, d_t, contact, branch, y[6], tail)
     y_ev = tuple(jnp.where(is_rev, a, b) for a, b in zip(y_rev, y_ev[:7]))
 
-    t_event = (n + theta) * dt
+    # an uplift or re-contact that crossed in the tail of the previous step, after another switch there, is
+    # taken at theta = 0 here; its time is extrapolated back to the crossing (first order, at most one step)
+    def carried(sw, hit):
+        (a0, r0) = sw
+        late = hit & (a0 <= 0) & (r0 < 0)
+        return jnp.where(late, jnp.clip(a0 / jnp.where(late, r0, -1.0), 0.0, dt), 0.0)
+
+    back = jnp.where(is_force, carried(sw0[0], hits[0]),
+                     jnp.where(is_stop, carried(sw0[1], hits[1]), jnp.where(is_gap, carried(sw0[2], hits[2]), 0.0)))
+    t_event = (n + theta) * dt - back
     delta_sep = yt[0] - yt[2]
     contact_new = jnp.where(is_uplift, 0.0, jnp.where(is_gap, 1.0, contact))
     branch_new = jnp.where(is_rev, 1.0 - branch, branch)
@@ -525,7 +541,9 @@ def _step(s: System, options: Options, split, r, n):
         weight = _smooth_weight(s, options, y_new, contact_new, delta_new, nsep_new, (n + 1) * dt - t_switch_new)
     else:
         weight = contact_new
-    return _record(s, y_new, contact_new, branch_new, delta_new, nsep_new, t_sep_new, t_switch_new, event, weight)
+    vp_event = jnp.where(any_hit, yt[3], y_new[3])
+    return _record(s, y_new, contact_new, branch_new, delta_new, nsep_new, t_sep_new, t_switch_new, event, weight,
+                   vp_event)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -582,8 +600,8 @@ def simulate_shifted(system: System, options: Options, tau, keep: tuple = ("ap",
 def _drops(system: System, options: Options, one_drop, tables=None):
     """Scan ``one_drop(split, zp0, zpl0, branch0) -> (last_record_dict, out)`` over ``options.drops`` drops.
 
-    Between drops the system settles at zero soil force on its final branch (plate and node at the branch's
-    plastic offset), and the weight is lifted and dropped again. Returns the stacked ``(out, info)``.
+    Between drops the system settles at zero soil force (plate and node at the final plastic offset), and
+    the weight is lifted and dropped again onto the loading branch. Returns the stacked ``(out, info)``.
     ``tables``: the propagators when they are computed by the caller (batched systems).
     """
     tables = propagators(system, options) if tables is None else tables
@@ -599,7 +617,10 @@ def _drops(system: System, options: Options, one_drop, tables=None):
             rest_position=zp0,
             permanent_set=zpl_end - zp0,
         )
-        return (zpl_end, zpl_end, last["branch"]), (out, info)
+        # the next drop starts on the loading branch: at the rest position zn = zpl the reversal to loading
+        # keeps the offset (eq 7 with z_y = z_u^pl gives z_l^pl = z_u^pl), so this is the same soil state, and
+        # the next drop does not depend on the branch that round-off chose at the end of this record
+        return (zpl_end, zpl_end, 0.0 * zpl_end), (out, info)
 
     zero = 0.0 * system.m
     _, (out, info) = jax.lax.scan(drop, (zero, zero, zero), None, length=options.drops)
@@ -615,8 +636,8 @@ def simulate_system(system: System, options: Options, keep: tuple = SERIES):
     info: per-drop arrays ``t_first_uplift`` [s] (nan if none), ``n_uplifts``, ``rest_position`` [m] (of the
     plate before the drop, from the rest position before the first drop) and ``permanent_set`` [m].
 
-    Between drops the system settles at zero soil force on its final branch (plate and node at the branch's
-    plastic offset), and the weight is lifted and dropped again.
+    Between drops the system settles at zero soil force (plate and node at the final plastic offset), and
+    the weight is lifted and dropped again onto the loading branch (the same soil state, eq 7).
     """
     keep = tuple(keep)
     unknown = [k for k in keep if k not in SERIES]

@@ -1,0 +1,81 @@
+"""Cases found by a random sweep of devices, soils and steps against the event-located reference solver
+(tests/reference.py), each at a step and in a corner the suite's standard cases do not reach.
+
+- A saw-tooth cone (no near field) with a large precompression: the node is the plate (zn = zp), also after
+  the impulse correction of an uplift, so that the reversals take the right plastic offset.
+- A saw-tooth reversal and the uplift 3 microseconds apart, in one step: the uplift, taken at the start of
+  the next step, keeps its located time.
+- An uplift at the precompression stop, where the plate's acceleration jumps: the plate velocity peaks
+  at the switch, between two grid points.
+- Three drops: each starts on the loading branch, so drops after the first do not depend on the branch that
+  round-off chose at the end of the previous record (run and run_reduced agree to round-off).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+import lfwd_jax as lf
+from conftest import ref_params
+from reference import reference_solution
+
+
+def _reference(device, soil, options):
+    T = options.n_steps * options.dt
+    return reference_solution(ref_params(device, soil), np.array([0.0, T]), catch=options.catch, duration=T)
+
+
+def _rel(a, b):
+    return abs(float(a) / float(b) - 1.0)
+
+
+def test_sawtooth_cone_node_follows_the_plate_through_uplift():
+    device = lf.Device(drop_mass=12.28, guide_rod_mass=7.91, plate_mass=15.63, plate_radius=0.118, drop_height=0.1275,
+                       buffer_stiffness=1.0226e6, buffer_damping=20.3, buffer_precompression=0.004237)
+    soil = lf.SawTooth(E_dyn_l=3.773e7, E_dyn_u=1.802e8, poisson=0.4524, density=1488.7, damping="printed")
+    options = lf.Options(dt=1e-4, duration=0.06, catch=True)
+    series, ev = lf.run(device, soil, options, keep=("zp", "zn", "event"))
+    ref = _reference(device, soil, options)
+    assert np.max(np.abs(np.asarray(series["zn"]) - np.asarray(series["zp"]))) < 1e-15  # was 2.7e-7 m
+    assert _rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-4  # was 2.0e-3 (3.7e-5 left: the stop's tail)
+    assert _rel(ev["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 1e-4  # was 2.0e-3
+    n_rev = sum(k.startswith("rev") for _, k in ref["events"])
+    assert int(np.sum(np.asarray(series["event"]) == 4)) == n_rev  # was 25 against 8
+
+
+def test_uplift_in_the_step_of_a_reversal_keeps_its_time():
+    device = lf.Device(drop_mass=8.76, guide_rod_mass=3.26, plate_mass=9.424, plate_radius=0.2061, drop_height=0.2389,
+                       buffer_stiffness=2.598e6, buffer_damping=63.1, buffer_precompression=0.0)
+    soil = lf.SawTooth(E_dyn_l=7.7739e6, E_dyn_u=1.2885e7, poisson=0.3417, density=1734.0, damping="printed")
+    options = lf.Options(dt=1e-5, duration=0.02)
+    ev = lf.run_reduced(device, soil, options)
+    ref = _reference(device, soil, options)
+    (t_rev, k_rev), (t_up, k_up) = ref["events"][:2]
+    assert k_rev.startswith("rev") and k_up == "uplift_force" and t_up - t_rev < 0.5 * options.dt  # in one step
+    assert _rel(ev["contact_duration_s"][0], ref["t_first_uplift"]) < 1e-5  # was 1.2e-3 (the grid time)
+
+
+def test_plate_velocity_peaks_at_an_uplift_at_the_stop():
+    device = lf.Device(drop_mass=9.494, guide_rod_mass=2.573, plate_mass=14.68, plate_radius=0.1083, drop_height=0.1928,
+                       buffer_stiffness=2.5697e6, buffer_damping=69.14, buffer_precompression=0.0020724)
+    soil = lf.NearField(E_dyn=1.6368e7, K_p=4.5553e6, poisson=0.4071, density=2187.5)
+    options = lf.Options(dt=1e-4, duration=0.04, catch=True)
+    _, ev = lf.run(device, soil, options, keep=("event",))
+    reduced = lf.run_reduced(device, soil, options)
+    ref = _reference(device, soil, options)
+    assert ref["events"][0][1] == "uplift_stop"
+    for e in (ev, reduced):
+        assert _rel(e["plate_velocity_max_m_s"][0], ref["vp_max"]) < 1e-6  # was 2.1e-3 (the grid maximum)
+
+
+def test_later_drops_do_not_depend_on_the_final_branch():
+    device = lf.Device(drop_mass=15.747410701543677, guide_rod_mass=7.371423674374427, plate_mass=10.1195877220068,
+                       plate_radius=0.1843186483399394, drop_height=0.43814725235683394,
+                       buffer_stiffness=671377.4225787045, buffer_damping=54.328279612375,
+                       buffer_precompression=0.0004914945729222734)
+    soil = lf.SawToothNearField(E_dyn_l=68477092.85115974, E_dyn_u=103702637.6688776, K_p=205108316.3775668,
+                                poisson=0.15778968820707617, density=1408.3106660410945)
+    options = lf.Options(dt=1e-4, duration=0.1, drops=3, catch=True)
+    _, ev = lf.run(device, soil, options)
+    reduced = lf.run_reduced(device, soil, options)
+    for k in ("s_max_mm", "buffer_force_max_N", "plate_acceleration_max_m_s2", "permanent_set_mm"):
+        np.testing.assert_allclose(np.asarray(reduced[k]), np.asarray(ev[k]), rtol=1e-12, err_msg=k)  # was 9.7e-4
