@@ -54,9 +54,10 @@ def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True
     :func:`run_reduced` (to round-off) and do not depend on the other samples of the batch. This is what
     ``lf.montecarlo`` runs, in batches of 64. Returns a dict of (drops, B) arrays.
 
-    Derivatives: forward mode (``jax.jvp``, ``jacfwd``) is what the Monte Carlo elasticities use. Reverse
-    mode (``jax.grad``) works too, but its program takes about a minute to compile; for gradients of a few
-    samples use :func:`run_reduced`. Under ``vmap`` it still works but loses the short path: batch the
+    Derivatives: forward mode (``jax.jvp``, ``jacfwd``), which the Monte Carlo elasticities use (tested
+    against finite differences). Reverse mode (``jax.grad``) through the sparse scan is not what it is built
+    for: its program took one to several minutes to compile; for gradients use :func:`run_reduced` (under
+    ``vmap`` for many samples). Under ``vmap`` it still works but loses the short path: batch the
     leaves instead.
 
     ``sparse=False``: every step runs the event code for all samples (what suits a GPU); the propagators are

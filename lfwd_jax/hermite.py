@@ -6,6 +6,8 @@ theta (rate times dt).
 """
 import jax
 import jax.numpy as jnp
+import numpy as np
+from numpy.polynomial import polynomial as P
 
 
 def hermite_poly(th, s0, d0, s1, d1):
@@ -51,24 +53,38 @@ def hermite_value(theta, s0, d0, s1, d1):
     return hermite_poly(theta, s0, d0, s1, d1)[0]
 
 
-def hermite_tail_moments(theta, s0, d0, s1, d1):
-    """Integrals over [theta, 1] of the Hermite cubic p: (int p, int p (1 - tau)), in units of the step."""
+# the cubic Hermite basis h00, h10, h01, h11 as polynomial coefficients in theta (lowest power first)
+_BASIS = (np.array([1.0, 0.0, -3.0, 2.0]), np.array([0.0, 1.0, -2.0, 1.0]), np.array([0.0, 0.0, 3.0, -2.0]),
+          np.array([0.0, 0.0, -1.0, 1.0]))
 
-    def prim(t):  # antiderivatives of p and of p (1 - t), basis by basis
-        t2, t3, t4, t5 = t * t, t**3, t**4, t**5
-        P = [t4 / 2 - t3 + t, t4 / 4 - 2 * t3 / 3 + t2 / 2, t3 - t4 / 2, t4 / 4 - t3 / 3]
-        # int h(t)(1 - t) = int h - int t h
-        Q = [
-            P[0] - (2 * t5 / 5 - 3 * t4 / 4 + t2 / 2),
-            P[1] - (t5 / 5 - t4 / 2 + t3 / 3),
-            P[2] - (3 * t4 / 4 - 2 * t5 / 5),
-            P[3] - (t5 / 5 - t4 / 4),
-        ]
-        return P, Q
 
-    P1, Q1 = prim(1.0)
-    Pt, Qt = prim(theta)
+def _tail_primitives(k: int):
+    """For each basis polynomial h, the coefficients of Q(u) = int_0^u h(1 - x) x^k dx, so that
+    int_theta^1 h(t) (1 - t)^k dt = Q(1 - theta) without cancellation for short tails (numpy, exact small
+    rationals in float64)."""
+    def flip(h):  # coefficients of h(1 - x)
+        out = np.zeros(len(h))
+        for j, a in enumerate(h):
+            out = P.polyadd(out, a * P.polypow(np.array([1.0, -1.0]), j))
+        return out
+
+    return [P.polyint(P.polymul(flip(h), P.polypow(np.array([0.0, 1.0]), k))) for h in _BASIS]
+
+
+_TAIL = [_tail_primitives(k) for k in range(3)]
+
+
+def hermite_tail_moments(theta, s0, d0, s1, d1, order: int = 2):
+    """Integrals over [theta, 1] of the Hermite cubic p: (int p, int p (1 - t), ..., int p (1 - t)^(order - 1)),
+    in units of the step (default: the first two). Over the tail tau = (1 - theta) dt of a step, the k-th
+    of them times dt^(k+1) is the moment int F(s) (tau - s)^k ds of the interpolated function F."""
+    u = 1.0 - theta
+
+    def horner(c):
+        acc = 0.0 * u + c[-1]
+        for a in c[-2::-1]:
+            acc = acc * u + a
+        return acc
+
     coeffs = (s0, d0, s1, d1)
-    i1 = sum(cf * (a - b) for cf, a, b in zip(coeffs, P1, Pt))
-    i2 = sum(cf * (a - b) for cf, a, b in zip(coeffs, Q1, Qt))
-    return i1, i2
+    return tuple(sum(cf * horner(c) for cf, c in zip(coeffs, _TAIL[k])) for k in range(order))

@@ -351,6 +351,38 @@ def _impulse_shift(s: System, y, i1, i2):
     return (z0 - i2 / s.m, v0 - i1 / s.m, zp + i2 / s.M, vp + i1 / s.M, zn_new, one, zpl)
 
 
+def _impulse_response(s: System, y, u0, u1, u2, contact_after, branch):
+    """Correct the end of a step for a buffer force that the old mode applied over the tail tau of the step
+    (uplift) or omitted there (re-contact): ``u0, u1, u2`` are the moments int u(s) (tau - s)^k ds of the
+    signed force u (weight up, plate down) that the new mode adds, k = 0, 1, 2.
+
+    The state's error obeys e' = A e + B u over the tail, A the linear part of the new mode's field (its
+    vector field with the constant and the offset set to 0), so e(tau) = B u0 + A B u1 + A^2 B u2 / 2 + O(tau^4
+    u). The first two terms are the impulse and its first moment on free masses plus the buffer's damping
+    (re-contact) and the cone's dashpot on the plate; the third adds the springs (a random sweep found the
+    first-order form 3.3e-4 off in s_max at dt = 1e-4 s after an uplift at the stop: tests/test_sweep_cases.py).
+    With near field the node stays put and the series stops after A B u1: the node's rate (K_p + K)/C, which
+    the resolution check does not bound, would enter at the next order.
+    """
+    if s.rigid:
+        return _impulse_shift(s, y, u0, u1)
+
+    def linear(x):  # A x for a perturbation x of (z0, v0, zp, vp, zn)
+        d = vector_field(s, x[0], x[1], x[2], x[3], x[4], 0.0, contact_after, branch, one=0.0)
+        return (d["dz0"], d["dv0"], d["dzp"], d["dvp"], d["dzn"])
+
+    zero = 0.0 * u0
+    b = (zero, -1.0 / s.m + zero, zero, 1.0 / s.M + zero, zero)
+    ab = linear(b)
+    terms = [(b, u0), (ab, u1)]
+    if not s.nearfield:
+        terms.append((linear(ab), 0.5 * u2))
+    e = [sum(t[i] * w for t, w in terms) for i in range(N_STATE)]
+    if s.nearfield:
+        e[4] = zero  # the massless node behind the near-field spring does not jump
+    return tuple(a + d for a, d in zip(y[:N_STATE], e)) + tuple(y[N_STATE:])
+
+
 def _reversal_tail(s: System, y_end, yt, d_t, contact, branch, zpl_new, T):
     """Correct the end of a step whose last T seconds ran on the old saw-tooth branch.
 
@@ -501,17 +533,17 @@ def _step(s: System, options: Options, split, r, n):
     if smooth:  # the smooth weight spreads the force change: no impulse correction
         y_ev = y1
     else:
-        # buffer-force impulse over the tail (1 - theta) dt that the old mode applied (uplift) or omitted
+        # the buffer force over the tail (1 - theta) dt that the old mode applied (uplift) or omitted (re-contact):
+        # its moments int u (tau - s)^k ds, k = 0, 1, 2
         (f0, fr0), (f1, fr1) = sw0[0], sw1[0]
-        i1_c, i2_c = hermite_tail_moments(theta, f0, fr0 * dt, f1, fr1 * dt)
+        m_c = hermite_tail_moments(theta, f0, fr0 * dt, f1, fr1 * dt, order=3)
         dt_c = _keep(_rates(s, yt, 1.0, branch), one)
         Fg, dFg = dt_c["Fb"], dt_c["dFb"]  # re-contact: the contact force from theta on, linear in time
-        i1_g = Fg * tail + 0.5 * dFg * tail**2
-        i2_g = 0.5 * Fg * tail**2 + dFg * tail**3 / 6.0
-        i1 = jnp.where(is_uplift, -i1_c * dt, jnp.where(is_gap, i1_g, 0.0))
-        i2 = jnp.where(is_uplift, -i2_c * dt * dt, jnp.where(is_gap, i2_g, 0.0))
-        i1, i2 = _keep((i1, i2), one)
-        y_ev = _impulse_shift(s, y1, i1, i2)
+        m_g = (Fg * tail + 0.5 * dFg * tail**2, 0.5 * Fg * tail**2 + dFg * tail**3 / 6.0,
+               Fg * tail**3 / 3.0 + dFg * tail**4 / 12.0)
+        u = _keep(tuple(jnp.where(is_uplift, -mc * dt ** (k + 1), jnp.where(is_gap, mg, 0.0))
+                        for k, (mc, mg) in enumerate(zip(m_c, m_g))), one)
+        y_ev = _impulse_response(s, y1, *u, jnp.where(is_gap, 1.0, 0.0), branch)
     d_t = _keep(_rates(s, yt, contact, branch), one)
     y_rev = _reversal(s, y_ev, yt, d_t, contact, branch, y[6], tail)
     y_ev = tuple(jnp.where(is_rev, a, b) for a, b in zip(y_rev, y_ev[:7]))

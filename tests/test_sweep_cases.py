@@ -7,6 +7,8 @@
   the next step, keeps its located time.
 - An uplift at the precompression stop, where the plate's acceleration jumps: the plate velocity peaks
   at the switch, between two grid points.
+- An uplift at the stop before s_max on a cone: the correction for the buffer force over the rest of the
+  step includes the soil's reaction to it (second order in the tail), not only free masses.
 - Three drops: each starts on the loading branch, so drops after the first do not depend on the branch that
   round-off chose at the end of the previous record (run and run_reduced agree to round-off).
 """
@@ -36,8 +38,8 @@ def test_sawtooth_cone_node_follows_the_plate_through_uplift():
     series, ev = lf.run(device, soil, options, keep=("zp", "zn", "event"))
     ref = _reference(device, soil, options)
     assert np.max(np.abs(np.asarray(series["zn"]) - np.asarray(series["zp"]))) < 1e-15  # was 2.7e-7 m
-    assert _rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-4  # was 2.0e-3 (3.7e-5 left: the stop's tail)
-    assert _rel(ev["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 1e-4  # was 2.0e-3
+    assert _rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-6  # was 2.0e-3
+    assert _rel(ev["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 1e-6  # was 2.0e-3
     n_rev = sum(k.startswith("rev") for _, k in ref["events"])
     assert int(np.sum(np.asarray(series["event"]) == 4)) == n_rev  # was 25 against 8
 
@@ -79,3 +81,16 @@ def test_later_drops_do_not_depend_on_the_final_branch():
     reduced = lf.run_reduced(device, soil, options)
     for k in ("s_max_mm", "buffer_force_max_N", "plate_acceleration_max_m_s2", "permanent_set_mm"):
         np.testing.assert_allclose(np.asarray(reduced[k]), np.asarray(ev[k]), rtol=1e-12, err_msg=k)  # was 9.7e-4
+
+
+def test_uplift_at_the_stop_before_s_max_includes_the_soil_reaction():
+    device = lf.Device(drop_mass=11.583351000768182, guide_rod_mass=0.0, plate_mass=9.360221379653508,
+                       plate_radius=0.12562316476718624, drop_height=0.218003582797029,
+                       buffer_stiffness=2776808.820625811, buffer_damping=1969.9979750418663,
+                       buffer_precompression=0.004421352522221647)
+    soil = lf.Cone(E_dyn=46728542.69081473, poisson=0.26244270063871095, density=2319.5157583751593, damping="printed")
+    options = lf.Options(dt=1e-4, duration=0.01, catch=True)
+    ev = lf.run_reduced(device, soil, options)
+    ref = _reference(device, soil, options)
+    assert ref["events"][0][1] == "uplift_stop" and ref["t_s_max"] > ref["events"][0][0]
+    assert _rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 3e-5  # was 3.3e-4 (free masses over the tail)
