@@ -13,10 +13,11 @@ precompression stop (eq 17), the gap between weight and top plate (re-contact) a
 (saw-tooth reversal, eqs 5-7). The earliest crossing is located inside the step, at the fraction theta of
 the step, as the root of the cubic Hermite interpolant of its switching function. The new mode is chosen
 with ``jnp.where`` and the step is corrected for the part (1 - theta) dt it spent in the wrong mode:
-- uplift (zero force or stop) and re-contact: the buffer-force impulse over (1 - theta) dt that the wrong
-  mode applied (or omitted) is removed (or added) from the weight's and plate's velocities, with its first
-  moment from their displacements. Where the force jumps (re-contact, the stop of eq 17) this carries the
-  event-time term of the gradient that plain masking drops (MODEL_NOTES item 8).
+- uplift (zero force or stop) and re-contact: the buffer force over (1 - theta) dt that the wrong mode
+  applied (or omitted) is removed (or added) through its impulse and moments, with the new mode's reaction
+  to it to second order in the tail (:func:`_impulse_response`). Where the force jumps (re-contact, the
+  stop of eq 17) this carries the event-time term of the gradient that plain masking drops (MODEL_NOTES
+  item 8).
 - reversal: the plastic offset is set with the node position interpolated at theta, so eq (5) holds at the
   located reversal, not at the end of the step, and the tail is redone in the new branch (the massless
   node exactly, the plate on the cone by the integrated force difference).
@@ -339,16 +340,11 @@ def _unpack(r):
     return (y,) + tuple(r[N_AUG + i] for i in range(6))
 
 
-def _impulse_shift(s: System, y, i1, i2):
-    """Apply a buffer-force impulse i1 [N s] with first moment i2 [N s^2] (weight up, plate down).
-
-    Without a near field the cone's node is the plate (zn = zp, dzn/dt = vp), so it moves with it: the
-    saw-tooth reversals take their plastic offset from zn (eqs 6/7)."""
-    z0, v0, zp, vp, zn, one, zpl = y
-    if s.rigid:
-        return (z0 - i2 / s.m, v0 - i1 / s.m, zp, vp, zn, one, zpl)
-    zn_new = zn if s.nearfield else zn + i2 / s.M
-    return (z0 - i2 / s.m, v0 - i1 / s.m, zp + i2 / s.M, vp + i1 / s.M, zn_new, one, zpl)
+def _impulse_on_weight(y, i1, i2, m):
+    """Rigid ground: a buffer-force impulse i1 [N s] with first moment i2 [N s^2] on the weight alone (up),
+    which is free in flight and whose plate does not move."""
+    z0, v0 = y[0], y[1]
+    return (z0 - i2 / m, v0 - i1 / m) + tuple(y[2:])
 
 
 def _impulse_response(s: System, y, u0, u1, u2, contact_after, branch):
@@ -365,7 +361,7 @@ def _impulse_response(s: System, y, u0, u1, u2, contact_after, branch):
     the resolution check does not bound, would enter at the next order.
     """
     if s.rigid:
-        return _impulse_shift(s, y, u0, u1)
+        return _impulse_on_weight(y, u0, u1, s.m)
 
     def linear(x):  # A x for a perturbation x of (z0, v0, zp, vp, zn)
         d = vector_field(s, x[0], x[1], x[2], x[3], x[4], 0.0, contact_after, branch, one=0.0)
