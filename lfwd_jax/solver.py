@@ -21,7 +21,8 @@ with ``jnp.where`` and the step is corrected for the part (1 - theta) dt it spen
 - reversal: the plastic offset is set with the node position interpolated at theta, so eq (5) holds at the
   located reversal, not at the end of the step, and the tail is redone in the new branch (the massless
   node exactly, the plate on the cone by the integrated force difference).
-The remaining error is second order in dt at each event (docs/accuracy.md shows how it falls with dt).
+The remaining error is at most second order in dt at each event (the uplift and re-contact corrections are
+third order in the tail without near field; docs/accuracy.md shows how it falls with dt).
 
 Smooth switching (``switching="smooth"``). The phase logic and the located events are the same, but
 the change of the buffer force at uplift and re-contact is spread over ``smooth_width`` seconds: each step
