@@ -72,11 +72,16 @@ class Record:
 
     @property
     def band_limit(self):
-        """(low_hz, high_hz) if the metadata says the channels are band-limited, else None."""
+        """(low_hz, high_hz) if the metadata says the channels are band-limited, else None; high must lie
+        below the Nyquist frequency fs/2."""
         v = self.metadata.get("band_limit_hz")
         if v is None:
             return None
-        return _parse_band(v, f"record {self.name}: band_limit_hz")
+        field = f"record {self.name}: band_limit_hz"
+        lo, hi = _parse_band(v, field)
+        if not hi < 0.5 * self.fs:
+            raise RecordError(field, f"high = {hi:g} Hz must lie below fs/2 = {0.5 * self.fs:g} Hz, got {v!r}")
+        return lo, hi
 
     def channel(self, column: str) -> np.ndarray:
         if column not in self.channels:
@@ -119,7 +124,7 @@ def read_record(path, require: str | None = "plate_acceleration_m_s2") -> Record
     if path.is_dir():
         raise RecordError(where, f"is a directory, not a CSV file: {path}")
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark (as spreadsheets write) is dropped
     except (OSError, UnicodeDecodeError) as e:
         raise RecordError(where, f"cannot read {path}: {e}") from None
     return parse_record(text, name, require)
@@ -144,7 +149,10 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
     if not rows:
         raise RecordError(where, "is empty (no header row and no samples)")
     reader = csv.reader(io.StringIO("\n".join(rows)))
-    header = [h.strip() for h in next(reader)]
+    header = [h.strip().lstrip("\ufeff") for h in next(reader)]
+    twice = sorted({h for h in header if h and header.count(h) > 1})
+    if twice:
+        raise RecordError(where, f"has the column(s) {', '.join(twice)} more than once; keep one of each")
     if "time_s" not in header:
         raise RecordError(where, f"has no 'time_s' column (header: {', '.join(header)})")
     present = [c for c in header if c in CHANNELS]
@@ -180,7 +188,10 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
     dt = (t[-1] - t[0]) / (len(t) - 1)
     jitter = np.max(np.abs(steps - dt)) / dt
     if jitter > UNIFORM_TOL:
-        raise RecordError(f"{where}: time_s", f"must be uniformly sampled (interval varies by {jitter:.1%}, allowed {UNIFORM_TOL:.1%})")
+        hint = ""
+        if abs(t[0]) > 1e6 * dt:  # e.g. epoch time stamps: float64 keeps too few digits of the interval
+            hint = f"; times of {t[0]:.6g} s keep too few digits for a {dt:.3g} s interval, give them from the record's start"
+        raise RecordError(f"{where}: time_s", f"must be uniformly sampled (interval varies by {jitter:.2%}, allowed {UNIFORM_TOL:.2%}{hint})")
     if 1.0 / dt < MIN_RATE_HZ * (1 - 1e-9):
         raise RecordError(f"{where}: time_s", f"sampling rate {1 / dt:.0f} Hz is below the {MIN_RATE_HZ:.0f} Hz minimum")
     if t[-1] - t[0] < MIN_DURATION_S:

@@ -84,6 +84,10 @@ BAD_RECORDS = {
     "rate_too_low": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-3},0\n" for k in range(100)), "below the 2000 Hz"),
     "not_a_number": ("time_s,plate_acceleration_m_s2\n0,1\n1e-4,abc\n", "not a number"),
     "flat": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-4},0\n" for k in range(400)), "no impact"),
+    "duplicate_column": ("time_s,plate_acceleration_m_s2,plate_acceleration_m_s2\n"
+                         + "".join(f"{k * 1e-4},{k % 7},{2 * (k % 7)}\n" for k in range(400)), "more than once"),
+    "band_above_nyquist": ("# band_limit_hz = 8, 6000\ntime_s,plate_acceleration_m_s2\n"
+                           + "".join(f"{k * 1e-4},{(k % 50) * (k < 100)}\n" for k in range(400)), "below fs/2 = 5000 Hz"),
 }
 
 
@@ -139,6 +143,11 @@ def test_record_round_trip(tmp_path):
     np.testing.assert_array_equal(back.channels["plate_acceleration_m_s2"], rec.channels["plate_acceleration_m_s2"])
     assert back.fs == pytest.approx(10_000.0)
     assert back.band_limit == (8.0, 100.0)
+    # the same file as a spreadsheet saves it: a UTF-8 byte-order mark and CRLF line ends
+    text = (tmp_path / "r.csv").read_text()
+    (tmp_path / "excel.csv").write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode())
+    excel = lf.read_record(tmp_path / "excel.csv")
+    np.testing.assert_array_equal(excel.channels["plate_acceleration_m_s2"], rec.channels["plate_acceleration_m_s2"])
 
 
 @pytest.mark.parametrize("section, expect", [
