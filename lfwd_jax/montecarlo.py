@@ -36,6 +36,7 @@ import json
 import math
 import shutil
 import sys
+from functools import lru_cache
 from pathlib import Path
 
 import jax
@@ -368,15 +369,14 @@ def _outside_whole_loops(i):
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
+@lru_cache(maxsize=None)
 def _cpu_compiler_options():
     """CPU_COMPILER_OPTIONS where this jaxlib knows them (a probe compile, once), else None."""
-    if "cpu_options" not in _PROGRAMS:
-        try:
-            jax.jit(lambda x: x + 1.0, compiler_options=CPU_COMPILER_OPTIONS).lower(1.0).compile()
-            _PROGRAMS["cpu_options"] = CPU_COMPILER_OPTIONS
-        except Exception:  # noqa: BLE001 - an unknown option: XLA's defaults
-            _PROGRAMS["cpu_options"] = None
-    return _PROGRAMS["cpu_options"]
+    try:
+        jax.jit(lambda x: x + 1.0, compiler_options=CPU_COMPILER_OPTIONS).lower(1.0).compile()
+    except Exception:  # noqa: BLE001 - an unknown option: XLA's defaults
+        return None
+    return CPU_COMPILER_OPTIONS
 
 
 def _batched(fn, n_args=1):

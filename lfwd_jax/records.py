@@ -124,7 +124,7 @@ def read_record(path, require: str | None = "plate_acceleration_m_s2") -> Record
     if path.is_dir():
         raise RecordError(where, f"is a directory, not a CSV file: {path}")
     try:
-        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark (as spreadsheets write) is dropped
+        text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
         raise RecordError(where, f"cannot read {path}: {e}") from None
     return parse_record(text, name, require)
@@ -133,6 +133,7 @@ def read_record(path, require: str | None = "plate_acceleration_m_s2") -> Record
 def parse_record(text: str, name: str = "record", require: str | None = "plate_acceleration_m_s2") -> Record:
     """Parse the CSV text of a record (see :func:`read_record`)."""
     where = f"record {name}"
+    text = text.removeprefix("\ufeff")  # the byte-order mark that spreadsheets write before the first line
     metadata, rows, file_lines = {}, [], []
     for number, line in enumerate(text.splitlines(), start=1):
         stripped = line.strip()
@@ -149,7 +150,7 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
     if not rows:
         raise RecordError(where, "is empty (no header row and no samples)")
     reader = csv.reader(io.StringIO("\n".join(rows)))
-    header = [h.strip().lstrip("\ufeff") for h in next(reader)]
+    header = [h.strip() for h in next(reader)]
     twice = sorted({h for h in header if h and header.count(h) > 1})
     if twice:
         raise RecordError(where, f"has the column(s) {', '.join(twice)} more than once; keep one of each")

@@ -52,7 +52,6 @@ from .system import (
     N_STATE,
     System,
     driven_mode_field,
-    driven_mode_matrix,
     mode_field,
     mode_matrix,
     node_acceleration,
@@ -358,8 +357,9 @@ def _impulse_response(s: System, y, u0, u1, u2, contact_after, branch):
     u). The first two terms are the impulse and its first moment on free masses plus the buffer's damping
     (re-contact) and the cone's dashpot on the plate; the third adds the springs (a random sweep found the
     first-order form 3.3e-4 off in s_max at dt = 1e-4 s after an uplift at the stop: tests/test_sweep_cases.py).
-    With near field the node stays put and the series stops after A B u1: the node's rate (K_p + K)/C, which
-    the resolution check does not bound, would enter at the next order.
+    With near field the series stops after A B u1, where the massless node has not moved yet (B u and A B u
+    act on velocities and positions of weight and plate only): the node's rate (K_p + K)/C, which the
+    resolution check does not bound, would enter at the next order.
     """
     if s.rigid:
         return _impulse_on_weight(y, u0, u1, s.m)
@@ -375,8 +375,6 @@ def _impulse_response(s: System, y, u0, u1, u2, contact_after, branch):
     if not s.nearfield:
         terms.append((linear(ab), 0.5 * u2))
     e = [sum(t[i] * w for t, w in terms) for i in range(N_STATE)]
-    if s.nearfield:
-        e[4] = zero  # the massless node behind the near-field spring does not jump
     return tuple(a + d for a, d in zip(y[:N_STATE], e)) + tuple(y[N_STATE:])
 
 

@@ -148,6 +148,7 @@ def test_record_round_trip(tmp_path):
     (tmp_path / "excel.csv").write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode())
     excel = lf.read_record(tmp_path / "excel.csv")
     np.testing.assert_array_equal(excel.channels["plate_acceleration_m_s2"], rec.channels["plate_acceleration_m_s2"])
+    assert excel.band_limit == (8.0, 100.0)  # the metadata line right after the mark is read too
 
 
 @pytest.mark.parametrize("section, expect", [

@@ -17,17 +17,13 @@ from __future__ import annotations
 import numpy as np
 
 import lfwd_jax as lf
-from conftest import ref_params
+from conftest import ref_params, rel
 from reference import reference_solution
 
 
 def _reference(device, soil, options):
     T = options.n_steps * options.dt
     return reference_solution(ref_params(device, soil), np.array([0.0, T]), catch=options.catch, duration=T)
-
-
-def _rel(a, b):
-    return abs(float(a) / float(b) - 1.0)
 
 
 def test_sawtooth_cone_node_follows_the_plate_through_uplift():
@@ -38,8 +34,8 @@ def test_sawtooth_cone_node_follows_the_plate_through_uplift():
     series, ev = lf.run(device, soil, options, keep=("zp", "zn", "event"))
     ref = _reference(device, soil, options)
     assert np.max(np.abs(np.asarray(series["zn"]) - np.asarray(series["zp"]))) < 1e-15  # was 2.7e-7 m
-    assert _rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-6  # was 2.0e-3
-    assert _rel(ev["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 1e-6  # was 2.0e-3
+    assert rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-6  # was 2.0e-3
+    assert rel(ev["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 1e-6  # was 2.0e-3
     n_rev = sum(k.startswith("rev") for _, k in ref["events"])
     assert int(np.sum(np.asarray(series["event"]) == 4)) == n_rev  # was 25 against 8
 
@@ -53,7 +49,7 @@ def test_uplift_in_the_step_of_a_reversal_keeps_its_time():
     ref = _reference(device, soil, options)
     (t_rev, k_rev), (t_up, k_up) = ref["events"][:2]
     assert k_rev.startswith("rev") and k_up == "uplift_force" and t_up - t_rev < 0.5 * options.dt  # in one step
-    assert _rel(ev["contact_duration_s"][0], ref["t_first_uplift"]) < 1e-5  # was 1.2e-3 (the grid time)
+    assert rel(ev["contact_duration_s"][0], ref["t_first_uplift"]) < 1e-5  # was 1.2e-3 (the grid time)
 
 
 def test_plate_velocity_peaks_at_an_uplift_at_the_stop():
@@ -66,7 +62,7 @@ def test_plate_velocity_peaks_at_an_uplift_at_the_stop():
     ref = _reference(device, soil, options)
     assert ref["events"][0][1] == "uplift_stop"
     for e in (ev, reduced):
-        assert _rel(e["plate_velocity_max_m_s"][0], ref["vp_max"]) < 1e-6  # was 2.1e-3 (the grid maximum)
+        assert rel(e["plate_velocity_max_m_s"][0], ref["vp_max"]) < 1e-6  # was 2.1e-3 (the grid maximum)
 
 
 def test_later_drops_do_not_depend_on_the_final_branch():
@@ -93,4 +89,4 @@ def test_uplift_at_the_stop_before_s_max_includes_the_soil_reaction():
     ev = lf.run_reduced(device, soil, options)
     ref = _reference(device, soil, options)
     assert ref["events"][0][1] == "uplift_stop" and ref["t_s_max"] > ref["events"][0][0]
-    assert _rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 3e-5  # was 3.3e-4 (free masses over the tail)
+    assert rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 3e-5  # was 3.3e-4 (free masses over the tail)
