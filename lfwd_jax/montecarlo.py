@@ -458,7 +458,7 @@ def check_samples(st: Study) -> None:
 
     The samples are drawn (cheap) chunk by chunk and passed through the Device/soil validation; a value out
     of range raises a ScenarioError naming ``montecarlo.vary.<section>.<key>``. dt is checked against the
-    stiffest mode at the smallest and largest value of each varied parameter (jointly over all samples).
+    stiffest oscillation and the fastest decay at the corners of the sampled box (:func:`_corners`).
     """
     lo = np.full(len(st.names), np.inf)
     hi = np.full(len(st.names), -np.inf)
@@ -469,6 +469,22 @@ def check_samples(st: Study) -> None:
         theta = np.asarray(prog(jnp.arange(start, start + width, dtype=jnp.int64)))[:size]
         lo, hi = np.minimum(lo, theta.min(0)), np.maximum(hi, theta.max(0))
     _validate_values(st, lo, hi)
+
+
+#: Up to this many varied parameters every corner of the sampled box is checked for dt (2^d corners).
+ALL_CORNERS = 10
+
+
+def _corners(lo, hi):
+    """Corners of the box [lo, hi] at which dt is checked: all 2^d of them for d <= ALL_CORNERS (the stiffest
+    oscillation and the fastest decay need, e.g., a large K or C with a small mass, which neither the
+    all-low nor the all-high corner has); beyond, those two and the ones that differ from them in one
+    parameter."""
+    d = len(lo)
+    if d <= ALL_CORNERS:
+        return [np.where([(i >> j) & 1 for j in range(d)], hi, lo) for i in range(2**d)]
+    flips = [np.where(np.arange(d) == j, b, a) for a, b in ((lo, hi), (hi, lo)) for j in range(d)]
+    return [lo, hi] + flips
 
 
 def _validate_values(st, lo, hi):
@@ -484,7 +500,7 @@ def _validate_values(st, lo, hi):
                 dataclasses.replace(soil)
             except ParameterError as e:
                 raise ScenarioError(f"montecarlo.vary.{n}", f"samples reach {v:g}, outside the model's range: {e.message}") from None
-    for corner in (lo, hi):
+    for corner in _corners(lo, hi):
         device, soil = _models(st, [float(x) for x in corner])
         try:
             check_inputs(device, soil, st.options)

@@ -788,16 +788,43 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
 # checks that need concrete numbers (run by the Python API before compiling)
 
 
-def mode_rates(system: System) -> tuple[float, float]:
-    """(largest damped angular frequency |Im lambda| [rad/s], fastest rate |lambda| [1/s]) over the modes."""
-    lam = np.linalg.eigvals(numeric_mode_matrices(system)[:, :N_STATE, :N_STATE])
-    return float(np.max(np.abs(lam.imag))), float(np.max(np.abs(lam)))
+def mode_rates(system: System) -> tuple[float, float, float]:
+    """Rates of the four modes' eigenvalues lambda [1/s]: (largest damped angular frequency |Im lambda|,
+    fastest real decay rate |lambda| of the weight and plate, fastest rate |lambda| of any kind).
+
+    With near field, each mode's fastest real eigenvalue belongs to the massless node (rate about
+    (K_p + K_i) / C_i) and is left out of the second figure: the exact propagators resolve it, and it is
+    bounded by the third (the squarings). Without near field zn = zp and the node adds a zero eigenvalue.
+    """
+    omega = real = fastest = 0.0
+    for A in numeric_mode_matrices(system)[:, :N_STATE, :N_STATE]:
+        lam = np.linalg.eigvals(A)
+        fastest = max(fastest, float(np.max(np.abs(lam))))
+        omega = max(omega, float(np.max(np.abs(lam.imag))))
+        decay = np.sort(np.abs(lam[np.abs(lam.imag) <= 1e-9 * np.abs(lam)].real))
+        if system.nearfield and not system.rigid:
+            decay = decay[:-1]
+        if decay.size:
+            real = max(real, float(decay[-1]))
+    return omega, real, fastest
 
 
-def check_resolution(system: System, options: Options, samples_per_period: float = 20.0) -> None:
-    """Raise ParameterError if dt is too coarse for the stiffest oscillation, or the node too stiff."""
+def check_resolution(system: System, options: Options, samples_per_period: float = 20.0, steps_per_decay: float = 1.0) -> None:
+    """Raise ParameterError if dt is too coarse for the stiffest oscillation or the fastest decay, or the
+    node too stiff for the propagators.
+
+    - oscillation: dt <= period / ``samples_per_period`` (20) of the fastest damped mode;
+    - decay: dt * rate <= ``steps_per_decay`` (1) for the fastest real mode of the weight and plate, such as
+      an overdamped plate (rate about C/M). Between switches the propagators are exact at any dt, but the
+      switch corrections expand the new mode's response over the step's tail to second order
+      (:func:`_impulse_response`); far past dt * rate = 1 that series diverges (an overdamped plate at
+      dt * rate = 15 gave a peak acceleration 22 times too large, with no error). Over a random sweep of
+      lumped soils the worst error of s_max, the peak velocity and buffer force, the contact time and the
+      permanent set was 1e-6 up to dt * rate = 1, 1e-5 up to 2, 4e-5 up to 4, and of order one beyond 4;
+    - node: rate * dt / 2^squarings <= 1/2 for the fastest eigenvalue of any kind.
+    """
     try:
-        omega, rate = mode_rates(system)
+        omega, real, rate = mode_rates(system)
     except Exception:  # noqa: BLE001 - abstract (traced) values: nothing to check
         return
     if omega > 0:
@@ -809,6 +836,12 @@ def check_resolution(system: System, options: Options, samples_per_period: float
                 f"{options.dt:g} s is too coarse for the stiffest mode (period {period * 1e3:.3g} ms): "
                 f"dt must be <= {dt_max:.3g} s",
             )
+    if real * options.dt > steps_per_decay * (1 + 1e-12):
+        raise ParameterError(
+            "simulation.dt",
+            f"{options.dt:g} s is too coarse for the fastest decaying mode (rate {real:.3g} 1/s, an overdamped "
+            f"plate): dt must be <= {steps_per_decay / real:.3g} s",
+        )
     if rate * options.dt / 2.0**options.squarings > 0.5:
         limit = 0.5 * 2.0**options.squarings / rate
         raise ParameterError(

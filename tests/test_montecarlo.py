@@ -302,3 +302,15 @@ def test_kept_series_is_the_full_simulation_of_the_sample(st, table):
     assert float(res.evaluation["s_max_mm"][0]) == pytest.approx(table[2, d + OUTPUT_KEYS.index("s_max_mm")], rel=1e-9)
     with pytest.raises(lf.ParameterError, match="keep_series"):
         lf.montecarlo(st.scenario, samples=3, vary=VARY, keep_series=(5,))
+
+
+def test_dt_is_checked_at_the_mixed_corners():
+    """The fastest decay of a plate on a lumped soil, about C/M, is largest at a large C with a small plate:
+    a corner that neither the all-low nor the all-high samples reach (there dt * rate is 0.2 and 0.6)."""
+    base = lf.from_dict({"soil": {"model": "lumped", "K": 2e7, "C": 1e5}})
+    vary = {"soil": {"C": {"dist": "uniform", "low": 3e4, "high": 4e5}},
+            "device": {"plate_mass": {"dist": "uniform", "low": 5.0, "high": 60.0}}}
+    st = study(base, vary=vary, samples=4000, chunk_size=4000, dt=1e-4)
+    with pytest.raises(lf.ScenarioError) as exc:
+        check_samples(st)
+    assert exc.value.field == "montecarlo.dt" and "decaying" in str(exc.value), str(exc.value)

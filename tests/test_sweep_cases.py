@@ -11,10 +11,13 @@
   step includes the soil's reaction to it (second order in the tail), not only free masses.
 - Three drops: each starts on the loading branch, so drops after the first do not depend on the branch that
   round-off chose at the end of the previous record (run and run_reduced agree to round-off).
+- An overdamped plate (lumped soil, fastest mode real): dt is limited by the decay rate, not only by the
+  oscillation periods; a near-field node's fast rate, which the propagators resolve, is not.
 """
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 import lfwd_jax as lf
 from conftest import ref_params, rel
@@ -90,3 +93,45 @@ def test_uplift_at_the_stop_before_s_max_includes_the_soil_reaction():
     ref = _reference(device, soil, options)
     assert ref["events"][0][1] == "uplift_stop" and ref["t_s_max"] > ref["events"][0][0]
     assert rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 3e-5  # was 3.3e-4 (free masses over the tail)
+
+
+def test_overdamped_plate_dt_is_bounded_by_its_decay_rate():
+    """A plate on a heavily damped lumped soil (fastest mode real, rate about C/M = 1.5e5 1/s): at
+    dt * rate = 15 it gave a peak plate acceleration 22 times too large and s/v 18 % off, with no error.
+    dt is now limited to 1/rate, and at that limit the figures agree with the reference."""
+    from lfwd_jax.solver import mode_rates
+    from lfwd_jax.system import assemble
+
+    device, soil = lf.Device(), lf.Lumped(K=2e7, C=3e6)
+    with pytest.raises(lf.ParameterError) as info:
+        lf.check_inputs(device, soil, lf.Options(dt=1e-4, duration=0.04))
+    assert info.value.field == "simulation.dt" and "decaying" in str(info.value) and "\n" not in str(info.value)
+    omega, real, _ = mode_rates(assemble(device, soil.coefficients(device.plate_radius)))
+    assert 1.4e5 < real < 1.6e5 and omega < 300  # the check reads the real rate, not an oscillation
+    options = lf.Options(dt=1.0 / real, duration=0.04)
+    lf.check_inputs(device, soil, options)  # the limit itself is allowed
+    ev = lf.run_reduced(device, soil, options)
+    ref = _reference(device, soil, options)
+    assert rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-6
+    assert rel(ev["plate_velocity_max_m_s"][0], ref["vp_max"]) < 1e-6
+    assert rel(ev["buffer_force_max_N"][0], ref["Fb_max"]) < 1e-6
+    assert rel(ev["contact_duration_s"][0], ref["t_first_uplift"]) < 1e-6
+
+
+def test_near_field_node_rate_does_not_limit_dt():
+    """With near field the fastest real eigenvalue is the massless node's, (K_p + K)/C, which the exact
+    propagators resolve: a soft cone behind a stiff near-field spring keeps dt = 2e-4 s (node rate 1.7e4 1/s),
+    and its figures there agree with the reference."""
+    from lfwd_jax.solver import mode_rates
+    from lfwd_jax.system import assemble
+
+    device, soil = lf.Device(), lf.SawToothNearField(E_dyn_l=5e6, E_dyn_u=1e7, K_p=1e8, density=1400.0)
+    omega, real, fastest = mode_rates(assemble(device, soil.coefficients(device.plate_radius)))
+    options = lf.Options(dt=2e-4, duration=0.06, catch=True)
+    assert fastest * options.dt > 3 and real == 0.0
+    lf.check_inputs(device, soil, options)
+    ev = lf.run_reduced(device, soil, options)
+    ref = _reference(device, soil, options)
+    assert rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-6
+    assert rel(ev["buffer_force_max_N"][0], ref["Fb_max"]) < 1e-6
+    assert rel(ev["contact_duration_s"][0], ref["t_first_uplift"]) < 2e-5
