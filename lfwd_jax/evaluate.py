@@ -1,7 +1,7 @@
 """Evaluation of a drop as the device reports it: s_max, Evd, s/v, contact duration, peak forces.
 
 Peaks are refined inside the step with the cubic Hermite interpolant of the sampled value and its rate
-(zp with vp, vp with ap, Fb with dFb/dt), so they do not suffer the O(dt^2) error of a grid maximum.
+(zp with vp, vp with ap, Fb with dFb/dt, Fs with dFs/dt), so they do not suffer the O(dt^2) error of a grid maximum.
 All functions are jax-traceable (vmap, grad).
 """
 from __future__ import annotations
@@ -105,7 +105,7 @@ def evaluate_drops(series, info, dt, plate_radius):
     v_max = jnp.maximum(v_max, jnp.max(masked(series["vp_event"]), axis=-1))  # at a switch (a kink of vp)
     in_contact = (series["contact"][..., 1:] > 0.5) & (series["contact"][..., :-1] > 0.5)
     Fb_max = refined_max(series["Fb"], series["dFb"], dt, valid=step_ok & in_contact, samples=first)
-    Fs_max = jnp.max(masked(series["Fs"]), axis=-1)
+    Fs_max = refined_max(series["Fs"], series["dFs"], dt, valid=step_ok, samples=first)
     a_max = jnp.max(masked(series["ap"]), axis=-1)
     return _figures(s_max, v_max, Fb_max, Fs_max, a_max, info, plate_radius)
 
@@ -139,7 +139,7 @@ def running_update(acc, r0, r1, dt):
         s=peak("zp", "vp"),
         v=jnp.maximum(peak("vp", "ap", step_ok), jnp.where(first1, r1["vp_event"], -jnp.inf)),
         Fb=peak("Fb", "dFb", step_ok & in_contact),
-        Fs=jnp.where(first1, r1["Fs"], -jnp.inf),
+        Fs=peak("Fs", "dFs", step_ok),
         a=jnp.where(first1, r1["ap"], -jnp.inf),
     )
     out = {k: jnp.maximum(acc[k], new[k]) for k in _PEAKS}
@@ -149,7 +149,7 @@ def running_update(acc, r0, r1, dt):
 
 def running_quiet(acc, r0, r1, dt):
     """True where :func:`running_update` of a step without a switch reduces to :func:`running_grid`: for each
-    refined peak (zp with vp, vp with ap, Fb with dFb) the rate does not turn inside the step, or the step
+    refined peak (zp with vp, vp with ap, Fb with dFb, Fs with dFs) the rate does not turn inside the step, or the step
     cannot raise the running maximum, or the first impact is over.
 
     The bound: on [0, 1] the cubic Hermite interpolant p = h00 x0 + h10 d0 + h01 x1 + h11 d1 has
@@ -161,7 +161,8 @@ def running_quiet(acc, r0, r1, dt):
         bound = jnp.maximum(r0[x], r1[x]) + 4.0 / 27.0 * (jnp.abs(r0[dx]) + jnp.abs(r1[dx])) * dt
         return jnp.logical_not(turns) | (bound < acc[key])
 
-    quiet = cannot_raise("s", "zp", "vp") & cannot_raise("v", "vp", "ap") & cannot_raise("Fb", "Fb", "dFb")
+    quiet = (cannot_raise("s", "zp", "vp") & cannot_raise("v", "vp", "ap") & cannot_raise("Fb", "Fb", "dFb")
+             & cannot_raise("Fs", "Fs", "dFs"))
     return quiet | jnp.logical_not(acc["first"])
 
 

@@ -61,7 +61,7 @@ class Result(JsonOutput, CsvOutput):
     the plate's rest position at the start of each drop; time from each drop's first impact), keyed by the
     model's symbols (``lfwd_jax.SERIES``): zp, vp, ap plate displacement [m], velocity [m/s], acceleration
     [m/s^2]; z0, v0 weight; zn, vn cone node; Fb buffer force [N]; dFb its rate [N/s]; Fs soil force [N];
-    contact, weight (contact flag or weight); branch (0 loading, 1 unloading); zpl plastic offset [m];
+    dFs its rate [N/s]; contact, weight (contact flag or weight); branch (0 loading, 1 unloading); zpl plastic offset [m];
     event (code of the switch in the step); vp_event (the plate velocity at that switch, vp where none).
     :meth:`column` gives them by their CSV names (``res.column("plate_acceleration_m_s2")``).
     evaluation: dict of (drops,) arrays, keys in ``lfwd_jax.evaluate.EVALUATION_KEYS``.

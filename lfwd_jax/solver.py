@@ -56,6 +56,7 @@ from .system import (
     mode_matrix,
     node_acceleration,
     reversal_offset,
+    soil_force_rate,
     vector_field,
 )
 
@@ -69,11 +70,11 @@ EVENTS = ("none", "uplift_force", "uplift_stop", "recontact", "reversal")
 
 #: Layout of the record packed at each grid point: the carried state, then what is observed there.
 CARRY_KEYS = ("z0", "v0", "zp", "vp", "zn", "one", "zpl", "contact", "branch", "delta", "nsep", "t_sep", "t_switch")
-OBS_KEYS = ("a0", "ap", "vn", "Fb", "dFb", "Fs", "event", "weight", "vp_event")
+OBS_KEYS = ("a0", "ap", "vn", "Fb", "dFb", "Fs", "dFs", "event", "weight", "vp_event")
 RECORD = CARRY_KEYS + OBS_KEYS
 
 #: Everything a run can record at each grid point (see :func:`simulate_system`).
-SERIES = ("z0", "v0", "zp", "vp", "zn", "a0", "ap", "vn", "Fb", "dFb", "Fs", "contact", "weight", "branch", "zpl", "event",
+SERIES = ("z0", "v0", "zp", "vp", "zn", "a0", "ap", "vn", "Fb", "dFb", "Fs", "dFs", "contact", "weight", "branch", "zpl", "event",
           "vp_event")
 
 
@@ -329,7 +330,9 @@ def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, 
     uplift the plate's acceleration jumps, so its velocity can peak there, between two grid points.
     """
     d = _keep(_rates(s, y, weight, branch), jax.lax.stop_gradient(y[5]))
-    obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=weight * d["dFb"], Fs=d["Fs"], event=event,
+    dFb = weight * d["dFb"]
+    dFs = soil_force_rate(s, y[3], d["dzn"], d["dvp"], branch, dFb)
+    obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=dFb, Fs=d["Fs"], dFs=dFs, event=event,
                weight=weight, vp_event=y[3] if vp_event is None else vp_event)
     values = tuple(y) + (contact, branch, delta, nsep, t_sep, t_switch) + tuple(obs[k] for k in OBS_KEYS)
     return tuple(jnp.asarray(v, jnp.float64) for v in values)

@@ -131,6 +131,19 @@ def node_acceleration(s: System, vp, vn, dvp, branch):
     return dvp
 
 
+def soil_force_rate(s: System, vp, vn, dvp, branch, dFb):
+    """d(Fs)/dt [N/s], the rate of the soil force of :func:`vector_field` (for the refined peak soil force).
+
+    Cone on the plate: K_i vp + C_i dvp/dt (the branch and z_i^pl are constant between reversals); near field:
+    K_p (vp - vn); rigid ground: the buffer force's rate ``dFb``.
+    """
+    if s.rigid:
+        return dFb
+    if s.nearfield:
+        return s.K_p * (vp - vn)
+    return s.K(branch) * vp + s.C(branch) * dvp
+
+
 def mode_field(s: System, contact, branch):
     """The right-hand side y -> dy/dt (a tuple) of the augmented mode (contact, branch),
     y = [z0, v0, zp, vp, zn, 1, zpl]: :func:`vector_field` with the constant and the offset riding along."""

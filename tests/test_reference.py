@@ -201,3 +201,20 @@ def test_propagator_roundoff_floor(device):
         e_s = rel(res.evaluation["s_max_mm"][0] * 1e-3, ref["s_max"])
         e_F = rel(res.evaluation["buffer_force_max_N"][0], ref["Fb_max"])
         assert e_s <= 1e-11 and e_F <= 1e-11, f"dt {opt.dt:g}: s_max error {e_s:.2e}, Fb_max error {e_F:.2e}"
+
+
+@pytest.mark.parametrize("name", list(standard_soils()))
+def test_peak_soil_force_is_refined_inside_the_step(name, device):
+    """The peak soil force at a coarse dt = 2e-4 s against the reference's soil force maximised on a 10 ns grid
+    around its peak: the in-step refinement with dFs/dt (a grid maximum was 1e-4 to 1e-3 off here)."""
+    from conftest import ref_params
+    from reference import reference_solution
+
+    soil = standard_soils()[name]
+    options = lf.Options(dt=2e-4, duration=0.04, catch=True)
+    ev = lf.run_reduced(device, soil, options)
+    p = ref_params(device, soil)
+    coarse = reference_solution(p, np.arange(0.0, 0.02, 1e-5), catch=True, duration=0.04)
+    t_peak = coarse["t"][np.argmax(coarse["Fsoil"])]
+    fine = reference_solution(p, t_peak + np.arange(-2e-5, 2e-5, 1e-8), catch=True, duration=0.04)
+    assert rel(ev["soil_force_max_N"][0], np.max(fine["Fsoil"])) < 1e-7
