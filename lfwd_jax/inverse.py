@@ -650,7 +650,9 @@ def _record_start_soil(soil, device, x, fs, series):
     K_eff = force / s_est  # over the estimated settlement
     nu = float(getattr(soil, "poisson", 0.3))
     E = K_eff / cone_stiffness(1.0, nu, float(device.plate_radius))
-    guess = {"E_dyn": E, "E_dyn_l": E, "E_dyn_u": 2 * E, "K_p": 2 * K_eff}
+    # lumped soil: K over the settlement too, and C at a damping ratio of 1/2 on the plate's mass (eq 9)
+    M = float(device.plate_mass) + float(device.guide_rod_mass) + float(getattr(soil, "dM", 0.0))
+    guess = {"E_dyn": E, "E_dyn_l": E, "E_dyn_u": 2 * E, "K_p": 2 * K_eff, "K": K_eff, "C": math.sqrt(K_eff * M)}
     return _with_values(soil, {k: float(v) for k, v in guess.items() if k in type(soil)._data_fields})
 
 
@@ -1288,6 +1290,12 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
             warnings.append(f"{p.name} ended at a bound ({params[p.name]:g}); the interval is not reliable")
     if not converged:
         warnings.append(f"the fit did not converge ({message}); do not use its numbers")
+    for d in range(Dt):  # the impact time's lower bound is the segment's first sample
+        if converged and u[P + d] < 0.01 * spec.T:
+            warnings.append(f"the impact time ended at the first sample of the record segment (t = {t_imp[d]:g} s): "
+                            "the impact probably precedes the record, which then starts inside the pulse and biases "
+                            "the moduli; the fit failed: use a record with samples before the impact")
+            converged = False
     if not np.isfinite(out["cost"]):
         converged = False
     if converged and not (np.isfinite(r2) and r2 > 0):  # worse than the record's mean: the optimiser stopped, but
@@ -1313,7 +1321,7 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         est_dev = jax.tree.map(float, est_dev)
         check_resolution(assemble(est_dev, est_soil.coefficients(est_dev.plate_radius)), spec.options())
     except ParameterError as e:
-        warnings.append(f"the fitted soil is too stiff for the fit's time step ({e.message}); lower dt_max")
+        warnings.append(f"the fit's time step is too coarse for the fitted soil ({e.message}); lower dt_max")
     co = est_soil.coefficients(est_dev.plate_radius)
     h = spec.T / spec.q
     if co.nearfield and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and h > STIFF_DT * (1 + 1e-9):

@@ -230,6 +230,33 @@ def test_starting_values_from_the_record_alone():
         assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
 
 
+def test_lumped_soil_from_the_record_alone():
+    """soil="lumped": K from the record's settlement and C at a damping ratio of 1/2 (it started at
+    K = C = 1e8 before, an overdamped plate far from any record, and stalled there)."""
+    truth = lf.Lumped(K=4.0e7, C=2.0e4)
+    rec = reference_record(truth, fs=5_000, impact_time=_impact(3), seed=4, name="lumped")
+    res = lf.fit(rec, soil="lumped", starts=8)
+    assert res.converged and res.r_squared > 0.99
+    assert abs(res.parameters["K"] / truth.K - 1) < 0.01
+    assert abs(res.parameters["C"] / truth.C - 1) < 0.03
+
+
+def test_record_that_starts_after_the_impact_is_a_failed_fit():
+    """A record whose first sample lies 0.3 ms after the impact (no pre-trigger): the fitted impact time
+    stops at its lower bound, the segment's first sample, and the moduli come out 15-30 % high. That is
+    reported as a failed fit with a warning that says why, not as converged."""
+    from lfwd_jax.records import Record
+
+    rec = reference_record(SOILS["medium"], fs=10_000, impact_time=3.0e-3, seed=2, name="late")
+    k = 33
+    late = Record(time=rec.time[k:] - rec.time[k], channels={c: v[k:] for c, v in rec.channels.items()}, name="late",
+                  metadata=rec.metadata)
+    res = lf.fit(late, soil=START, starts=8)
+    assert not res.converged
+    assert any("precedes the record" in w for w in res.warnings), res.warnings
+    assert res.impact_time_s[0] < 1e-6
+
+
 def test_optax_first_order_stage():
     import optax
 
