@@ -130,16 +130,19 @@ def running_update(acc, r0, r1, dt):
     step_ok = first1 & (r1["event"] == 0)
     in_contact = (r1["contact"] > 0.5) & (r0["contact"] > 0.5)
 
-    def peak(x, dx, valid=None):
-        v = None if valid is None else valid[..., None]
-        pair = lambda k: jnp.stack([r0[k], r1[k]], axis=-1)  # noqa: E731
-        return refined_max(pair(x), pair(dx), dt, valid=v, samples=samples)
-
+    # the four refined peaks in one call (one Newton iteration in the program instead of four)
+    pairs = (("zp", "vp"), ("vp", "ap"), ("Fb", "dFb"), ("Fs", "dFs"))
+    both = lambda k: jnp.stack([r0[k], r1[k]], axis=-1)  # noqa: E731 - time last: batched records work too
+    x = jnp.stack([both(a) for a, _ in pairs])
+    dx = jnp.stack([both(b) for _, b in pairs])
+    ok = jnp.ones_like(step_ok)
+    valid = jnp.stack([ok, step_ok, step_ok & in_contact, step_ok])[..., None]
+    s_p, v_p, Fb_p, Fs_p = refined_max(x, dx, dt, valid=valid, samples=jnp.broadcast_to(samples, x.shape))
     new = dict(
-        s=peak("zp", "vp"),
-        v=jnp.maximum(peak("vp", "ap", step_ok), jnp.where(first1, r1["vp_event"], -jnp.inf)),
-        Fb=peak("Fb", "dFb", step_ok & in_contact),
-        Fs=peak("Fs", "dFs", step_ok),
+        s=s_p,
+        v=jnp.maximum(v_p, jnp.where(first1, r1["vp_event"], -jnp.inf)),
+        Fb=Fb_p,
+        Fs=Fs_p,
         a=jnp.where(first1, r1["ap"], -jnp.inf),
     )
     out = {k: jnp.maximum(acc[k], new[k]) for k in _PEAKS}
@@ -156,13 +159,13 @@ def running_quiet(acc, r0, r1, dt):
     h00 + h01 = 1 (both >= 0) and |h10|, |h11| <= 4/27, so p <= max(x0, x1) + 4/27 (|d0| + |d1|) (slopes
     d = rate dt). Below the running maximum such a step changes nothing.
     """
-    def cannot_raise(key, x, dx):
-        turns = (r0[dx] > 0) & (r1[dx] <= 0)
-        bound = jnp.maximum(r0[x], r1[x]) + 4.0 / 27.0 * (jnp.abs(r0[dx]) + jnp.abs(r1[dx])) * dt
-        return jnp.logical_not(turns) | (bound < acc[key])
-
-    quiet = (cannot_raise("s", "zp", "vp") & cannot_raise("v", "vp", "ap") & cannot_raise("Fb", "Fb", "dFb")
-             & cannot_raise("Fs", "Fs", "dFs"))
+    keys = (("s", "zp", "vp"), ("v", "vp", "ap"), ("Fb", "Fb", "dFb"), ("Fs", "Fs", "dFs"))
+    stack = lambda rec, i: jnp.stack([rec[k[i]] for k in keys])  # noqa: E731
+    x0, x1, d0, d1 = stack(r0, 1), stack(r1, 1), stack(r0, 2), stack(r1, 2)
+    best = jnp.stack([acc[k[0]] for k in keys])
+    turns = (d0 > 0) & (d1 <= 0)
+    bound = jnp.maximum(x0, x1) + 4.0 / 27.0 * (jnp.abs(d0) + jnp.abs(d1)) * dt
+    quiet = jnp.all(jnp.logical_not(turns) | (bound < best), axis=0)
     return quiet | jnp.logical_not(acc["first"])
 
 

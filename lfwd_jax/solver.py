@@ -289,6 +289,7 @@ def _rates(s: System, y, contact, branch, force=None):
     d["an"] = node_acceleration(s, vp, d["dzn"], d["dvp"], branch)
     if force is None:
         d["dFb"] = s.k * (v0 - vp) + s.c * (d["dv0"] - d["dvp"])  # rate of the buffer force in contact
+        d["dFs"] = soil_force_rate(s, vp, d["dzn"], d["dvp"], branch, d["dFb"])  # rigid: dFb (x weight in _record)
     return d
 
 
@@ -330,9 +331,8 @@ def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, 
     uplift the plate's acceleration jumps, so its velocity can peak there, between two grid points.
     """
     d = _keep(_rates(s, y, weight, branch), jax.lax.stop_gradient(y[5]))
-    dFb = weight * d["dFb"]
-    dFs = soil_force_rate(s, y[3], d["dzn"], d["dvp"], branch, dFb)
-    obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=dFb, Fs=d["Fs"], dFs=dFs, event=event,
+    obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=weight * d["dFb"], Fs=d["Fs"],
+               dFs=weight * d["dFs"] if s.rigid else d["dFs"], event=event,
                weight=weight, vp_event=y[3] if vp_event is None else vp_event)
     values = tuple(y) + (contact, branch, delta, nsep, t_sep, t_switch) + tuple(obs[k] for k in OBS_KEYS)
     return tuple(jnp.asarray(v, jnp.float64) for v in values)
