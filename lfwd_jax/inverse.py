@@ -246,11 +246,36 @@ DRIVING_CHANNEL = "buffer_force_N"
 SIM_SERIES = ("ap", "vp", "zp", "Fb")
 
 
+#: A sample closer than this [samples] to the simulated precompression stop is weighted down in the cost.
+STOP_ZONE = 0.25
+
+
+def _stop_weight(t_sep, z0pre, n, k0, T):
+    """Square-root weights (n,) of the samples: 1, except for the sample nearest the first uplift where the
+    buffer is precompressed (the stop of eq 17: the buffer force, and the plate acceleration, jump there).
+
+    As the stop crosses a sample time, that sample changes from the contact to the flight value, so a plain
+    cost jumps, and a chain ends in the basin where the stop sits on the wrong side of a sample (a random
+    sweep found moduli 1-3 % off and twice the noise in the residuals for impacts on a sample time). The
+    nearest sample's residual is scaled by min(distance / STOP_ZONE, 1) (distance in samples): the cost is
+    continuous there, and the weight is 1 again a quarter sample away. ``t_sep`` is the stop's time after
+    the first simulated sample (NaN without an uplift); ``k0`` that sample's index.
+    """
+    x = t_sep / T
+    ok = jnp.isfinite(x) & (z0pre > 0)
+    x = jnp.where(ok, x, 0.0)
+    j_stop = jax.lax.stop_gradient(jnp.round(x))
+    w = jnp.clip(jnp.abs(x - j_stop) / STOP_ZONE, 0.0, 1.0)
+    j = jnp.arange(n) - k0.astype(jnp.int32)
+    return jnp.where(ok & (j == j_stop.astype(jnp.int32)), w, 1.0)
+
+
 def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan, force=None):
-    """Simulated channel ``SIM_SERIES[chan]`` at the record's samples, (drops, n), without offset.
+    """Simulated channel ``SIM_SERIES[chan]`` at the record's samples, (drops, n), without offset, and the
+    samples' square-root weights (drops, n) (:func:`_stop_weight`).
 
     In the load-driven mode ``force`` (drops, n) drives the plate (:func:`lfwd_jax.driven.run_driven`) and
-    ``t_imp`` is not used.
+    ``t_imp`` is not used (all weights 1).
     """
     soil, device = _models(spec, theta, soil, device)
     if spec.driven:
@@ -261,7 +286,8 @@ def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan, force=None):
             pred = jnp.stack([out["ap"], out["vp"], out["zp"], 0.0 * out["zp"]])[chan]
             return _band(spec, pred)
 
-        return jax.vmap(driven_one)(force)
+        pred = jax.vmap(driven_one)(force)
+        return pred, jnp.ones_like(pred)
     system = assemble(device, soil.coefficients(device.plate_radius))
     opts = spec.options()
     T = spec.T
@@ -270,12 +296,12 @@ def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan, force=None):
         # first sample strictly after the impact: tau in (0, T], so d tau / d t_imp = -1 everywhere
         k0 = jnp.maximum(jnp.floor(jax.lax.stop_gradient(t) / T) + 1.0, 0.0)
         tau = k0 * T - t
-        out = simulate_shifted(system, opts, tau, keep=SIM_SERIES)
+        out = simulate_shifted(system, opts, tau, keep=SIM_SERIES + ("t_sep",))
         sim = jnp.stack([out[k] for k in SIM_SERIES])[chan][:: spec.q]
         j = jnp.arange(spec.n) - k0.astype(jnp.int32)
         # after the simulated span the plate is at rest: hold the last value
         pred = jnp.where(j >= 0, sim[jnp.clip(j, 0, spec.sim_len - 1)], 0.0)
-        return _band(spec, pred)
+        return _band(spec, pred), _stop_weight(out["t_sep"][-1], system.z0pre, spec.n, k0, T)
 
     return jax.vmap(one)(t_imp)
 
@@ -294,11 +320,18 @@ def _split_u(spec: Spec, u):
     return u[:P], u[P:P + Dt], u[P + Dt:P + Dt + D]
 
 
-def _residual(spec: Spec, u, obs, soil, device):
-    """Masked residual (model - data) over all drops, flattened; ``obs`` holds data, mask, chan, tol."""
+def _residual_parts(spec: Spec, u, obs, soil, device):
+    """The masked residual (model - data) over all drops and the samples' square-root weights, flattened."""
     theta, t_imp, off = _split_u(spec, u)
-    pred = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"]) + off[:, None]
-    return (jnp.where(obs["mask"], pred - obs["data"], 0.0)).ravel()
+    pred, sw = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
+    return jnp.where(obs["mask"], pred + off[:, None] - obs["data"], 0.0).ravel(), sw.ravel()
+
+
+def _residual(spec: Spec, u, obs, soil, device):
+    """Weighted masked residual (model - data) over all drops, flattened; ``obs`` holds data, mask, chan, tol.
+    The weights are 1 except next to a precompression stop (:func:`_stop_weight`)."""
+    r, sw = _residual_parts(spec, u, obs, soil, device)
+    return sw * r
 
 
 def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
@@ -328,7 +361,7 @@ def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
 EDGE = 1e-7
 
 #: A converged impact time this close to an edge of its sample interval [samples] is tried across that edge.
-TRIAL_ZONE = 0.25
+TRIAL_ZONE = 0.5
 
 
 def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
@@ -574,10 +607,10 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     D = spec.drops
 
     def profiled_cost(theta, t_imp=t_imp0):
-        pred = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
+        pred, sw = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
         data, mask = obs["data"], obs["mask"]
-        w = mask.astype(pred.dtype)
-        off = jnp.sum(w * (data - pred), axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
+        w = mask.astype(pred.dtype) * sw
+        off = jnp.sum(w * w * (data - pred), axis=1) / jnp.maximum(jnp.sum(w * w, axis=1), 1e-300)
         r = w * (pred + off[:, None] - data)
         c = 0.5 * jnp.sum(r * r)
         return jnp.where(jnp.isfinite(c), c, jnp.inf), off
@@ -605,20 +638,23 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     u_b, J_b = pick["u"], pick["J"]
 
     def edge_cost(i, value):
-        others = 1.0 - jax.nn.one_hot(i, n_u, dtype=u_b.dtype)
+        others = 1.0 - jax.nn.one_hot(i, n_u, dtype=u_b.dtype)  # i = -1: the best position itself
         u_e = jnp.where(others > 0, u_b, value)
-        r_e = _residual(spec, u_e, obs, soil, device)
+        r_plain, sw = _residual_parts(spec, u_e, obs, soil, device)
+        r_e = sw * r_plain
         Jo = J_b * others
         H = Jo.T @ Jo + jnp.diag(1.0 - others) + 1e-12 * jnp.diag(jnp.diag(Jo.T @ Jo))
         step = -others * jnp.linalg.solve(H, Jo.T @ r_e)
         r_c = r_e + Jo @ step  # linearised re-adjustment (no second simulation: one scan less to compile)
         c_e, c_c = 0.5 * jnp.sum(r_e * r_e), 0.5 * jnp.sum(r_c * r_c)
         c = jnp.minimum(jnp.where(jnp.isfinite(c_e), c_e, jnp.inf), jnp.where(jnp.isfinite(c_c), c_c, jnp.inf))
-        return c
+        return c, r_plain
 
-    idx = jnp.concatenate([jnp.arange(P), jnp.arange(P)])
-    vals = jnp.concatenate([lo[:P], hi[:P]])
-    pick["edge_costs"] = jax.vmap(edge_cost)(idx, vals).reshape(2, P)
+    idx = jnp.concatenate([jnp.arange(P), jnp.arange(P), jnp.asarray([-1])])
+    vals = jnp.concatenate([lo[:P], hi[:P], u_b[:1]])
+    costs_e, plain = jax.vmap(edge_cost)(idx, vals)  # one more lane of the same program: the unweighted residual
+    pick["edge_costs"] = costs_e[: 2 * P].reshape(2, P)
+    pick["r_plain"] = plain[-1]
     return pick
 
 
@@ -1223,6 +1259,7 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     code = int(out["code"])
     converged = code in _CONVERGED_CODES
     r, J, u = out["r"], out["J"], out["u"]
+    r_plain = out.get("r_plain", r)  # unweighted (the weighted r scales the sample next to a stop, _stop_weight)
     m = int(mask.sum())
     p_all = spec.n_u
     dof = max(m - p_all, 1)
@@ -1260,8 +1297,9 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     offset_std = [float(sd[P + Dt + d]) for d in range(D)]
     mean = np.sum(data * mask) / m
     sst = float(np.sum(((data - mean) * mask) ** 2))
-    r2 = 1.0 - ssr / sst if sst > 0 else float("nan")
-    rms = math.sqrt(ssr / m)
+    ssr_plain = float(r_plain @ r_plain)
+    r2 = 1.0 - ssr_plain / sst if sst > 0 else float("nan")
+    rms = math.sqrt(ssr_plain / m)
     message = STOP_REASONS[code]
     # identifiability and quality
     if cond > 1e12:
@@ -1327,7 +1365,7 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     if co.nearfield and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and h > STIFF_DT * (1 + 1e-9):
         warnings.append(f"stiff near field (K_p = {float(co.K_p) / float(co.K_l):.0f} x the cone's K): the samples right "
                         f"after each switch need a finer step; refit with dt_max <= {STIFF_DT:g} s")
-    fitted = data + r.reshape(D, -1)
+    fitted = data + r_plain.reshape(D, -1)
     times = np.array([t_start[d] + np.arange(spec.n) * spec.T for d in range(D)])
     return FitResult(
         record=rec.name, channel=channel, parameters=params, ci95=ci, std=std, correlation=corr,

@@ -143,6 +143,24 @@ def test_impact_exactly_on_a_sample_time():
         assert t - 0.05e-4 <= res.impact_time_s[0] <= t + 1e-9, (res.record, res.impact_time_s[0])
 
 
+def test_precompressed_buffer_stop_next_to_a_sample():
+    """With a precompressed buffer the acceleration jumps again at the stop (eq 17). Here the stop falls
+    0.011 samples after a sample time when the impact is on one, so the plain cost jumps where the stop
+    crosses that sample, and every chain ended 0.28 samples early with the moduli 1.4-2.5 % low and twice the
+    noise in the residuals. The sample next to the stop is weighted down (inverse._stop_weight), which makes
+    the cost continuous there; the fit then finds the truth."""
+    truth = lf.SawToothNearField(E_dyn_l=8.0e7, E_dyn_u=1.6e8, K_p=1.2e8)
+    device = lf.Device(buffer_precompression=0.002)
+    rec = reference_record(truth, fs=10_000, impact_time=3.0e-3, seed=1, device=device, name="stop")
+    res = lf.fit(rec, soil=START, device=device)
+    assert res.converged
+    for k, tol in TOL.items():
+        assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
+    sigma = 0.01 * np.max(np.abs(rec.channels["plate_acceleration_m_s2"] - 0.5))
+    assert res.rms_residual < 1.15 * sigma, (res.rms_residual, sigma)
+    assert abs(res.impact_time_s[0] - 3.0e-3) < 0.02e-4
+
+
 def test_chain_started_in_the_wrong_sample_interval_walks_back():
     """A chain started one sample interval late converges inside that interval to a worse local minimum
     (the first sample after impact cannot take the jump); the neighbour trial must find the right one."""
