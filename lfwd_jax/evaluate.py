@@ -152,8 +152,9 @@ def running_update(acc, r0, r1, dt):
 
 def running_quiet(acc, r0, r1, dt):
     """True where :func:`running_update` of a step without a switch reduces to :func:`running_grid`: for each
-    refined peak (zp with vp, vp with ap, Fb with dFb, Fs with dFs) the rate does not turn inside the step, or the step
-    cannot raise the running maximum, or the first impact is over.
+    refined peak (zp with vp, vp with ap, Fb with dFb, Fs with dFs) the rate does not turn inside the step,
+    or the step cannot raise the running maximum, or the first impact is over. The four are evaluated as one
+    stacked array (as one expression per peak they cost the Monte Carlo a sixth of its throughput).
 
     The bound: on [0, 1] the cubic Hermite interpolant p = h00 x0 + h10 d0 + h01 x1 + h11 d1 has
     h00 + h01 = 1 (both >= 0) and |h10|, |h11| <= 4/27, so p <= max(x0, x1) + 4/27 (|d0| + |d1|) (slopes
