@@ -204,7 +204,7 @@ def sparse_work(st, full, blocks=8):
 
     def series(th):
         device, soil = _models(st, list(th))
-        return lf.run(device, soil, opt, keep=("event", "zp", "vp", "ap", "Fb", "dFb"))[0]
+        return lf.run(device, soil, opt, keep=("event", "zp", "vp", "ap", "Fb", "dFb", "Fs", "dFs"))[0]
 
     s = {k: np.asarray(v)[:, 0] for k, v in jax.jit(jax.vmap(series))(jnp.asarray(theta)).items()}
     # evaluate.running_quiet itself, on all steps at once, with the grid's running maximum for the accumulator
@@ -212,7 +212,7 @@ def sparse_work(st, full, blocks=8):
 
     r0 = {k: v[:, :-1] for k, v in s.items()}
     r1 = {k: v[:, 1:] for k, v in s.items()}
-    acc = {k: np.maximum.accumulate(s[x], axis=1)[:, :-1] for k, x in (("s", "zp"), ("v", "vp"), ("Fb", "Fb"))}
+    acc = {k: np.maximum.accumulate(s[x], axis=1)[:, :-1] for k, x in (("s", "zp"), ("v", "vp"), ("Fb", "Fb"), ("Fs", "Fs"))}
     acc["first"] = np.cumsum(s["event"] == 3, axis=1)[:, :-1] == 0
     loud = (s["event"][:, 1:] != 0) | ~np.asarray(running_quiet(acc, r0, r1, opt.dt))
     count = loud.reshape(blocks, CPU_BATCH, -1).sum(axis=1)
