@@ -275,6 +275,19 @@ def test_record_that_starts_after_the_impact_is_a_failed_fit():
     assert res.impact_time_s[0] < 1e-6
 
 
+def test_record_of_pure_noise_is_a_failed_fit():
+    """No impact in the record at all: whatever the optimiser stops at explains none of it (R^2 <= 0), and
+    that is reported as a failure, not as converged."""
+    from lfwd_jax.records import Record
+
+    rng = np.random.default_rng(0)
+    rec = Record(time=np.arange(800) / 10_000, channels={"plate_acceleration_m_s2": rng.standard_normal(800)},
+                 name="noise", metadata={})
+    res = lf.fit(rec, soil=START, starts=8)
+    assert not res.converged and res.r_squared <= 0
+    assert any("explains none of the record" in w for w in res.warnings), res.warnings
+
+
 def test_optax_first_order_stage():
     import optax
 
