@@ -269,7 +269,7 @@ def test_record_that_starts_after_the_impact_is_a_failed_fit():
     k = 33
     late = Record(time=rec.time[k:] - rec.time[k], channels={c: v[k:] for c, v in rec.channels.items()}, name="late",
                   metadata=rec.metadata)
-    res = lf.fit(late, soil=START, starts=8)
+    res = lf.fit(late, soil=START)
     assert not res.converged
     assert any("precedes the record" in w for w in res.warnings), res.warnings
     assert res.impact_time_s[0] < 1e-6
@@ -283,7 +283,7 @@ def test_record_of_pure_noise_is_a_failed_fit():
     rng = np.random.default_rng(0)
     rec = Record(time=np.arange(800) / 10_000, channels={"plate_acceleration_m_s2": rng.standard_normal(800)},
                  name="noise", metadata={})
-    res = lf.fit(rec, soil=START, starts=8)
+    res = lf.fit(rec, soil=START)
     assert not res.converged and res.r_squared <= 0
     assert any("explains none of the record" in w for w in res.warnings), res.warnings
 
