@@ -361,7 +361,7 @@ def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
 EDGE = 1e-7
 
 #: A converged impact time this close to an edge of its sample interval [samples] is tried across that edge.
-TRIAL_ZONE = 0.5
+TRIAL_ZONE = 0.25
 
 
 def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
