@@ -1,7 +1,8 @@
 """Evaluation of a drop as the device reports it: s_max, Evd, s/v, contact duration, peak forces.
 
 Peaks are refined inside the step with the cubic Hermite interpolant of the sampled value and its rate
-(zp with vp, vp with ap, Fb with dFb/dt, Fs with dFs/dt), so they do not suffer the O(dt^2) error of a grid maximum.
+(zp with vp, vp with ap, Fb with dFb/dt, Fs with dFs/dt), so they do not suffer the O(dt^2) error of a
+grid maximum.
 All functions are jax-traceable (vmap, grad).
 """
 from __future__ import annotations
@@ -115,6 +116,9 @@ def evaluate_drops(series, info, dt, plate_radius):
 
 _PEAKS = ("s", "v", "Fb", "Fs", "a")
 
+#: The refined peaks of the running figures: (accumulator key, sampled value, its rate).
+_REFINED = (("s", "zp", "vp"), ("v", "vp", "ap"), ("Fb", "Fb", "dFb"), ("Fs", "Fs", "dFs"))
+
 
 def running_init(r):
     """Accumulator at a drop's first grid point (its first-impact flag and the peaks on that sample)."""
@@ -131,10 +135,9 @@ def running_update(acc, r0, r1, dt):
     in_contact = (r1["contact"] > 0.5) & (r0["contact"] > 0.5)
 
     # the four refined peaks in one call (one Newton iteration in the program instead of four)
-    pairs = (("zp", "vp"), ("vp", "ap"), ("Fb", "dFb"), ("Fs", "dFs"))
     both = lambda k: jnp.stack([r0[k], r1[k]], axis=-1)  # noqa: E731 - time last: batched records work too
-    x = jnp.stack([both(a) for a, _ in pairs])
-    dx = jnp.stack([both(b) for _, b in pairs])
+    x = jnp.stack([both(a) for _, a, _ in _REFINED])
+    dx = jnp.stack([both(b) for _, _, b in _REFINED])
     ok = jnp.ones_like(step_ok)
     valid = jnp.stack([ok, step_ok, step_ok & in_contact, step_ok])[..., None]
     s_p, v_p, Fb_p, Fs_p = refined_max(x, dx, dt, valid=valid, samples=jnp.broadcast_to(samples, x.shape))
@@ -160,10 +163,9 @@ def running_quiet(acc, r0, r1, dt):
     h00 + h01 = 1 (both >= 0) and |h10|, |h11| <= 4/27, so p <= max(x0, x1) + 4/27 (|d0| + |d1|) (slopes
     d = rate dt). Below the running maximum such a step changes nothing.
     """
-    keys = (("s", "zp", "vp"), ("v", "vp", "ap"), ("Fb", "Fb", "dFb"), ("Fs", "Fs", "dFs"))
-    stack = lambda rec, i: jnp.stack([rec[k[i]] for k in keys])  # noqa: E731
+    stack = lambda rec, i: jnp.stack([rec[k[i]] for k in _REFINED])  # noqa: E731
     x0, x1, d0, d1 = stack(r0, 1), stack(r1, 1), stack(r0, 2), stack(r1, 2)
-    best = jnp.stack([acc[k[0]] for k in keys])
+    best = stack(acc, 0)
     turns = (d0 > 0) & (d1 <= 0)
     bound = jnp.maximum(x0, x1) + 4.0 / 27.0 * (jnp.abs(d0) + jnp.abs(d1)) * dt
     quiet = jnp.all(jnp.logical_not(turns) | (bound < best), axis=0)
