@@ -12,8 +12,9 @@ import pytest
 
 import lfwd_jax as lf
 from conftest import (
-    E_L, E_U, EVENT_CODE, K_P, OPT, events_of, reference, rel, rel_rms, simulate, standard_soils,
+    E_L, E_U, EVENT_CODE, K_P, OPT, events_of, ref_params, reference, rel, rel_rms, simulate, standard_soils,
 )
+from reference import reference_solution
 
 TARGET = dict(s_max=1e-4, Fb_max=1e-4, contact=1e-4, ap_rms=1e-3, zpl_end=1e-4)
 
@@ -207,9 +208,6 @@ def test_propagator_roundoff_floor(device):
 def test_peak_soil_force_is_refined_inside_the_step(name, device):
     """The peak soil force at a coarse dt = 2e-4 s against the reference's soil force maximised on a 10 ns grid
     around its peak: the in-step refinement with dFs/dt (a grid maximum was 1e-4 to 1e-3 off here)."""
-    from conftest import ref_params
-    from reference import reference_solution
-
     soil = standard_soils()[name]
     options = lf.Options(dt=2e-4, duration=0.04, catch=True)
     ev = lf.run_reduced(device, soil, options)

@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 
 import lfwd_jax as lf
-from conftest import ref_params, rel
+from conftest import ref_params, rel, system_of
+from lfwd_jax.solver import mode_rates
 from reference import reference_solution
 
 
@@ -99,14 +100,11 @@ def test_overdamped_plate_dt_is_bounded_by_its_decay_rate():
     """A plate on a heavily damped lumped soil (fastest mode real, rate about C/M = 1.5e5 1/s): at
     dt * rate = 15 it gave a peak plate acceleration 22 times too large and s/v 18 % off, with no error.
     dt is now limited to 1/rate, and at that limit the figures agree with the reference."""
-    from lfwd_jax.solver import mode_rates
-    from lfwd_jax.system import assemble
-
     device, soil = lf.Device(), lf.Lumped(K=2e7, C=3e6)
     with pytest.raises(lf.ParameterError) as info:
         lf.check_inputs(device, soil, lf.Options(dt=1e-4, duration=0.04))
     assert info.value.field == "simulation.dt" and "decaying" in str(info.value) and "\n" not in str(info.value)
-    omega, real, _ = mode_rates(assemble(device, soil.coefficients(device.plate_radius)))
+    omega, real, _ = mode_rates(system_of(device, soil)[1])
     assert 1.4e5 < real < 1.6e5 and omega < 300  # the check reads the real rate, not an oscillation
     options = lf.Options(dt=1.0 / real, duration=0.04)
     lf.check_inputs(device, soil, options)  # the limit itself is allowed
@@ -122,11 +120,8 @@ def test_near_field_node_rate_does_not_limit_dt():
     """With near field the fastest real eigenvalue is the massless node's, (K_p + K)/C, which the exact
     propagators resolve: a soft cone behind a stiff near-field spring keeps dt = 2e-4 s (node rate 1.7e4 1/s),
     and its figures there agree with the reference."""
-    from lfwd_jax.solver import mode_rates
-    from lfwd_jax.system import assemble
-
     device, soil = lf.Device(), lf.SawToothNearField(E_dyn_l=5e6, E_dyn_u=1e7, K_p=1e8, density=1400.0)
-    omega, real, fastest = mode_rates(assemble(device, soil.coefficients(device.plate_radius)))
+    omega, real, fastest = mode_rates(system_of(device, soil)[1])
     options = lf.Options(dt=2e-4, duration=0.06, catch=True)
     assert fastest * options.dt > 3 and real == 0.0
     lf.check_inputs(device, soil, options)
