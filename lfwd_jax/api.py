@@ -10,7 +10,7 @@ from .device import Device
 from .errors import ParameterError
 from .evaluate import evaluate_drops, running_figures, running_grid, running_init, running_quiet, running_update
 from .soil import SOIL_MODELS
-from .solver import SERIES, Options, check_resolution, reduce_system, simulate_system
+from .solver import PEAKS, SERIES, Options, check_resolution, reduce_system, simulate_system
 from .system import assemble
 
 
@@ -26,7 +26,8 @@ def run(device: Device, soil, options: Options, keep: tuple = SERIES):
     Works under ``jax.vmap`` over batched Device/soil leaves and under ``jax.grad``/``jax.jacfwd``.
     """
     system = assemble(device, soil.coefficients(device.plate_radius))
-    need = tuple(dict.fromkeys(tuple(keep) + ("zp", "vp", "ap", "Fb", "dFb", "Fs", "dFs", "contact", "event", "vp_event")))
+    need = tuple(dict.fromkeys(tuple(keep) + ("zp", "vp", "ap", "Fb", "dFb", "Fs", "dFs", "contact", "event")
+                               + tuple(f"{x}_event" for x, _ in PEAKS)))
     series, info = simulate_system(system, options, keep=need)
     evaluation = evaluate_drops(series, info, options.dt, device.plate_radius)
     return {k: series[k] for k in keep}, evaluation

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from .constants import EVD_FACTOR, EVD_STRESS
-from .hermite import hermite_curvature, hermite_poly, hermite_value
+from .hermite import hermite_interior_max
 
 #: Keys of the per-drop evaluation, with units in the names.
 EVALUATION_KEYS = (
@@ -39,23 +39,7 @@ def refined_max(x, dx, dt, valid=None, samples=None):
     if samples is not None:
         both = samples[..., 1:] & samples[..., :-1]
         valid = both if valid is None else valid & both
-    x0, x1 = x[..., :-1], x[..., 1:]
-    d0, d1 = dx[..., :-1] * dt, dx[..., 1:] * dt
-    turning = (d0 > 0) & (d1 <= 0)
-    if valid is not None:
-        turning = turning & valid
-    x0, x1 = jnp.where(turning, x0, 0.0), jnp.where(turning, x1, 0.0)
-    d0, d1 = jnp.where(turning, d0, 1.0), jnp.where(turning, d1, -1.0)
-    sg = jax.lax.stop_gradient  # at a maximum dp/dtheta = 0: the peak's gradient needs no d theta
-    x0s, x1s, d0s, d1s = sg(x0), sg(x1), sg(d0), sg(d1)
-    th = jnp.clip(d0s / (d0s - d1s), 0.0, 1.0)
-    for _ in range(3):  # Newton on p'(theta) = 0
-        dp = hermite_poly(th, x0s, d0s, x1s, d1s)[1]
-        ddp = hermite_curvature(th, x0s, d0s, x1s, d1s)
-        step = dp / jnp.where(ddp < 0, ddp, -1.0)
-        th = jnp.clip(th - jnp.where(ddp < 0, step, 0.0), 0.0, 1.0)
-    p = hermite_value(th, x0, d0, x1, d1)
-    interior = jnp.where(turning, p, -jnp.inf)
+    interior = hermite_interior_max(x[..., :-1], dx[..., :-1] * dt, x[..., 1:], dx[..., 1:] * dt, valid)
     on_grid = x if samples is None else jnp.where(samples, x, -jnp.inf)
     return jnp.maximum(jnp.max(on_grid, axis=-1), jnp.max(interior, axis=-1))
 
@@ -101,12 +85,16 @@ def evaluate_drops(series, info, dt, plate_radius):
     def masked(x):
         return jnp.where(first, x, -jnp.inf)
 
-    s_max = refined_max(series["zp"], series["vp"], dt, samples=first)
-    v_max = refined_max(series["vp"], series["ap"], dt, valid=step_ok, samples=first)
-    v_max = jnp.maximum(v_max, jnp.max(masked(series["vp_event"]), axis=-1))  # at a switch (a kink of vp)
     in_contact = (series["contact"][..., 1:] > 0.5) & (series["contact"][..., :-1] > 0.5)
-    Fb_max = refined_max(series["Fb"], series["dFb"], dt, valid=step_ok & in_contact, samples=first)
-    Fs_max = refined_max(series["Fs"], series["dFs"], dt, valid=step_ok, samples=first)
+
+    def peak(x, rate, valid, event):  # refined between the switches, and in a step with a switch its own peak
+        inside = refined_max(series[x], series[rate], dt, valid=valid, samples=first)
+        return jnp.maximum(inside, jnp.max(masked(series[event]), axis=-1))
+
+    s_max = peak("zp", "vp", step_ok, "zp_event")
+    v_max = peak("vp", "ap", step_ok, "vp_event")  # vp kinks at a switch
+    Fb_max = peak("Fb", "dFb", step_ok & in_contact, "Fb_event")
+    Fs_max = peak("Fs", "dFs", step_ok, "Fs_event")
     a_max = jnp.max(masked(series["ap"]), axis=-1)
     return _figures(s_max, v_max, Fb_max, Fs_max, a_max, info, plate_radius)
 
@@ -134,18 +122,19 @@ def running_update(acc, r0, r1, dt):
     step_ok = first1 & (r1["event"] == 0)
     in_contact = (r1["contact"] > 0.5) & (r0["contact"] > 0.5)
 
-    # the four refined peaks in one call (one Newton iteration in the program instead of four)
+    # the four refined peaks in one call (one Newton iteration in the program instead of four); a step with a
+    # switch has its own peaks in the record (the rates jump at the switch)
     both = lambda k: jnp.stack([r0[k], r1[k]], axis=-1)  # noqa: E731 - time last: batched records work too
     x = jnp.stack([both(a) for _, a, _ in _REFINED])
     dx = jnp.stack([both(b) for _, _, b in _REFINED])
-    ok = jnp.ones_like(step_ok)
-    valid = jnp.stack([ok, step_ok, step_ok & in_contact, step_ok])[..., None]
+    valid = jnp.stack([step_ok, step_ok, step_ok & in_contact, step_ok])[..., None]
     s_p, v_p, Fb_p, Fs_p = refined_max(x, dx, dt, valid=valid, samples=jnp.broadcast_to(samples, x.shape))
+    event = lambda k: jnp.where(first1, r1[k + "_event"], -jnp.inf)  # noqa: E731
     new = dict(
-        s=s_p,
-        v=jnp.maximum(v_p, jnp.where(first1, r1["vp_event"], -jnp.inf)),
-        Fb=Fb_p,
-        Fs=Fs_p,
+        s=jnp.maximum(s_p, event("zp")),
+        v=jnp.maximum(v_p, event("vp")),
+        Fb=jnp.maximum(Fb_p, event("Fb")),
+        Fs=jnp.maximum(Fs_p, event("Fs")),
         a=jnp.where(first1, r1["ap"], -jnp.inf),
     )
     out = {k: jnp.maximum(acc[k], new[k]) for k in _PEAKS}

@@ -48,6 +48,29 @@ def hermite_root(s0, d0, s1, d1, iterations: int = 2):
     return jnp.clip(th - jnp.where(sg(dp) < 0, step, 0.0), 0.0, 1.0)
 
 
+def hermite_interior_max(s0, d0, s1, d1, turning=None, iterations: int = 3):
+    """Largest value of the cubic Hermite interpolant inside (0, 1) where its slope turns from positive to
+    non-positive (slopes d0, d1 per unit theta), -inf elsewhere; ``turning`` may restrict where it is sought.
+
+    ``iterations`` Newton steps on p'(theta) = 0 from the secant estimate, without gradients (at a maximum dp/dtheta
+    = 0, so the peak's gradient needs no d theta); masked entries are replaced before any arithmetic
+    ("double where"), so gradients stay finite.
+    """
+    turns = (d0 > 0) & (d1 <= 0)
+    turning = turns if turning is None else turning & turns
+    s0, s1 = jnp.where(turning, s0, 0.0), jnp.where(turning, s1, 0.0)
+    d0, d1 = jnp.where(turning, d0, 1.0), jnp.where(turning, d1, -1.0)
+    sg = jax.lax.stop_gradient
+    a0, b0, a1, b1 = sg(s0), sg(d0), sg(s1), sg(d1)
+    th = jnp.clip(b0 / (b0 - b1), 0.0, 1.0)
+    for _ in range(iterations):
+        dp = hermite_poly(th, a0, b0, a1, b1)[1]
+        ddp = hermite_curvature(th, a0, b0, a1, b1)
+        step = dp / jnp.where(ddp < 0, ddp, -1.0)
+        th = jnp.clip(th - jnp.where(ddp < 0, step, 0.0), 0.0, 1.0)
+    return jnp.where(turning, hermite_poly(th, s0, d0, s1, d1)[0], -jnp.inf)
+
+
 def hermite_value(theta, s0, d0, s1, d1):
     """Cubic Hermite interpolant at theta (slopes per unit theta)."""
     return hermite_poly(theta, s0, d0, s1, d1)[0]

@@ -37,6 +37,7 @@ No Python loop runs over time steps and no host callback runs inside the scan, s
 from __future__ import annotations
 
 import dataclasses
+import math
 from functools import lru_cache
 
 import jax
@@ -45,7 +46,7 @@ import numpy as np
 
 from ._pytree import check, pytree_dataclass, static_field
 from .errors import ParameterError
-from .hermite import hermite_root, hermite_tail_moments, hermite_value
+from .hermite import hermite_interior_max, hermite_root, hermite_tail_moments, hermite_value
 from .system import (
     N_AUG,
     N_DRIVEN,
@@ -70,12 +71,19 @@ EVENTS = ("none", "uplift_force", "uplift_stop", "recontact", "reversal")
 
 #: Layout of the record packed at each grid point: the carried state, then what is observed there.
 CARRY_KEYS = ("z0", "v0", "zp", "vp", "zn", "one", "zpl", "contact", "branch", "delta", "nsep", "t_sep", "t_switch")
-OBS_KEYS = ("a0", "ap", "vn", "Fb", "dFb", "Fs", "dFs", "event", "weight", "vp_event")
+OBS_KEYS = ("a0", "ap", "vn", "Fb", "dFb", "Fs", "dFs", "event", "weight", "zp_event", "vp_event", "Fb_event", "Fs_event")
 RECORD = CARRY_KEYS + OBS_KEYS
 
 #: Everything a run can record at each grid point (see :func:`simulate_system`).
 SERIES = ("z0", "v0", "zp", "vp", "zn", "a0", "ap", "vn", "Fb", "dFb", "Fs", "dFs", "contact", "weight", "branch", "zpl", "event",
-          "vp_event")
+          "zp_event", "vp_event", "Fb_event", "Fs_event")
+
+#: The refined peaks: (observed value, its rate) in the record; a step with a switch records the largest value
+#: inside it, on either side of the switch, as the value's name + "_event" (see :func:`_event_peaks`).
+PEAKS = (("zp", "vp"), ("vp", "ap"), ("Fb", "dFb"), ("Fs", "dFs"))
+
+#: The positions in the record, which a drop's series give from the plate's rest position at its start.
+DISPLACEMENTS = ("z0", "zp", "zn", "zpl", "zp_event")
 
 
 @pytree_dataclass
@@ -323,19 +331,57 @@ def _keep(tree, one):
     return jax.tree.map(lambda x: x / one, tree)
 
 
-def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, weight, vp_event=None):
+def _observed(s: System, y, d, weight):
+    """(value, rate) of each of PEAKS at a state y with the rates d (of :func:`_rates`) and contact weight."""
+    dFs = weight * d["dFs"] if s.rigid else d["dFs"]  # rigid ground: the soil force is the buffer force
+    return ((y[2], y[3]), (y[3], d["dvp"]), (d["Fb"], weight * d["dFb"]), (d["Fs"], dFs))
+
+
+def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, weight, peaks=None, d=None):
     """The packed record of one grid point: carried state followed by what is observed there.
 
     ``weight`` is the contact weight the forces are computed with (the contact flag itself when masked).
-    ``vp_event``: the plate velocity at the switch located in the step that ends here (default: vp). At an
-    uplift the plate's acceleration jumps, so its velocity can peak there, between two grid points.
+    ``peaks``: for each of PEAKS the largest value inside the step that ends here when a switch falls in it
+    (:func:`_event_peaks`); default, and where there is none: the value at this grid point. ``d``: the rates
+    at y when the caller has them.
     """
-    d = _keep(_rates(s, y, weight, branch), jax.lax.stop_gradient(y[5]))
-    obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=weight * d["dFb"], Fs=d["Fs"],
-               dFs=weight * d["dFs"] if s.rigid else d["dFs"], event=event,
-               weight=weight, vp_event=y[3] if vp_event is None else vp_event)
+    d = _keep(_rates(s, y, weight, branch), jax.lax.stop_gradient(y[5])) if d is None else d
+    here = _observed(s, y, d, weight)
+    peaks = tuple(v for v, _ in here) if peaks is None else peaks
+    obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=here[2][1], Fs=d["Fs"], dFs=here[3][1],
+               event=event, weight=weight)
+    obs.update({f"{name}_event": p for (name, _), p in zip(PEAKS, peaks)})
     values = tuple(y) + (contact, branch, delta, nsep, t_sep, t_switch) + tuple(obs[k] for k in OBS_KEYS)
     return tuple(jnp.asarray(v, jnp.float64) for v in values)
+
+
+def _event_peaks(s: System, start, event_old, event_new, end, theta, dt, contact, contact_new):
+    """The largest value of each of PEAKS inside a step with a switch at the fraction theta: the cubic
+    Hermite maxima on [0, theta] (old mode: ``start`` and ``event_old``) and on [theta, 1] (new mode:
+    ``event_new`` and ``end``), and the values at the switch on both sides (each argument: the
+    :func:`_observed` pairs there).
+
+    The rates of vp, Fb and Fs jump at a switch (the plate acceleration at an uplift at the stop, eq 17),
+    so one cubic across the step misses a peak near it: a random sweep found s_max 1.6e-4 low at dt = 2e-4 s
+    where the plate turned 0.03 ms after an uplift at the stop, in the same step. The buffer force counts
+    only on the sides in contact.
+    """
+    q = range(len(PEAKS))
+    h_left, h_right = theta * dt, (1.0 - theta) * dt
+    # the eight cubics as one stacked array (left sides, then right sides): one Newton iteration in the program
+    x0 = jnp.stack([start[i][0] for i in q] + [event_new[i][0] for i in q])
+    d0 = jnp.stack([start[i][1] * h_left for i in q] + [event_new[i][1] * h_right for i in q])
+    x1 = jnp.stack([event_old[i][0] for i in q] + [end[i][0] for i in q])
+    d1 = jnp.stack([event_old[i][1] * h_left for i in q] + [end[i][1] * h_right for i in q])
+    inner = jnp.maximum(jnp.maximum(hermite_interior_max(x0, d0, x1, d1), x0), x1)  # the switch's values too
+    peaks = []
+    for i in q:
+        left, right = inner[i], inner[len(PEAKS) + i]
+        if i == 2:  # the buffer force: only where the weight is on the buffer
+            left = jnp.where(contact > 0.5, left, -jnp.inf)
+            right = jnp.where(contact_new > 0.5, right, -jnp.inf)
+        peaks.append(jnp.maximum(jnp.maximum(left, right), end[i][0]))
+    return tuple(peaks)
 
 
 def _unpack(r):
@@ -350,19 +396,70 @@ def _impulse_on_weight(y, i1, i2, m):
     return (z0 - i2 / m, v0 - i1 / m) + tuple(y[2:])
 
 
-def _impulse_response(s: System, y, u0, u1, u2, contact_after, branch):
-    """Correct the end of a step for a buffer force that the old mode applied over the tail tau of the step
-    (uplift) or omitted there (re-contact): ``u0, u1, u2`` are the moments int u(s) (tau - s)^k ds of the
-    signed force u (weight up, plate down) that the new mode adds, k = 0, 1, 2.
+#: The tail's force as u(s) = c0 + c1 s + c2 s^2 / 2 (s from the switch) from its moments
+#: m_k = int_0^tau u(s) (tau - s)^k ds: (c0, c1 tau, c2 tau^2) = _MOMENTS_INV (m_k / tau^(k+1)) (see _node_tail).
+_MOMENTS_INV = tuple(map(tuple, np.linalg.inv(np.array([[1.0, 1 / 2, 1 / 6], [1 / 2, 1 / 6, 1 / 24], [1 / 3, 1 / 12, 1 / 60]]))))
+
+
+def _phis(x, kmax: int):
+    """[phi_0(x), ..., phi_kmax(x)] with phi_k(x) = (e^x - sum_{j<k} x^j / j!) / x^k = sum_{j>=0} x^j / (j + k)!,
+    for x <= 0 of any size: for |x| < 1 the series of phi_kmax (16 terms) and the stable downward
+    recurrence phi_k = x phi_(k+1) + 1/k!, else the closed form upward from phi_0 = e^x (which loses at most
+    a factor kmax! to cancellation there).
+
+    With them, int_0^t e^{-a (t - s)} s^j / j! ds = t^(j+1) phi_(j+1)(-a t): the exact response of a
+    first-order lag (the massless node) to a polynomial input."""
+    small = jnp.abs(x) < 1.0
+    xl = jnp.where(small, -1.0, x)  # the closed form only where |x| >= 1 ("double where")
+    up = [jnp.exp(xl)]
+    for k in range(kmax):
+        up.append((up[-1] - 1.0 / math.factorial(k)) / xl)
+    down = 0.0 * x + 1.0 / math.factorial(15 + kmax)
+    for j in range(14, -1, -1):
+        down = down * x + 1.0 / math.factorial(j + kmax)
+    downs = [down]
+    for k in range(kmax - 1, -1, -1):
+        downs.insert(0, x * downs[0] + 1.0 / math.factorial(k))
+    return [jnp.where(small, d, u) for d, u in zip(downs, up)]
+
+
+def _node_tail(rate, tau, u0, u1, u2):
+    """The massless node's response to a force on the plate over the tail tau [s]: ``(e_n(tau), int_0^tau
+    e_n)`` per unit K_p / (C_i M).
+
+    The node obeys C_i de_n/dt = K_p (e_p - e_n) - K_i e_n, rate = (K_p + K_i) / C_i, driven by the plate's
+    position error e_p(t) = int_0^t u(s) (t - s) ds / M. With u(s) = c0 + c1 s + c2 s^2 / 2, the quadratic
+    with the moments u_k = int u(s) (tau - s)^k ds (k = 0, 1, 2), e_p is a sum of powers s^(j+2) / (j+2)!
+    and the lag turns each into tau^(j+3) phi_(j+3)(-rate tau) (:func:`_phis`): e_n(tau) = tau^3 (c0 phi_3
+    + c1 tau phi_4 + c2 tau^2 phi_5), and its integral the same with phi_4 ... phi_6 and tau^4. Exact in the
+    node's rate: rate tau may be large, since a stiff near field is resolved by the propagators, not by dt.
+    """
+    t_safe = jnp.where(tau > 0, tau, 1.0)
+    mu = (u0 / t_safe, u1 / t_safe**2, u2 / t_safe**3)
+    c = [sum(h * m for h, m in zip(row, mu)) for row in _MOMENTS_INV]  # c0, c1 tau, c2 tau^2
+    phi = _phis(-rate * t_safe, 6)
+    e_n = t_safe**3 * (c[0] * phi[3] + c[1] * phi[4] + c[2] * phi[5])
+    int_e = t_safe**4 * (c[0] * phi[4] + c[1] * phi[5] + c[2] * phi[6])
+    keep = tau > 0
+    return jnp.where(keep, e_n, 0.0), jnp.where(keep, int_e, 0.0)
+
+
+def _impulse_response(s: System, y, u0, u1, u2, contact_after, branch, tau):
+    """Correct the end of a step for a buffer force that the old mode applied over the tail tau [s] of the
+    step (uplift) or omitted there (re-contact): ``u0, u1, u2`` are the moments int u(s) (tau - s)^k ds of
+    the signed force u (weight up, plate down) that the new mode adds, k = 0, 1, 2.
 
     The state's error obeys e' = A e + B u over the tail, A the linear part of the new mode's field (its
     vector field with the constant and the offset set to 0), so e(tau) = B u0 + A B u1 + A^2 B u2 / 2 + O(tau^4
     u). The first two terms are the impulse and its first moment on free masses plus the buffer's damping
     (re-contact) and the cone's dashpot on the plate; the third adds the springs (a random sweep found the
     first-order form 3.3e-4 off in s_max at dt = 1e-4 s after an uplift at the stop: tests/test_sweep_cases.py).
-    With near field the series stops after A B u1, where the massless node has not moved yet (B u and A B u
-    act on velocities and positions of weight and plate only): the node's rate (K_p + K)/C, which the
-    resolution check does not bound, would enter at the next order.
+
+    With near field the weight and plate take the same series, but the massless node does not: its rate
+    (K_p + K_i) / C_i is not bounded by the resolution check, so rate tau may be large and its Taylor terms
+    diverge. The node's error is taken exact in that rate to first order in the plate's (:func:`_node_tail`),
+    and its pull K_p e_n on the plate is added to the plate velocity. (A second sweep found the first-order
+    form, which stopped after A B u1, 1.6e-4 off in s_max at dt = 2e-4 s after an uplift at the stop.)
     """
     if s.rigid:
         return _impulse_on_weight(y, u0, u1, s.m)
@@ -373,19 +470,25 @@ def _impulse_response(s: System, y, u0, u1, u2, contact_after, branch):
 
     zero = 0.0 * u0
     b = (zero, -1.0 / s.m + zero, zero, 1.0 / s.M + zero, zero)
-    ab = linear(b)
-    terms = [(b, u0), (ab, u1)]
-    if not s.nearfield:
-        terms.append((linear(ab), 0.5 * u2))
-    e = [sum(t[i] * w for t, w in terms) for i in range(N_STATE)]
+    ab = linear(b)  # its node entry is 0: the node moves with the plate's position, not its velocity
+    a2b = linear(ab)
+    e = [b[i] * u0 + ab[i] * u1 + 0.5 * a2b[i] * u2 for i in range(N_STATE)]
+    if s.nearfield:
+        C = s.C(branch)
+        e_n, int_e = _node_tail((s.K_p + s.K(branch)) / C, tau, u0, u1, u2)
+        e[4] = s.K_p / (C * s.M) * e_n  # replaces the Taylor term K_p / (C M) u2 / 2 (its limit rate tau -> 0)
+        e[3] = e[3] + s.K_p**2 / (C * s.M**2) * int_e  # the node's pull on the plate, K_p int e_n / M
     return tuple(a + d for a, d in zip(y[:N_STATE], e)) + tuple(y[N_STATE:])
 
 
 def _reversal_tail(s: System, y_end, yt, d_t, contact, branch, zpl_new, T):
     """Correct the end of a step whose last T seconds ran on the old saw-tooth branch.
 
-    Near field: the massless node obeys C_i dzn/dt = K_p (zp - zn) - K_i (zn - zpl) (A11.2); it is solved
-    exactly over T in the new branch from its position at the reversal, with the plate moving linearly.
+    Near field: the massless node obeys C_i dzn/dt = K_p (zp - zn) - K_i (zn - zpl) (A11.2). Over T it is
+    solved exactly in both branches from its position at the reversal, with the plate moving as a quadratic
+    in time; the difference is added to the old branch's end (exact), and the plate gets the difference of
+    the node's pull K_p (zn_new - zn_old) (a random sweep found the plate velocity 1.1e-4 m/s off after a
+    reversal at dt = 2e-4 s without it, and the permanent set 2.5e-4).
     Cone on the plate: the plate's velocity and displacement get the integral of the force difference
     (K_new - K_old)(zp - z_y) + (C_new - C_old) vp, with vp = ap t after the turning point.
     """
@@ -394,19 +497,20 @@ def _reversal_tail(s: System, y_end, yt, d_t, contact, branch, zpl_new, T):
     if s.rigid:
         return y_end[:6]
     if s.nearfield:
-        K, C = s.K(b_new), s.C(b_new)
-        a = (s.K_p + K) / C
-        beta0 = (s.K_p * yt[2] + K * zpl_new) / C
-        beta1 = s.K_p * yt[3] / C
-        aT = a * T
-        e = jnp.exp(-aT)
-        # (1 - e^{-aT}) / a and (T - (1 - e^{-aT}) / a) / a without cancellation for small aT
-        small = aT < 1e-4
-        aT_safe = jnp.where(small, 1.0, aT)
-        phi1 = jnp.where(small, T * (1 - aT / 2 + aT * aT / 6), T * (1 - e) / aT_safe)
-        phi2 = jnp.where(small, T * T * (0.5 - aT / 6 + aT * aT / 24), T * T * (aT_safe - 1 + e) / (aT_safe * aT_safe))
-        zn_new = yt[4] * e + beta0 * phi1 + beta1 * phi2
-        return (z0, v0, zp, vp, zn_new, one)
+        # the node in either branch from the reversal on, the plate moving as zp_t + vp_t t + ap_t t^2 / 2: its
+        # position, integral and double integral at T (powers of T times phi_k, see _phis)
+        def node(b, zpl_b):
+            K, C = s.K(b), s.C(b)
+            phi = _phis(-(s.K_p + K) / C * T, 5)
+            beta = ((s.K_p * yt[2] + K * zpl_b) / C, s.K_p * yt[3] / C, s.K_p * d_t["dvp"] / C)
+            return [yt[4] * T**q * phi[q] + sum(bj * T ** (j + 1 + q) * phi[j + 1 + q] for j, bj in enumerate(beta))
+                    for q in range(3)]  # position, integral and double integral at T
+
+        d = [a - b for a, b in zip(node(b_new, zpl_new), node(branch, y_end[6]))]
+        # the old branch's node is y_end's (exact); the new one differs by d[0], and pulls the plate with
+        # K_p d: its velocity by K_p int d / M, its position by K_p int int d / M
+        pull = s.K_p / s.M
+        return (z0, v0, zp + pull * d[2], vp + pull * d[1], zn + d[0], one)
     dK = s.K(b_new) - s.K(branch)
     dC = s.C(b_new) - s.C(branch)
     ap = d_t["dvp"]
@@ -541,7 +645,7 @@ def _step(s: System, options: Options, split, r, n):
                Fg * tail**3 / 3.0 + dFg * tail**4 / 12.0)
         u = _keep(tuple(jnp.where(is_uplift, -mc * dt ** (k + 1), jnp.where(is_gap, mg, 0.0))
                         for k, (mc, mg) in enumerate(zip(m_c, m_g))), one)
-        y_ev = _impulse_response(s, y1, *u, jnp.where(is_gap, 1.0, 0.0), branch)
+        y_ev = _impulse_response(s, y1, *u, jnp.where(is_gap, 1.0, 0.0), branch, tail)
     d_t = _keep(_rates(s, yt, contact, branch), one)
     y_rev = _reversal(s, y_ev, yt, d_t, contact, branch, y[6], tail)
     y_ev = tuple(jnp.where(is_rev, a, b) for a, b in zip(y_rev, y_ev[:7]))
@@ -571,9 +675,15 @@ def _step(s: System, options: Options, split, r, n):
         weight = _smooth_weight(s, options, y_new, contact_new, delta_new, nsep_new, (n + 1) * dt - t_switch_new)
     else:
         weight = contact_new
-    vp_event = jnp.where(any_hit, yt[3], y_new[3])
+    d_end = _keep(_rates(s, y_new, weight, branch_new), one)
+    yt_new = tuple(yt[:6]) + (y_new[6],)  # the state at the switch with the new branch's offset
+    d_tn = _keep(_rates(s, yt_new, contact_new, branch_new), one)
+    end = _observed(s, y_new, d_end, weight)
+    inside = _keep(_event_peaks(s, _observed(s, y, d0, contact), _observed(s, yt, d_t, contact),
+                          _observed(s, yt_new, d_tn, contact_new), end, theta, dt, contact, contact_new), one)
+    peaks = tuple(jnp.where(any_hit, p, x) for p, (x, _) in zip(inside, end))
     return _record(s, y_new, contact_new, branch_new, delta_new, nsep_new, t_sep_new, t_switch_new, event, weight,
-                   vp_event)
+                   peaks, d_end)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -676,7 +786,7 @@ def simulate_system(system: System, options: Options, keep: tuple = SERIES):
 
     def one_drop(split, zp0, zpl0, branch0):
         last, rec = _run_drop(system, options, split, zp0, zpl0, branch0, keep)
-        return last, {k: rec[k] - zp0 if k in ("z0", "zp", "zn", "zpl") else rec[k] for k in keep}
+        return last, {k: rec[k] - zp0 if k in DISPLACEMENTS else rec[k] for k in keep}
 
     return _drops(system, options, one_drop)
 
@@ -729,7 +839,7 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
 
     def shifted(r, zp0):
         d = dict(zip(RECORD, r))
-        for k in ("z0", "zp", "zn", "zpl"):
+        for k in DISPLACEMENTS:
             d[k] = d[k] - zp0
         return d
 

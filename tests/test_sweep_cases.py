@@ -130,3 +130,31 @@ def test_near_field_node_rate_does_not_limit_dt():
     assert rel(ev["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-6
     assert rel(ev["buffer_force_max_N"][0], ref["Fb_max"]) < 1e-6
     assert rel(ev["contact_duration_s"][0], ref["t_first_uplift"]) < 2e-5
+
+
+def test_near_field_uplift_at_the_stop_and_the_plate_turning_in_one_step():
+    """Saw-tooth + near field, a 4.3 mm precompression, dt = 2e-4 s: the weight leaves at the stop at 2.891 ms
+    and the plate turns (s_max) 0.03 ms later, in the same step; the node reverses at 3.295 ms. Three fixes,
+    each checked here against the reference (the errors before them in brackets):
+    - the plate velocity at the end of the uplift's step: the buffer force over the tail acting through the
+      springs and the stiff node (second order, the node exact in its rate) [3.8e-4 of vp_max];
+    - s_max, whose step has the switch in it: a peak on either side of the switch [1.6e-4];
+    - the permanent set and the plate velocity after the reversal: the node over the rest of the step with
+      the plate's acceleration, and its pull on the plate [2.5e-4 and 2.0e-4]."""
+    device = lf.Device(drop_mass=9.62929273156985, guide_rod_mass=2.1287317689795846, plate_mass=7.464125314078199,
+                       plate_radius=0.1097211466540242, drop_height=0.36769167083664933, buffer_stiffness=2424915.572506104,
+                       buffer_damping=0.0, buffer_precompression=0.004317307121481265)
+    soil = lf.SawToothNearField(E_dyn_l=89573547.62016661, E_dyn_u=237929040.0791256, K_p=19178995.861254983,
+                                poisson=0.3115073355788175, density=2358.8118381332765, damping="wolf")
+    options = lf.Options(dt=2e-4, duration=0.04, catch=True)
+    series, ev = lf.run(device, soil, options, keep=("vp",))
+    reduced = lf.run_reduced(device, soil, options)
+    T = options.n_steps * options.dt
+    ref = reference_solution(ref_params(device, soil), np.array([3e-3]), catch=True, duration=T)
+    events = [(t, k) for t, k in ref["events"] if t < 3.4e-3]
+    assert [k for _, k in events] == ["uplift_stop", "reversal_lu"] and 2.8e-3 < events[0][0] < ref["t_s_max"] < 3e-3
+    assert abs(float(series["vp"][0, 15]) - ref["vp"][0]) < 3e-5 * ref["vp_max"]
+    for e in (ev, reduced):
+        assert rel(e["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-5
+        assert rel(e["plate_velocity_max_m_s"][0], ref["vp_max"]) < 2e-5
+        assert rel(e["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 3e-5
