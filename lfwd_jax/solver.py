@@ -602,8 +602,10 @@ def _quiet_step(s: System, options: Options, split, r):
     return _record(s, y1, contact, branch, delta1, nsep, t_sep, t_switch, zero, contact), quiet
 
 
-def _step(s: System, options: Options, split, r, n):
-    """One step of the scan (masked or smooth switching); returns the next record."""
+def _step(s: System, options: Options, split, r, n, y1=None):
+    """One step of the scan (masked or smooth switching); returns the next record. ``y1``: the state at the
+    end of the step in the current mode, where the caller has it (masked switching; ``split`` is then not
+    used)."""
     y, contact, branch, delta, nsep, t_sep, t_switch = _unpack(r)
     dt = options.dt
     smooth = options.switching == "smooth"
@@ -613,7 +615,7 @@ def _step(s: System, options: Options, split, r, n):
         yc = _propagate(_coefficients(split, 1.0, branch), y)
         yf = _propagate(_coefficients(split, 0.0, branch), y)
         y1 = _keep(tuple(w * a + (1.0 - w) * b for a, b in zip(yc, yf)), one)
-    else:
+    elif y1 is None:
         y1 = _keep(_propagate(_coefficients(split, contact, branch), y), one)
     d0, d1, delta1, sw0, sw1, hits = _detect(s, options, y, y1, contact, branch, delta, nsep)
     thetas = []
@@ -844,8 +846,8 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
         return d
 
     def one_drop(split, zp0, zpl0, branch0):
-        def step_and_fold(s, split_s, r, acc, zp0_s, n):
-            r_new = _step(s, options, split_s, r, n)
+        def step_and_fold(s, split_s, r, acc, zp0_s, n, y1=None):
+            r_new = _step(s, options, split_s, r, n, y1)
             return r_new, update(acc, shifted(r, zp0_s), shifted(r_new, zp0_s))
 
         def full(r, acc, n):
@@ -868,16 +870,18 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
             count = jnp.sum(loud)
             rank = jnp.cumsum(loud.astype(jnp.int32)) - 1  # the loud samples numbered 0, 1, ... in lane order
 
-            inputs = _Lanes((r, acc))
+            # the full step starts from the quiet step's propagated state (the same expression), so the
+            # groups need no propagator tables
+            inputs = _Lanes((r, acc, rq[:N_AUG]))
             quiet_out = _Lanes((rq, acc_q))
 
             def one_group(out, g):  # out: the packed (records, accumulators) of all samples; g: the group
                 def run(out):
                     first = g * group
                     idx = jnp.sum(rank[None, :] < first + jnp.arange(group)[:, None], axis=1)  # lanes of the group
-                    s_k, split_k, zp0_k = constants.take(idx)
-                    r_k, acc_k = inputs.take(idx)
-                    new = _Lanes.pack(step_and_fold(s_k, split_k, r_k, acc_k, zp0_k, n))
+                    s_k, zp0_k = constants.take(idx)
+                    r_k, acc_k, y1_k = inputs.take(idx)
+                    new = _Lanes.pack(step_and_fold(s_k, None, r_k, acc_k, zp0_k, n, y1_k))
                     back = jnp.take(new, jnp.clip(rank - first, 0, group - 1), axis=0, mode="clip")
                     mine = loud & (rank >= first) & (rank < first + group)  # gathers and selects, no scatter
                     return jnp.where(mine[:, None], back, out)
@@ -888,7 +892,7 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
             return quiet_out.unpack(out), None
 
         if sparse:
-            constants = _Lanes((system, split, zp0))  # packed once per drop, outside the time loop
+            constants = _Lanes((system, zp0))  # packed once per drop, outside the time loop
         r0 = _initial(system, zp0, zpl0, branch0)
         (last, acc), _ = jax.lax.scan(body, (r0, init(shifted(r0, zp0))), jnp.arange(options.n_steps))
         return dict(zip(RECORD, last)), acc
