@@ -373,7 +373,7 @@ def _event_peaks(s: System, start, event_old, event_new, end, theta, dt, contact
     d0 = jnp.stack([start[i][1] * h_left for i in q] + [event_new[i][1] * h_right for i in q])
     x1 = jnp.stack([event_old[i][0] for i in q] + [end[i][0] for i in q])
     d1 = jnp.stack([event_old[i][1] * h_left for i in q] + [end[i][1] * h_right for i in q])
-    inner = jnp.maximum(jnp.maximum(hermite_interior_max(x0, d0, x1, d1), x0), x1)  # the switch's values too
+    inner = jnp.maximum(jnp.maximum(hermite_interior_max(x0, d0, x1, d1, iterations=2), x0), x1)  # and the ends
     peaks = []
     for i in q:
         left, right = inner[i], inner[len(PEAKS) + i]
