@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from .constants import EVD_FACTOR, EVD_STRESS
 from .hermite import hermite_interior_max
+from .solver import PEAKS
 
 #: Keys of the per-drop evaluation, with units in the names.
 EVALUATION_KEYS = (
@@ -104,8 +105,9 @@ def evaluate_drops(series, info, dt, plate_radius):
 
 _PEAKS = ("s", "v", "Fb", "Fs", "a")
 
-#: The refined peaks of the running figures: (accumulator key, sampled value, its rate).
-_REFINED = (("s", "zp", "vp"), ("v", "vp", "ap"), ("Fb", "Fb", "dFb"), ("Fs", "Fs", "dFs"))
+#: The refined peaks of the running figures: (accumulator key, sampled value, its rate), in the order of
+#: the solver's PEAKS (whose record holds each value's peak inside a step with a switch as value + "_event").
+_REFINED = tuple((key, value, rate) for key, (value, rate) in zip(("s", "v", "Fb", "Fs"), PEAKS))
 
 
 def running_init(r):
@@ -129,14 +131,9 @@ def running_update(acc, r0, r1, dt):
     dx = jnp.stack([both(b) for _, _, b in _REFINED])
     valid = jnp.stack([step_ok, step_ok, step_ok & in_contact, step_ok])[..., None]
     s_p, v_p, Fb_p, Fs_p = refined_max(x, dx, dt, valid=valid, samples=jnp.broadcast_to(samples, x.shape))
-    event = lambda k: jnp.where(first1, r1[k + "_event"], -jnp.inf)  # noqa: E731
-    new = dict(
-        s=jnp.maximum(s_p, event("zp")),
-        v=jnp.maximum(v_p, event("vp")),
-        Fb=jnp.maximum(Fb_p, event("Fb")),
-        Fs=jnp.maximum(Fs_p, event("Fs")),
-        a=jnp.where(first1, r1["ap"], -jnp.inf),
-    )
+    new = {key: jnp.maximum(p, jnp.where(first1, r1[value + "_event"], -jnp.inf))
+           for (key, value, _), p in zip(_REFINED, (s_p, v_p, Fb_p, Fs_p))}
+    new["a"] = jnp.where(first1, r1["ap"], -jnp.inf)
     out = {k: jnp.maximum(acc[k], new[k]) for k in _PEAKS}
     out["first"] = first1
     return out

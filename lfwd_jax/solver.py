@@ -355,7 +355,7 @@ def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, 
     return tuple(jnp.asarray(v, jnp.float64) for v in values)
 
 
-def _event_peaks(s: System, start, event_old, event_new, end, theta, dt, contact, contact_new):
+def _event_peaks(start, event_old, event_new, end, theta, dt, contact, contact_new):
     """The largest value of each of PEAKS inside a step with a switch at the fraction theta: the cubic
     Hermite maxima on [0, theta] (old mode: ``start`` and ``event_old``) and on [theta, 1] (new mode:
     ``event_new`` and ``end``), and the values at the switch on both sides (each argument: the
@@ -681,7 +681,7 @@ def _step(s: System, options: Options, split, r, n, y1=None):
     yt_new = tuple(yt[:6]) + (y_new[6],)  # the state at the switch with the new branch's offset
     d_tn = _keep(_rates(s, yt_new, contact_new, branch_new), one)
     end = _observed(s, y_new, d_end, weight)
-    inside = _keep(_event_peaks(s, _observed(s, y, d0, contact), _observed(s, yt, d_t, contact),
+    inside = _keep(_event_peaks(_observed(s, y, d0, contact), _observed(s, yt, d_t, contact),
                           _observed(s, yt_new, d_tn, contact_new), end, theta, dt, contact, contact_new), one)
     peaks = tuple(jnp.where(any_hit, p, x) for p, (x, _) in zip(inside, end))
     return _record(s, y_new, contact_new, branch_new, delta_new, nsep_new, t_sep_new, t_switch_new, event, weight,
