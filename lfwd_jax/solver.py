@@ -793,11 +793,17 @@ def simulate_system(system: System, options: Options, keep: tuple = SERIES):
     return _drops(system, options, one_drop)
 
 
+def _cast_like(tree, like):
+    """tree with the dtypes of ``like`` (the accumulators keep their types from step to step)."""
+    return jax.tree.map(lambda x, y: jnp.asarray(x, jnp.result_type(y)), tree, like)
+
+
 class _Lanes:
-    """The (B,) leaves of a pytree (bool leaves too) packed into one (B, leaves) float64 array, so that the
+    """The (B,) leaves of a pytree (bool leaves too) packed into one (leaves, B) float64 array, so that the
     lanes of all of them are gathered at once: ``_Lanes(tree).take(idx)`` is ``tree`` restricted to the
     lanes ``idx`` (clipped to the range). One gather instead of one per leaf, and no scatter anywhere: XLA's
-    CPU backend compiles a time loop as one function only when it holds no scatter (docs/performance.md)."""
+    CPU backend compiles a time loop as one function only when it holds no scatter (docs/performance.md).
+    A leaf is a row, so packing is one concatenation and unpacking takes rows."""
 
     def __init__(self, tree):
         leaves, self.treedef = jax.tree.flatten(tree)
@@ -805,14 +811,15 @@ class _Lanes:
         self.packed = self.pack(tree)
 
     @staticmethod
-    def pack(tree):  # (B, leaves): a lane's values are contiguous, so a gather copies rows
-        return jnp.stack([jnp.asarray(x, jnp.float64) for x in jax.tree.leaves(tree)], axis=1)
+    def pack(tree):
+        return jnp.stack([jnp.asarray(x, jnp.float64) for x in jax.tree.leaves(tree)], axis=0)
 
     def unpack(self, packed):
-        return jax.tree.unflatten(self.treedef, [packed[:, i].astype(d) for i, d in enumerate(self.dtypes)])
+        return jax.tree.unflatten(self.treedef, [packed[i].astype(d) for i, d in enumerate(self.dtypes)])
 
-    def take(self, idx):
-        return self.unpack(jnp.take(self.packed, idx, axis=0, mode="clip"))
+    def take(self, idx, packed=None):
+        """The tree at the lanes idx, of this packing or of ``packed`` (the same layout)."""
+        return self.unpack(jnp.take(self.packed if packed is None else packed, idx, axis=1, mode="clip"))
 
 
 #: Samples that take the full step together in :func:`reduce_system`'s sparse mode (one AVX-512 vector).
@@ -831,10 +838,11 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
     (is_quiet, quiet_update)`` and masked switching. Every sample first takes :func:`_quiet_step` and is
     folded by ``quiet_update(acc, r1)``, which must give what ``update`` gives where ``is_quiet(acc, r0,
     r1)`` holds. The samples where a switch crossed or ``is_quiet`` fails ("loud") then take the full step,
-    EVENT_GROUP at a time: gathered, stepped and put back by a select, each group behind a ``lax.cond`` so
-    that empty groups cost nothing (most steps of a drop have no switch and no peak). Every sample's result
-    comes from the same code whatever the other samples of the batch, so it does not depend on them. Under
-    ``vmap`` the ``cond`` would turn into a select of both branches: batch the leaves instead.
+    EVENT_GROUP at a time: gathered, stepped and put back by a select, in a ``lax.while_loop`` that runs
+    only as many groups as there are loud samples (most steps of a drop have no switch and no peak). Every
+    sample's result comes from the same code whatever the other samples of the batch, so it does not depend
+    on them. The while loop admits forward-mode derivatives only (``jvp``, ``jacfwd``); under ``vmap`` it
+    would run every group for every sample: batch the leaves instead.
     """
     batched = jnp.ndim(system.m) == 1
     sparse = quiet is not None and options.switching == "masked"
@@ -854,14 +862,18 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
             return step_and_fold(system, split, r, acc, zp0, n)
 
         def body(c, n):
-            r, acc = c
             if not sparse:
+                r, acc = c
                 return full(r, acc, n), None
+            # the carry is the packed (record, accumulator) of all samples, (leaves, B): the quiet step's
+            # results are written into it by one concatenation, and the groups select into it
+            old = c
+            r, acc = lanes.unpack(old)
             is_quiet, quiet_update = quiet
             rq, ok = _quiet_step(system, options, split, r)
             rq_shifted = shifted(rq, zp0)
             ok = ok & is_quiet(acc, shifted(r, zp0), rq_shifted)
-            acc_q = quiet_update(acc, rq_shifted)
+            new = _Lanes.pack((rq, _cast_like(quiet_update(acc, rq_shifted), acc)))
             # the samples with a switch or a peak in the step take the full step, gathered EVENT_GROUP at a
             # time: every sample's result comes from the same program whatever its neighbours
             width = ok.shape[0]
@@ -870,31 +882,33 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
             count = jnp.sum(loud)
             rank = jnp.cumsum(loud.astype(jnp.int32)) - 1  # the loud samples numbered 0, 1, ... in lane order
 
-            # the full step starts from the quiet step's propagated state (the same expression), so the
-            # groups need no propagator tables
-            inputs = _Lanes((r, acc, rq[:N_AUG]))
-            quiet_out = _Lanes((rq, acc_q))
+            def one_group(c):  # out: the packed (records, accumulators) of all samples; g: the group
+                g, out = c
+                first = g * group
+                idx = jnp.sum(rank[None, :] < first + jnp.arange(group)[:, None], axis=1)  # lanes of the group
+                s_k, zp0_k = constants.take(idx)
+                r_k, acc_k = lanes.take(idx, old)
+                # the full step starts from the quiet step's propagated state (the same expression, the
+                # record's first rows), so the groups need no propagator tables
+                y1_k = tuple(jnp.take(new[:N_AUG], idx, axis=1, mode="clip"))
+                step = _Lanes.pack(step_and_fold(s_k, None, r_k, acc_k, zp0_k, n, y1_k))
+                back = jnp.take(step, jnp.clip(rank - first, 0, group - 1), axis=1, mode="clip")
+                mine = loud & (rank >= first) & (rank < first + group)  # gathers and selects, no scatter
+                return g + 1, jnp.where(mine[None, :], back, out)
 
-            def one_group(out, g):  # out: the packed (records, accumulators) of all samples; g: the group
-                def run(out):
-                    first = g * group
-                    idx = jnp.sum(rank[None, :] < first + jnp.arange(group)[:, None], axis=1)  # lanes of the group
-                    s_k, zp0_k = constants.take(idx)
-                    r_k, acc_k, y1_k = inputs.take(idx)
-                    new = _Lanes.pack(step_and_fold(s_k, None, r_k, acc_k, zp0_k, n, y1_k))
-                    back = jnp.take(new, jnp.clip(rank - first, 0, group - 1), axis=0, mode="clip")
-                    mine = loud & (rank >= first) & (rank < first + group)  # gathers and selects, no scatter
-                    return jnp.where(mine[:, None], back, out)
+            # as many groups as there are loud samples (most steps of a drop have none)
+            _, out = jax.lax.while_loop(lambda c: c[0] * group < count, one_group, (jnp.int32(0), new))
+            return out, None
 
-                return jax.lax.cond(g * group < count, run, lambda out: out, out), None
-
-            out, _ = jax.lax.scan(one_group, quiet_out.packed, jnp.arange(-(-width // group)))
-            return quiet_out.unpack(out), None
-
-        if sparse:
-            constants = _Lanes((system, zp0))  # packed once per drop, outside the time loop
         r0 = _initial(system, zp0, zpl0, branch0)
-        (last, acc), _ = jax.lax.scan(body, (r0, init(shifted(r0, zp0))), jnp.arange(options.n_steps))
+        c0 = (r0, init(shifted(r0, zp0)))
+        if not sparse:
+            (last, acc), _ = jax.lax.scan(body, c0, jnp.arange(options.n_steps))
+            return dict(zip(RECORD, last)), acc
+        constants = _Lanes((system, zp0))  # packed once per drop, outside the time loop
+        lanes = _Lanes(c0)
+        packed, _ = jax.lax.scan(body, lanes.packed, jnp.arange(options.n_steps))
+        last, acc = lanes.unpack(packed)
         return dict(zip(RECORD, last)), acc
 
     tables = jax.vmap(lambda s: propagators(s, options, looped=True))(system) if batched else None
