@@ -58,8 +58,9 @@ def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True
     Derivatives: forward mode (``jax.jvp``, ``jacfwd``), which the Monte Carlo elasticities use (tested
     against finite differences). Reverse mode (``jax.grad``) through the sparse scan raises JAX's error for
     a ``while_loop`` (the loop over the groups of loud samples); for gradients use :func:`run_reduced`
-    (under ``vmap`` for many samples), or ``sparse=False``. Under ``vmap`` it still works but loses the
-    short path: batch the leaves instead.
+    (under ``vmap`` for many samples); ``sparse=False`` works too but compiles slowly (98 s for two
+    samples of a 20 ms record here). Under ``vmap`` it still works but loses the short path: batch the
+    leaves instead.
 
     ``sparse=False``: every step runs the event code for all samples (what suits a GPU); the propagators are
     still computed batched (:func:`lfwd_jax.solver.expm_fixed` with ``looped``).
