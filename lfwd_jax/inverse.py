@@ -9,7 +9,9 @@ propagated exactly over tau in the contact-loading mode, then stepped with dt = 
 sample, dt <= ``dt_max``) by the same scan as every simulation (:func:`lfwd_jax.solver.simulate_shifted`).
 So the simulated channel falls exactly on the record's samples, and it is differentiable in t_imp. The
 sensor adds a constant offset, fitted too, and, where the record or the user says so, the device's
-band-limiting filter (:mod:`lfwd_jax.sensor`) is applied to the simulated signal before comparison.
+band-limiting filter (:mod:`lfwd_jax.sensor`) is applied to the simulated signal before comparison; the
+filter's free responses are then fitted along (linear coefficients: the state the device's filter had at
+the segment's start, which holds a sensor offset that went through the filter, a decaying transient).
 Several drops of one record can be fitted jointly: shared soil parameters, one impact time and offset per
 drop. The linear saw-tooth model is translation invariant, so a drop that starts from the plastic state
 the previous one left behaves as one from rest shifted by the permanent set, which the per-drop offset
@@ -43,7 +45,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
-from functools import partial
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -221,15 +223,39 @@ class Spec:
         return 0 if self.driven else self.drops
 
     @property
+    def n_free(self) -> int:
+        """Free responses of the modelled filter per drop (its internal states: ``band_order`` per corner)."""
+        return 0 if self.band is None else 2 * self.band_order
+
+    @property
     def n_u(self) -> int:
-        return self.n_theta + self.n_time + self.drops
+        return self.n_theta + self.n_time + self.drops * (1 + self.n_free)
 
     def scale(self):
-        """Step scale of the unknowns for the xtol test: 1 for parameters and offsets, T for impact times."""
-        return jnp.concatenate([jnp.ones(self.n_theta), jnp.full(self.n_time, self.T), jnp.ones(self.drops)])
+        """Step scale of the unknowns for the xtol test: 1 for parameters, offsets and the filter's start
+        state, T for impact times."""
+        return jnp.concatenate([jnp.ones(self.n_theta), jnp.full(self.n_time, self.T),
+                                jnp.ones(self.drops * (1 + self.n_free))])
+
+    def free_basis(self) -> np.ndarray:
+        """(n_free, n): the modelled filter's free responses from each drop segment's first sample
+        (:func:`lfwd_jax.sensor.free_responses`), each scaled to a largest value of 1. Their coefficients
+        are fitted with the offset: the filter's state at the segment's start, which holds a sensor offset
+        that went through the filter and whatever came before the segment."""
+        return _free_basis(self.T, self.band, self.band_order, self.n)
 
     def options(self) -> Options:
         return Options(dt=self.T / self.q, duration=(self.sim_len - 1) * self.T)
+
+
+@lru_cache(maxsize=32)
+def _free_basis(T, band, order, n):
+    if band is None:
+        return np.zeros((0, n))
+    from .sensor import BandLimit, free_responses
+
+    B = free_responses(1.0 / T, BandLimit(low_hz=band[0], high_hz=band[1], order=order), n)
+    return B / np.maximum(np.max(np.abs(B), axis=1, keepdims=True), 1e-300)
 
 
 def _models(spec: Spec, theta, soil, device):
@@ -316,15 +342,20 @@ def _band(spec: Spec, pred):
 
 
 def _split_u(spec: Spec, u):
-    P, D, Dt = spec.n_theta, spec.drops, spec.n_time
-    return u[:P], u[P:P + Dt], u[P + Dt:P + Dt + D]
+    """(parameters, impact times, offsets (D,), the filter's start states (D, n_free)) of u."""
+    P, D, Dt, K = spec.n_theta, spec.drops, spec.n_time, spec.n_free
+    a = P + Dt + D
+    return u[:P], u[P:P + Dt], u[P + Dt:a], u[a:a + D * K].reshape(D, K)
 
 
 def _residual_parts(spec: Spec, u, obs, soil, device):
-    """The masked residual (model - data) over all drops and the samples' square-root weights, flattened."""
-    theta, t_imp, off = _split_u(spec, u)
+    """The masked residual (model - data) over all drops and the samples' square-root weights, flattened.
+    The model is the simulated channel (through the filter, if modelled) plus the offset and, with a
+    filter, the free response of its state at the segment's start (:meth:`Spec.free_basis`)."""
+    theta, t_imp, off, free = _split_u(spec, u)
     pred, sw = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
-    return jnp.where(obs["mask"], pred + off[:, None] - obs["data"], 0.0).ravel(), sw.ravel()
+    model = pred + off[:, None] + free @ jnp.asarray(spec.free_basis())
+    return jnp.where(obs["mask"], model - obs["data"], 0.0).ravel(), sw.ravel()
 
 
 def _residual(spec: Spec, u, obs, soil, device):
@@ -335,7 +366,8 @@ def _residual(spec: Spec, u, obs, soil, device):
 
 
 def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
-    """r (m,) and J (m, n_u): forward mode over the parameters and impact times; the offset columns are exact.
+    """r (m,) and J (m, n_u): forward mode over the parameters and impact times; the columns of the offsets
+    and the filter's start states are exact (the model is linear in them).
 
     This is ``jax.jacfwd`` with the primal batched along with the tangents (each of the P + D tangent lanes
     recomputes the primal): every operation of the step then has the same batched shape and XLA fuses the
@@ -343,25 +375,33 @@ def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
     the same numbers but costs more: measured with benchmarks/fit.py (200 records) 46 ms per record and a 39 s
     first call, against 23-27 ms and 22 s this way.
     """
-    D = spec.drops
+    D, n = spec.drops, spec.n
     k = spec.n_theta + spec.n_time
 
-    def f(v):
-        return _residual(spec, jnp.concatenate([v, u[k:]]), obs, soil, device)
+    def f(v):  # the weighted residual, and the weights (their tangents are not used)
+        r_plain, sw = _residual_parts(spec, jnp.concatenate([v, u[k:]]), obs, soil, device)
+        return jnp.concatenate([sw * r_plain, sw])
 
     lanes = jnp.broadcast_to(u[:k], (k, k))
-    r_lanes, J_lanes = jax.vmap(lambda v, e: jax.jvp(f, (v,), (e,)))(lanes, jnp.eye(k, dtype=u.dtype))
-    r, J1 = r_lanes[0], J_lanes.T
-    ones = (obs["mask"][:, :, None] * jnp.eye(D)[:, None, :]).reshape(-1, D).astype(r.dtype)
-    return r, jnp.concatenate([J1, ones], axis=1)
+    out_lanes, J_lanes = jax.vmap(lambda v, e: jax.jvp(f, (v,), (e,)))(lanes, jnp.eye(k, dtype=u.dtype))
+    m = D * n
+    r, sw, J1 = out_lanes[0, :m], out_lanes[0, m:], J_lanes[:, :m].T
+    # d r / d (offset, start state) of drop d: the weighted, masked basis functions on that drop's rows
+    basis = jnp.concatenate([jnp.ones((1, n)), jnp.asarray(spec.free_basis())])  # (1 + n_free, n)
+    own = (obs["mask"] * sw.reshape(D, n)).astype(r.dtype)[:, :, None, None] * jnp.eye(D)[:, None, :, None]
+    cols = own * basis.T[None, :, None, :]  # (D, n, D, 1 + n_free)
+    linear = jnp.concatenate([cols[..., 0].reshape(m, D), cols[..., 1:].reshape(m, D * spec.n_free)], axis=1)
+    return r, jnp.concatenate([J1, linear], axis=1)
 
 
 #: Impact times are kept this fraction of a sample inside their sample interval once it is fixed, so that the
 #: first simulated sample k0 = floor(t / T) + 1 is unambiguous (tau = k0 T - t in [EDGE T, (1 - EDGE) T]).
 EDGE = 1e-7
 
-#: A converged impact time this close to an edge of its sample interval [samples] is tried across that edge.
-TRIAL_ZONE = 0.25
+#: A converged impact time this close to an edge of its sample interval [samples] is tried across that edge:
+#: 0.5, every one (at 0.25, chains on band-limited records that ended 0.3 samples inside the wrong interval
+#: kept moduli 4-13 % off; docs/fit.md).
+TRIAL_ZONE = 0.5
 
 
 def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
@@ -606,19 +646,25 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     """The whole fit of one record (jit; vmap over records for batches). See the module docstring."""
     D = spec.drops
 
+    basis = jnp.concatenate([jnp.ones((1, spec.n)), jnp.asarray(spec.free_basis())])  # offset, filter state
+
     def profiled_cost(theta, t_imp=t_imp0):
         pred, sw = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
         data, mask = obs["data"], obs["mask"]
         w = mask.astype(pred.dtype) * sw
-        off = jnp.sum(w * w * (data - pred), axis=1) / jnp.maximum(jnp.sum(w * w, axis=1), 1e-300)
-        r = w * (pred + off[:, None] - data)
+        # the linear unknowns of each drop (offset, the filter's start state) by weighted least squares
+        A = basis[None, :, :] * w[:, None, :]  # (D, 1 + n_free, n)
+        G = A @ jnp.swapaxes(A, 1, 2)
+        G = G + 1e-12 * jnp.eye(basis.shape[0]) * jnp.maximum(jnp.trace(G, axis1=1, axis2=2), 1e-300)[:, None, None]
+        lin = jnp.linalg.solve(G, (A @ (w * (data - pred))[:, :, None]))[..., 0]  # (D, 1 + n_free)
+        r = w * (pred + lin @ basis - data)
         c = 0.5 * jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(c), c, jnp.inf), off
+        return jnp.where(jnp.isfinite(c), c, jnp.inf), jnp.concatenate([lin[:, 0], lin[:, 1:].ravel()])
 
-    costs, offs = jax.vmap(profiled_cost)(theta_starts)
+    costs, lins = jax.vmap(profiled_cost)(theta_starts)
     order = jnp.argsort(costs)[: spec.refine]
     times = jnp.broadcast_to(t_imp0, (spec.refine, D))[:, : spec.n_time]
-    u_starts = jnp.concatenate([theta_starts[order], times, offs[order]], axis=1)
+    u_starts = jnp.concatenate([theta_starts[order], times, lins[order]], axis=1)
     u_starts = jnp.clip(u_starts, lo, hi)
     if spec.first_order is not None and spec.first_order_steps > 0:
         u_starts = jax.vmap(lambda u: _first_order(spec, u, obs, soil, device, lo, hi))(u_starts)
@@ -662,15 +708,24 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
 # starting values from a record
 
 
-def _onset(x, fs: float, level: float = 0.1):
-    """(baseline, index of the first sample beyond ``level`` x peak, peak index) of a drop segment."""
+def _onset(x, fs: float, level: float = 0.1, noise_sd: float = 6.0):
+    """(baseline, index of the first sample beyond the threshold, peak index) of a drop segment.
+
+    Threshold: ``level`` x the peak deviation from the baseline (the median of the first 2 ms). Where those
+    first 2 ms are quiet (all within that threshold: a pre-trigger, not a record that starts inside the
+    pulse), at least ``noise_sd`` x their noise sd (from the median absolute deviation), so that a noise
+    sample in a long pre-trigger is not taken for the impact (at 10 % of the peak a noise sd of 3 % of it
+    triggers within a few hundred samples)."""
     x = np.asarray(x, float)
     n_base = max(3, min(len(x) // 10, int(0.002 * fs)))
     base = np.median(x[:n_base])
     dev = np.abs(x - base)
     k_peak = int(np.argmax(dev))
-    above = np.flatnonzero(dev >= level * dev[k_peak])
-    return base, int(above[0]), k_peak
+    threshold = level * dev[k_peak]
+    if np.all(dev[:n_base] < threshold):
+        sd = 1.4826 * np.median(dev[:n_base])
+        threshold = min(max(threshold, noise_sd * sd), dev[k_peak])
+    return base, int(np.flatnonzero(dev >= threshold)[0]), k_peak
 
 
 def _record_start_soil(soil, device, x, fs, series):
@@ -1050,8 +1105,9 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     theta0 = np.array([p.encode(getattr(soil if p.section == "soil" else device, p.name)) for p in params])
     design = _design(params, theta0, starts)
     Dt = spec.n_time
-    lo = np.concatenate([[p.encode(p.low) for p in params], np.zeros(Dt), np.full(D, -np.inf)])
-    hi = np.concatenate([[p.encode(p.high) for p in params], np.full(Dt, (n - 20) * T), np.full(D, np.inf)])
+    L = D * (1 + spec.n_free)  # offsets and the filter's start states: unbounded
+    lo = np.concatenate([[p.encode(p.low) for p in params], np.zeros(Dt), np.full(L, -np.inf)])
+    hi = np.concatenate([[p.encode(p.high) for p in params], np.full(Dt, (n - 20) * T), np.full(L, np.inf)])
     return Prepared(rec, channel, spec, data, mask, design, np.asarray(t_imp0), t_start, lo, hi, soil, device, band,
                     (float(ftol), float(xtol), float(gtol), float(max_iter)), force)
 

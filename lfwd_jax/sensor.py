@@ -190,6 +190,39 @@ def _sosfilt(sections, x, axis: int):
     return jnp.moveaxis(y, 0, axis)
 
 
+def free_responses(fs: float, band: BandLimit, n: int) -> np.ndarray:
+    """The filter's free responses: the output of :func:`band_limit`'s cascade over n samples with zero input,
+    started from each unit internal state, as a (K, n) numpy array (K = 2 per second-order section and 1 per
+    first-order one: ``band.order`` per corner; K = 0 without a filter).
+
+    What a filter that ran before a record segment leaves in it is a combination of these: the output from
+    the segment's first sample on is the filter from rest applied to the segment plus the free response of
+    the state it had there. That covers a sensor offset that passed through the filter (a constant input
+    from any earlier start: its step response has a numerator of lower degree than the cascade's
+    denominator, so it lies in their span) and the tail of what came before. ``fs`` [Hz] and the corners
+    must be concrete. Computed once in numpy (float64), up to where every response has decayed below
+    1e-16 of its start; zero after that.
+    """
+    with jax.ensure_compile_time_eval():  # concrete numbers even when called while a fit is traced
+        sections = [tuple(float(c) for c in sec) for sec in band_sections(float(fs), band)]
+    states = [(i, j) for i, (_, _, b2, _, a2) in enumerate(sections) for j in range(2 if (b2 != 0 or a2 != 0) else 1)]
+    K = len(states)
+    out = np.zeros((K, n))
+    w = np.zeros((len(sections), 2, K))  # the states of every section, for each of the K starts
+    for k, (i, j) in enumerate(states):
+        w[i, j, k] = 1.0
+    for t in range(n):
+        u = np.zeros(K)
+        for i, (b0, b1, b2, a1, a2) in enumerate(sections):
+            y = b0 * u + w[i, 0]
+            w[i, 0], w[i, 1] = b1 * u - a1 * y + w[i, 1], b2 * u - a2 * y
+            u = y
+        out[:, t] = u
+        if t % 256 == 255 and np.max(np.abs(w)) < 1e-16:
+            break
+    return out
+
+
 @partial(jax.jit, static_argnames=("fs", "axis", "part"))
 def band_limit(x, fs: float, band: BandLimit = BandLimit(), axis: int = -1, part: str = "both"):
     """Band-limit a sampled signal ``x`` (any unit) at sampling rate ``fs`` [Hz, Python float] along ``axis``.

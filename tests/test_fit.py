@@ -351,3 +351,53 @@ def test_load_driven_mode_recovers_the_soil():
         assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
     with pytest.raises(lf.ParameterError, match="--channel"):
         lf.fit(rec, soil=START, driven=True, channel="buffer_force_N")
+
+
+def _through_the_filter(truth, impact, offset_frac, seed, duration=0.07, fs=5_000.0):
+    """A reference record that went through the device's 8-100 Hz chain (scipy's sections) from its first
+    sample, with a sensor offset (a fraction of the peak) added before the filter and 1 % noise after it."""
+    from scipy.signal import butter, sosfilt
+
+    clean = reference_record(truth, fs=fs, impact_time=impact, noise=0.0, offset=0.0, duration=duration, name="chain")
+    x = clean.channels["plate_acceleration_m_s2"]
+    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
+    y = sosfilt(sos, x + offset_frac * np.max(np.abs(x)))
+    y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(seed).standard_normal(len(y))
+    return lf.Record(clean.time, {"plate_acceleration_m_s2": y}, name=f"chain{seed}", metadata={"band_limit_hz": "8, 100"})
+
+
+def test_offset_through_the_filter_and_a_long_pre_trigger():
+    """Through a high-pass an offset is no constant: from the filter's start it decays over tens of ms (the
+    fit adds the filter's free responses, the state it had at the segment's start, to the offset). One
+    record with offsets of 0 and +-2 % of the peak before the filter must give the same soil (the old
+    model, an offset after the filter, moved E_dyn_l by 3.9 %). Records with a 30 ms pre-trigger: a chain
+    that ends 0.39 samples inside the sample interval next to the impact's is tried across the edge (before:
+    the stiff soil's E_dyn_u 10-11 % and K_p 26-27 % off, intervals excluding the truth)."""
+    truth = SOILS["medium"]
+    recs = [_through_the_filter(truth, 3.25e-3, off, seed=43) for off in (0.0, 0.02, -0.02)]
+    long_pre = [(truth, 33.59e-3 + 0.07e-3 * k, 0.01, 50 + k) for k in range(2)]
+    long_pre += [(SOILS["stiff"], 33.59e-3, 0.0, 113), (SOILS["stiff"], 33.59e-3, 0.0, 114)]
+    recs += [_through_the_filter(s, t, o, seed=sd, duration=0.1) for s, t, o, sd in long_pre]
+    batch = lf.fit_many(recs, soil=START, progress=False, chunk=len(recs))
+    res = batch.results
+    assert all(r is not None and r.converged for r in res), [r and r.message for r in res]
+    for k in TOL:
+        same = [r.parameters[k] for r in res[:3]]
+        assert max(same) / min(same) - 1 < 2e-3, (k, same)  # the offset does not move the estimate
+    for r, (s, t, _, _) in zip(res, [(truth, 3.25e-3, 0, 0)] * 3 + long_pre):
+        assert abs(r.impact_time_s[0] - t) < 0.25 / 5_000.0, (r.record, r.impact_time_s)
+        for k in TOL:
+            v = getattr(s, k)
+            assert abs(r.parameters[k] / v - 1) < {"E_dyn_l": 0.02, "E_dyn_u": 0.03, "K_p": 0.08}[k], (r.record, k)
+            assert r.ci95[k][0] <= v <= r.ci95[k][1], (r.record, k, r.ci95[k])
+
+
+def test_onset_is_not_taken_from_a_noise_sample_of_a_long_pre_trigger():
+    """inverse._onset on 400 samples of noise (sd 4 % of the peak) before a half-sine pulse: a noise
+    sample beyond 10 % of the peak (2.5 sd) comes long before the pulse; the onset must be the pulse's."""
+    rng = np.random.default_rng(5)
+    x = 0.04 * rng.standard_normal(600)
+    x[400:440] += np.sin(np.pi * np.arange(40) / 40)
+    assert np.any(np.abs(x[:400]) > 0.1)  # the plain 10 % threshold would fire in the pre-trigger
+    _, k1, k_peak = inverse._onset(x, fs=10_000.0)
+    assert 400 <= k1 <= 405 and 415 <= k_peak <= 425

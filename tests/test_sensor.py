@@ -181,3 +181,25 @@ def test_offset_does_not_drift():
     twice = np.asarray(lf.displayed_settlement(acc, fs, band))
     assert np.max(np.abs(twice)) < 0.3 * a0 / w**2 and abs(twice[-1]) < 1e-9 * a0 / w**2
     assert plain[-1] > 1e4 * a0 / w**2
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+def test_free_responses_span_what_the_filter_carries_into_a_segment(order):
+    """sensor.free_responses (the fit's filter-state basis) against scipy: every free response of scipy's
+    cascade (sosfilt from a unit initial state, zero input) and an offset that entered the filter 137
+    samples before the segment lie in their span, which has dimension 2 x order (the states a filter
+    reaches: a first-order section's second state is always 0)."""
+    fs, n = 5_000.0, 600
+    band = sensor.BandLimit(8.0, 100.0, order)
+    B = sensor.free_responses(fs, band, n)
+    assert B.shape == (2 * order, n) and np.linalg.matrix_rank(B) == 2 * order
+    sos = scipy_sos(fs, band)
+    targets = [ss.sosfilt(sos, np.ones(137 + n))[137:], ss.sosfilt(sos, np.ones(n))]
+    for i in range(sos.shape[0]):
+        for j in range(2 if (sos[i, 2] != 0 or sos[i, 5] != 0) else 1):  # a first-order section's w2 stays 0
+            zi = np.zeros((sos.shape[0], 2))
+            zi[i, j] = 1.0
+            targets.append(ss.sosfilt(sos, np.zeros(n), zi=zi)[0])
+    for y in targets:
+        c, *_ = np.linalg.lstsq(B.T, y, rcond=None)
+        assert np.max(np.abs(B.T @ c - y)) <= 1e-10 * max(np.max(np.abs(y)), 1e-300) + 1e-300
