@@ -793,11 +793,6 @@ def simulate_system(system: System, options: Options, keep: tuple = SERIES):
     return _drops(system, options, one_drop)
 
 
-def _cast_like(tree, like):
-    """tree with the dtypes of ``like`` (the accumulators keep their types from step to step)."""
-    return jax.tree.map(lambda x, y: jnp.asarray(x, jnp.result_type(y)), tree, like)
-
-
 class _Lanes:
     """The (B,) leaves of a pytree (bool leaves too) packed into one (leaves, B) float64 array, so that the
     lanes of all of them are gathered at once: ``_Lanes(tree).take(idx)`` is ``tree`` restricted to the
@@ -873,7 +868,7 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
             rq, ok = _quiet_step(system, options, split, r)
             rq_shifted = shifted(rq, zp0)
             ok = ok & is_quiet(acc, shifted(r, zp0), rq_shifted)
-            new = _Lanes.pack((rq, _cast_like(quiet_update(acc, rq_shifted), acc)))
+            new = _Lanes.pack((rq, quiet_update(acc, rq_shifted)))
             # the samples with a switch or a peak in the step take the full step, gathered EVENT_GROUP at a
             # time: every sample's result comes from the same program whatever its neighbours
             width = ok.shape[0]
