@@ -225,7 +225,7 @@ class Spec:
     @property
     def n_free(self) -> int:
         """Free responses of the modelled filter per drop (its internal states: ``band_order`` per corner)."""
-        return 0 if self.band is None else 2 * self.band_order
+        return self.free_basis().shape[0]
 
     @property
     def n_u(self) -> int:
@@ -243,6 +243,11 @@ class Spec:
         are fitted with the offset: the filter's state at the segment's start, which holds a sensor offset
         that went through the filter and whatever came before the segment."""
         return _free_basis(self.T, self.band, self.band_order, self.n)
+
+    def linear_basis(self) -> np.ndarray:
+        """(1 + n_free, n): the functions the model is linear in, per drop: the offset's constant, then
+        :meth:`free_basis`."""
+        return np.concatenate([np.ones((1, self.n)), self.free_basis()])
 
     def options(self) -> Options:
         return Options(dt=self.T / self.q, duration=(self.sim_len - 1) * self.T)
@@ -354,7 +359,7 @@ def _residual_parts(spec: Spec, u, obs, soil, device):
     filter, the free response of its state at the segment's start (:meth:`Spec.free_basis`)."""
     theta, t_imp, off, free = _split_u(spec, u)
     pred, sw = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
-    model = pred + off[:, None] + free @ jnp.asarray(spec.free_basis())
+    model = pred + jnp.concatenate([off[:, None], free], axis=1) @ jnp.asarray(spec.linear_basis())
     return jnp.where(obs["mask"], model - obs["data"], 0.0).ravel(), sw.ravel()
 
 
@@ -387,7 +392,7 @@ def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
     m = D * n
     r, sw, J1 = out_lanes[0, :m], out_lanes[0, m:], J_lanes[:, :m].T
     # d r / d (offset, start state) of drop d: the weighted, masked basis functions on that drop's rows
-    basis = jnp.concatenate([jnp.ones((1, n)), jnp.asarray(spec.free_basis())])  # (1 + n_free, n)
+    basis = jnp.asarray(spec.linear_basis())
     own = (obs["mask"] * sw.reshape(D, n)).astype(r.dtype)[:, :, None, None] * jnp.eye(D)[:, None, :, None]
     cols = own * basis.T[None, :, None, :]  # (D, n, D, 1 + n_free)
     linear = jnp.concatenate([cols[..., 0].reshape(m, D), cols[..., 1:].reshape(m, D * spec.n_free)], axis=1)
@@ -646,7 +651,7 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     """The whole fit of one record (jit; vmap over records for batches). See the module docstring."""
     D = spec.drops
 
-    basis = jnp.concatenate([jnp.ones((1, spec.n)), jnp.asarray(spec.free_basis())])  # offset, filter state
+    basis = jnp.asarray(spec.linear_basis())  # the offset and the filter's start state
 
     def profiled_cost(theta, t_imp=t_imp0):
         pred, sw = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
