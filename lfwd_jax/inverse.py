@@ -720,9 +720,16 @@ def _onset(x, fs: float, level: float = 0.1, noise_sd: float = 6.0):
     first 2 ms are quiet (all within that threshold: a pre-trigger, not a record that starts inside the
     pulse), at least ``noise_sd`` x their noise sd (from the median absolute deviation), so that a noise
     sample in a long pre-trigger is not taken for the impact (at 10 % of the peak a noise sd of 3 % of it
-    triggers within a few hundred samples)."""
+    triggers within a few hundred samples).
+
+    A pre-trigger shorter than 2 ms (40 samples at 20 kHz hold only 2 ms) would put the pulse into that
+    median: the baseline window ends where the signal first leaves the level of its first few samples."""
     x = np.asarray(x, float)
     n_base = max(3, min(len(x) // 10, int(0.002 * fs)))
+    head = np.abs(x - np.median(x[: min(n_base, 5)]))
+    leave = int(np.flatnonzero(head >= level * head.max())[0]) if head.max() > 0 else n_base
+    if leave >= 3:  # a pre-trigger (not a record that starts inside the pulse): the baseline from before the pulse
+        n_base = min(n_base, leave)
     base = np.median(x[:n_base])
     dev = np.abs(x - base)
     k_peak = int(np.argmax(dev))

@@ -401,3 +401,21 @@ def test_onset_is_not_taken_from_a_noise_sample_of_a_long_pre_trigger():
     assert np.any(np.abs(x[:400]) > 0.1)  # the plain 10 % threshold would fire in the pre-trigger
     _, k1, k_peak = inverse._onset(x, fs=10_000.0)
     assert 400 <= k1 <= 405 and 415 <= k_peak <= 425
+
+
+def test_short_pre_trigger_at_a_high_rate():
+    """A pre-trigger shorter than the 2 ms baseline window (here 0.85 ms at 25 kHz, precompressed buffer:
+    the acceleration jumps at impact). The median of the first 2 ms then fell inside the pulse, every
+    pre-trigger sample counted as the onset, and the fit converged (code 'ftol') 20 samples early with
+    K_p at its upper bound and the moduli 37-44 % low. The baseline must come from before the pulse."""
+    truth = SOILS["medium"]
+    device = lf.Device(buffer_precompression=0.003)
+    fs, t_true = 25_000.0, 21.2 / 25_000.0
+    rec = reference_record(truth, fs=fs, impact_time=t_true, seed=4001, device=device, name="short")
+    _, k1, _ = inverse._onset(rec.channels["plate_acceleration_m_s2"], fs)
+    assert k1 == 22  # the first sample after the impact
+    res = lf.fit(rec, soil=START, device=device)
+    assert res.converged
+    for k, tol in TOL.items():
+        assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
+    assert abs(res.impact_time_s[0] - t_true) < 0.1 / fs
