@@ -720,6 +720,17 @@ def _scan_from(s: System, options: Options, split, r0, keep):
     return dict(zip(RECORD, last)), series
 
 
+def _like(tree, anchor):
+    """``tree`` with every leaf batched (under ``vmap``) and carrying a tangent (under ``jvp``) wherever
+    ``anchor`` does; the values are unchanged (a select with a constant true predicate).
+
+    The batching and forward-mode rules of ``lax.scan`` find the carry's batched and nonzero-tangent leaves
+    by a fixpoint, tracing the whole step again each time a step's output promotes a leaf that its input
+    lacked (the contact flag, the branch, ... start as constants). A carry that starts uniform needs one
+    trace: the fit's first trace of its simulations took 14-16 s, mostly in these repeats."""
+    return jax.tree.map(lambda x: jnp.where(True, x, anchor), tree)
+
+
 def simulate_shifted(system: System, options: Options, tau, keep: tuple = ("ap",)):
     """One drop sampled at t = tau + j dt after its first impact, j = 0 .. n_steps (for fitting records).
 
@@ -735,7 +746,7 @@ def simulate_shifted(system: System, options: Options, tau, keep: tuple = ("ap",
     phi = expm_fixed(mode_matrix(system, 1.0, 0.0), tau, options.squarings)
     y = tuple(sum(phi[i, j] * y0[j] for j in range(N_AUG)) for i in range(N_STATE)) + tuple(y0[N_STATE:])
     r0 = _record(system, y, 1.0 + zero, zero, y[0] - y[2], zero, jnp.nan + zero, -1e6 + zero, zero, 1.0 + zero)
-    _, series = _scan_from(system, options, split, r0, keep)
+    _, series = _scan_from(system, options, split, _like(r0, y[2]), keep)
     return series
 
 
