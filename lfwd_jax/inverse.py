@@ -334,6 +334,8 @@ def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan, force=None):
         pred = jnp.where(j >= 0, sim[jnp.clip(j, 0, spec.sim_len - 1)], 0.0)
         return _band(spec, pred), _stop_weight(out["t_sep"][-1], system.z0pre, spec.n, k0, T)
 
+    if t_imp.shape[0] == 1:  # one drop: no vmap level (each batches the whole scan again when traced, ~0.3 s)
+        return jax.tree.map(lambda x: x[None], one(t_imp[0]))
     return jax.vmap(one)(t_imp)
 
 
@@ -482,27 +484,29 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         free = free_of(u, J.T @ r, lo_b, hi_b)
         delta, g, H, dH = gauss_newton(J, r, free, st["lam"])
         u_lm = jnp.clip(u + delta, lo_b, hi_b)
-        pending = st["pending"]
-        u_eval = jnp.where(pending, st["u_next"], u_lm)
+        pending, fresh = st["pending"], st["fresh"]
+        jump = pending | fresh  # evaluate u_next, not a step: a trial's start, or the chain's own start
+        u_eval = jnp.where(jump, st["u_next"], u_lm)
         cost_new, J_new, r_new = evaluate(u_eval)
+        bad_start = fresh & ~jnp.isfinite(cost_new)
         step = u_lm - u
         predicted = -(g @ step + 0.5 * step @ (H @ step))
         actual = st["cost"] - cost_new
         rho = actual / jnp.where(predicted > 0, predicted, 1e-300)
-        accept = pending | ((actual > 0) & jnp.isfinite(cost_new))
+        accept = jump | ((actual > 0) & jnp.isfinite(cost_new))
         lam_acc = st["lam"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-        lam = jnp.where(pending, 1e-3, jnp.where(accept, lam_acc, st["lam"] * st["nu"]))
+        lam = jnp.where(jump, 1e-3, jnp.where(accept, lam_acc, st["lam"] * st["nu"]))
         nu = jnp.where(accept, 2.0, st["nu"] * 2.0)
-        it = st["it"] + 1
+        it = st["it"] + jnp.where(fresh, 0, 1)  # the start's evaluation is no iteration
         small_f = accept & (actual <= ftol * cost_new)
         small_x = jnp.max(jnp.abs(step) / scale) <= xtol
         gnorm = jnp.max(jnp.where(free, jnp.abs(g) / jnp.sqrt(dH), 0.0)) / jnp.sqrt(jnp.maximum(2.0 * st["cost"], 1e-300))
         code = jnp.where(gnorm <= gtol, 3, jnp.where(small_x & (accept | (lam > 1e10)), 2, jnp.where(small_f, 1, 0)))
         code = jnp.where((code == 0) & (lam > 1e16), 5, code)
-        code = jnp.where(pending, 0, code)
+        code = jnp.where(jump, jnp.where(bad_start, 6, 0), code)  # 6: no finite cost at the start
         cur = dict(u=jnp.where(accept, u_eval, u), cost=jnp.where(accept, cost_new, st["cost"]),
                    J=jnp.where(accept, J_new, J), r=jnp.where(accept, r_new, r))
-        new = dict(st, **cur, lam=lam, nu=nu, it=it, code=code, pending=jnp.asarray(False))
+        new = dict(st, **cur, lam=lam, nu=nu, it=it, code=code, pending=jnp.asarray(False), fresh=jnp.asarray(False))
         if not Dt:
             new["code"] = jnp.where((code == 0) & (it >= max_iter), 4, code)
             return new
@@ -539,7 +543,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         cursor = jnp.where(walk, d, jnp.where(jnp.any(candidate), jnp.argmax(candidate), Dt))
         next_d = jnp.minimum(cursor, Dt - 1)
         direction = jnp.where(walk, st["direction"], nearer_side[next_d])
-        go = done_here & (cursor < Dt) & (it < max_iter)
+        go = done_here & (cursor < Dt) & (it < max_iter) & ~bad_start
         stop = done_here & ~go
         restore = done_here & st["trial"] & ~walk  # leave the failed trial: back to the best position
         for k in ("u", "cost", "J", "r"):
@@ -559,13 +563,15 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         return new
 
     def init(u0):
-        cost0, J0, r0 = evaluate(u0)
+        # the start is evaluated by the loop's first pass (``fresh``), not here: one copy of the
+        # forward-mode simulation less in the program (it is the largest part of the fit's compile)
+        m, inf = spec.drops * spec.n, jnp.asarray(jnp.inf)
+        J0, r0 = jnp.zeros((m, spec.n_u), u0.dtype), jnp.zeros(m, u0.dtype)
         zero_i, false = jnp.asarray(0), jnp.asarray(False)
-        best0 = dict(u=u0, cost=jnp.asarray(jnp.inf), J=J0, r=r0, code=jnp.where(jnp.isfinite(cost0), 4, 6))
-        return dict(u=u0, cost=cost0, J=J0, r=r0, lam=jnp.asarray(1e-3), it=zero_i,
-                    code=jnp.where(jnp.isfinite(cost0), 0, 6), nu=jnp.asarray(2.0), locked=false, trial=false,
-                    rejected_side=jnp.zeros(Dt), cursor=zero_i, direction=jnp.asarray(0.0), pending=false, u_next=u0,
-                    best=best0)
+        best0 = dict(u=u0, cost=inf, J=J0, r=r0, code=jnp.asarray(4))
+        return dict(u=u0, cost=inf, J=J0, r=r0, lam=jnp.asarray(1e-3), it=zero_i, code=zero_i, nu=jnp.asarray(2.0),
+                    locked=false, trial=false, rejected_side=jnp.zeros(Dt), cursor=zero_i, direction=jnp.asarray(0.0),
+                    pending=false, fresh=jnp.asarray(True), u_next=u0, best=best0)
 
     def predicted_minimum(st):
         """The cost at the Gauss-Newton optimum of the chain's local linear model."""
@@ -591,7 +597,7 @@ def _levenberg_marquardt(spec: Spec, u_starts, obs, soil, device, lo, hi):
     def active(st):
         conv = jnp.isin(st["code"], converged_codes)
         best = jnp.min(jnp.where(conv, st["cost"], jnp.inf))
-        first = (st["code"] == 0) & ~st["trial"] & ~jnp.isfinite(st["best"]["cost"])
+        first = (st["code"] == 0) & ~st["trial"] & ~jnp.isfinite(st["best"]["cost"]) & ~st["fresh"]
         dropped = first & (jax.vmap(predicted_minimum)(st) > best)
         return (st["code"] == 0) & ~dropped, dropped
 
