@@ -363,10 +363,11 @@ def _outside_whole_loops(i):
 
 
 #: XLA options of the Monte Carlo programs on CPU devices: XLA's LLVM IR fusion emitters instead of its
-#: newer MLIR ones (default since about JAX 0.5). Those are slower to compile the large time loop of
-#: ``run_reduced_many`` and its code is no faster; measured in docs/performance.md. The same arithmetic:
-#: the table is bit for bit the same with and without.
-CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+#: newer MLIR ones (default since about JAX 0.5), and LLVM's -O2 instead of XLA's default -O3 (backend
+#: optimization level 3). Both compile the large time loop of ``run_reduced_many`` faster, and its code is
+#: no slower; measured in docs/performance.md. The same arithmetic: the table is bit for bit the same with
+#: and without.
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 2}
 
 
 @lru_cache(maxsize=None)
