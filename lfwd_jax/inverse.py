@@ -334,8 +334,6 @@ def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan, force=None):
         pred = jnp.where(j >= 0, sim[jnp.clip(j, 0, spec.sim_len - 1)], 0.0)
         return _band(spec, pred), _stop_weight(out["t_sep"][-1], system.z0pre, spec.n, k0, T)
 
-    if t_imp.shape[0] == 1:  # one drop: no vmap level (each batches the whole scan again when traced, ~0.3 s)
-        return jax.tree.map(lambda x: x[None], one(t_imp[0]))
     return jax.vmap(one)(t_imp)
 
 
