@@ -744,6 +744,26 @@ def _onset(x, fs: float, level: float = 0.1, noise_sd: float = 6.0):
     return base, int(np.flatnonzero(dev >= threshold)[0]), k_peak
 
 
+def _quadratic_onset(x, fs: float, low: float = 0.1, high: float = 0.4) -> float:
+    """Estimated impact time [s from the segment's first sample] of a displacement record: near the impact
+    the settlement grows like (t - t_imp)^2, so sqrt(deviation) is linear in t; the line through the
+    (interpolated) crossings of ``low`` and ``high`` x the peak deviation meets 0 at the impact."""
+    base, k1, kp = _onset(x, fs, level=low)
+    dev = np.abs(np.asarray(x, float) - base)
+    peak = dev[kp]
+
+    def crossing(level):
+        k = int(np.flatnonzero(dev[: kp + 1] >= level * peak)[0])
+        if k == 0:
+            return 0.0
+        lo, hi = dev[k - 1], dev[k]
+        return (k - 1 + (level * peak - lo) / max(hi - lo, 1e-300)) / fs
+
+    t_a, t_b = crossing(low), crossing(high)
+    ra, rb = math.sqrt(low), math.sqrt(high)
+    return t_a - (t_b - t_a) * ra / (rb - ra)
+
+
 def _record_start_soil(soil, device, x, fs, series):
     """Starting moduli estimated from the record when the scenario does not give them (see fit())."""
     if series != "ap":
@@ -1110,7 +1130,10 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
         mask[d, : b - a] = True
         if driven:
             force[d, : b - a] = rec.channel(DRIVING_CHANNEL)[a:b]
-        t_imp0.append(max((k1 - 0.5) * T - 3e-4, 0.0))  # the 10 % crossing lies a few tenths of a ms after impact
+        if CHANNELS[channel] == "zp":  # a displacement rises like (t - t_imp)^2: extrapolate from two crossings
+            t_imp0.append(max(_quadratic_onset(x[a:b], fs), 0.0))
+        else:
+            t_imp0.append(max((k1 - 0.5) * T - 3e-4, 0.0))  # the 10 % crossing lies a few tenths of a ms after impact
         t_start.append(float(rec.time[a]))
     from .driven import default_substeps
 

@@ -183,6 +183,24 @@ def test_chain_started_in_the_wrong_sample_interval_walks_back():
     assert rms < 1.15 * sigma, (rms, sigma)
 
 
+def test_displacement_record_starts_at_its_impact():
+    """A displacement grows like (t - t_imp)^2 from the impact, so its 10 % crossing lies about a
+    millisecond after it: the acceleration's start (that crossing less 0.3 ms) was 5 samples late at 5 kHz,
+    and the fits converged one sample early (rms 5.5e-6 against the noise's 4.4e-6 m) with the moduli 9-16 %
+    low and K_p 19 % high, 6-7 std from the truth. The start is extrapolated from two crossings."""
+    truth = lf.SawToothNearField(E_dyn_l=1.068e8, E_dyn_u=3.142e8, K_p=5.241e7)
+    fs, t_true = 5_000.0, 44 / 5_000.0
+    chan = "plate_displacement_m"
+    rec = reference_record(truth, fs=fs, impact_time=t_true, seed=13006, channels=(chan,), name="disp")
+    p = inverse.prepare(rec, soil=START, channel=chan)
+    assert abs(p.t_start[0] + p.t_imp0[0] - t_true) < 1.0 / fs
+    res = lf.fit(rec, soil=START, channel=chan)
+    assert res.converged
+    for k in TOL:
+        assert abs(res.parameters[k] - getattr(truth, k)) < 3 * res.std[k], k
+    assert abs(res.impact_time_s[0] - t_true) < 0.2 / fs
+
+
 def test_several_drops_by_index_and_jointly():
     truth = SOILS["soft"]
     rec = reference_record(truth, fs=5_000, impact_time=2.4e-3, drops=3, spacing=0.25, seed=5, name="three")
