@@ -711,6 +711,9 @@ def _scan_from(s: System, options: Options, split, r0, keep):
     otherwise recompute the step once for the carry and once more for the output.
     """
     idx = [RECORD.index(k) for k in keep]
+    # every leaf of the carry as batched / tangent-carrying as the plate (the device's values) and a
+    # propagator entry (the soil's) together, so that vmap and jvp trace the step once
+    r0 = _like(r0, jnp.where(True, r0[RECORD.index("zp")], next(iter(split.values()))[0]))
 
     def body(r, n):
         return _step(s, options, split, r, n), tuple(r[i] for i in idx)
@@ -727,7 +730,8 @@ def _like(tree, anchor):
     The batching and forward-mode rules of ``lax.scan`` find the carry's batched and nonzero-tangent leaves
     by a fixpoint, tracing the whole step again each time a step's output promotes a leaf that its input
     lacked (the contact flag, the branch, ... start as constants). A carry that starts uniform needs one
-    trace: the fit's first trace of its simulations took 14-16 s, mostly in these repeats."""
+    trace: the fit's first trace of its simulations took 14-16 s, mostly in these repeats (6 s now), and a
+    ``jacfwd`` of a plain run 2.5 s (1.2 s)."""
     return jax.tree.map(lambda x: jnp.where(True, x, anchor), tree)
 
 
@@ -746,7 +750,7 @@ def simulate_shifted(system: System, options: Options, tau, keep: tuple = ("ap",
     phi = expm_fixed(mode_matrix(system, 1.0, 0.0), tau, options.squarings)
     y = tuple(sum(phi[i, j] * y0[j] for j in range(N_AUG)) for i in range(N_STATE)) + tuple(y0[N_STATE:])
     r0 = _record(system, y, 1.0 + zero, zero, y[0] - y[2], zero, jnp.nan + zero, -1e6 + zero, zero, 1.0 + zero)
-    _, series = _scan_from(system, options, split, _like(r0, y[2]), keep)
+    _, series = _scan_from(system, options, split, r0, keep)
     return series
 
 
