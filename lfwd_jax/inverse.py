@@ -423,12 +423,18 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     interval across its nearer edge if it lies within ``TRIAL_ZONE`` of it and a rejected step has not just
     found that interval worse (walking on while that lowers the cost and the time sits at the far edge); a
     trial whose Gauss-Newton prediction cannot beat the best cost is dropped after one evaluation.
+    Velocity and displacement records have no such jump (v has a kink at the impact, z not even that): their
+    impact times are never confined, and not tried across edges. Confined, a chain started 3 samples early
+    on a velocity record stopped at the edge of a wrong interval with the moduli 4-7 std off.
     """
     m_valid = jnp.sum(obs["mask"])
     scale = spec.scale()
     P, Dt, T = spec.n_theta, spec.n_time, spec.T
     ftol, xtol, gtol, max_iter = obs["tol"][0], obs["tol"][1], obs["tol"][2], obs["tol"][3]
     t_sl = slice(P, P + Dt)
+    # velocity and displacement have no jump at the impact (the acceleration's jump makes a kink in v and
+    # nothing in z): their cost is continuous in the impact times, which stay free (no intervals, no trials)
+    continuous = jnp.isin(obs["chan"], jnp.asarray([SIM_SERIES.index("vp"), SIM_SERIES.index("zp")]))
 
     def evaluate(u):
         r, J = _residual_and_jacobian(spec, u, obs, soil, device)
@@ -510,7 +516,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
             return new
         # a rejected step that crossed a sample time: confine the impact times to their intervals from now on
         crossed = jnp.any(interval(u_lm) != interval(u))
-        new["locked"] = st["locked"] | (~accept & crossed) | pending
+        new["locked"] = (st["locked"] | (~accept & crossed) | pending) & ~continuous
         # remember, per drop, the edge such a rejected step crossed: the interval beyond it was just found worse
         side = jnp.sign(interval(u_lm) - interval(u))
         new["rejected_side"] = jnp.where(~accept & ~st["locked"] & (side != 0), side, st["rejected_side"])
@@ -537,7 +543,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         frac = u_base[t_sl] / T - jnp.floor(u_base[t_sl] / T)
         nearer_side = jnp.where(frac > 0.5, 1.0, -1.0)
         candidate = ((jnp.minimum(frac, 1.0 - frac) < TRIAL_ZONE) & (nearer_side != new["rejected_side"])
-                     & (jnp.arange(Dt) >= cursor))
+                     & (jnp.arange(Dt) >= cursor) & ~continuous)
         cursor = jnp.where(walk, d, jnp.where(jnp.any(candidate), jnp.argmax(candidate), Dt))
         next_d = jnp.minimum(cursor, Dt - 1)
         direction = jnp.where(walk, st["direction"], nearer_side[next_d])

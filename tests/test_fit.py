@@ -7,6 +7,7 @@ in one ``fit_many`` call.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -181,6 +182,22 @@ def test_chain_started_in_the_wrong_sample_interval_walks_back():
     sigma = 0.01 * np.max(np.abs(rec.channels["plate_acceleration_m_s2"] - 0.5))
     rms = math.sqrt(2.0 * float(out["cost"][0]) / float(out["m"][0]))
     assert rms < 1.15 * sigma, (rms, sigma)
+
+
+def test_velocity_record_started_early():
+    """A velocity has a kink at the impact, not a jump: its cost is continuous in the impact time. Confined
+    to sample intervals like the acceleration's, a chain started 4 samples early stopped half a sample to
+    three samples early with the moduli 6-12 std off; free, it reaches the truth's optimum."""
+    truth = lf.SawToothNearField(E_dyn_l=5.67e7, E_dyn_u=1.57e8, K_p=4.05e7)
+    fs, chan = 5_000.0, "plate_velocity_m_s"
+    t_true = 40.3 / fs
+    rec = reference_record(truth, fs=fs, impact_time=t_true, seed=101, channels=(chan,), name="early")
+    p = inverse.prepare(rec, soil=START, channel=chan)
+    res = inverse._run_batch([dataclasses.replace(p, t_imp0=p.t_imp0 - 4.0 / fs)])[0]
+    assert res.converged
+    assert abs(res.impact_time_s[0] - t_true) < 0.1 / fs
+    for k in TOL:
+        assert abs(res.parameters[k] - getattr(truth, k)) < 3 * res.std[k], k
 
 
 def test_displacement_record_starts_at_its_impact():
