@@ -946,7 +946,7 @@ def _resolve_band(band_limit, record: Record):
 def _segments(record: Record, column: str, drop, joint: bool, window: float | None):
     x = record.channel(column)
     fs = record.fs
-    ranges = detect_drops(x, fs)
+    ranges = detect_drops(x, fs, cumulative=CHANNELS[column] == "zp")  # a displacement keeps each permanent set
     if not ranges:
         raise RecordError(f"record {record.name}", f"column {column} holds no impact (the signal is constant)")
     if joint:

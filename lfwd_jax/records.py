@@ -222,14 +222,29 @@ def write_record(path, time, channels: dict, comments: dict | None = None, atomi
         write(path)
 
 
-def detect_drops(signal, fs: float, min_gap_s: float = 0.2, level: float = 0.5) -> list[tuple[int, int]]:
+#: A cumulative signal's drops are found in its change over this span [s] (:func:`detect_drops`).
+STEP_SPAN_S = 0.002
+
+
+def detect_drops(signal, fs: float, min_gap_s: float = 0.2, level: float = 0.5,
+                 cumulative: bool = False) -> list[tuple[int, int]]:
     """Sample ranges [start, stop) of the drops in a record holding one or several.
 
     A drop is a group of samples whose deviation from the record's median exceeds ``level`` times the
     largest deviation; groups closer than ``min_gap_s`` belong to the same drop. Each range runs from
     halfway to the previous drop (or the start) to halfway to the next (or the end).
+
+    ``cumulative``: the signal keeps a step after each drop (a displacement measured from the rest position
+    before the first drop grows by each drop's permanent set). Its deviation from the median then holds the
+    plateaus, which join drops into one (a soft soil's three drops were found as two); the drops are found
+    in the signal's change over ``STEP_SPAN_S`` instead, which is large only while the plate moves.
     """
-    x = np.abs(np.asarray(signal, float) - np.median(signal))
+    x = np.asarray(signal, float)
+    if cumulative:
+        lag = max(1, int(round(STEP_SPAN_S * fs)))
+        x = np.abs(np.concatenate([x[lag:] - x[:-lag], np.zeros(min(lag, len(x)))]))[: len(x)]
+    else:
+        x = np.abs(x - np.median(x))
     peak = x.max()
     if not np.isfinite(peak) or peak <= 0:
         return []

@@ -17,6 +17,7 @@ import pytest
 
 import lfwd_jax as lf
 from lfwd_jax import inverse
+from lfwd_jax.records import detect_drops
 from records_ref import reference_record
 
 DEVICE = lf.Device()
@@ -230,6 +231,24 @@ def test_several_drops_by_index_and_jointly():
         assert joint.std[k] < one.std[k]  # three drops determine the soil better than one
     with pytest.raises(lf.ParameterError, match="--drop"):
         lf.fit(rec, soil=START, drop=3)
+
+
+def test_several_drops_of_a_displacement_record():
+    """A displacement keeps each drop's permanent set, so the record is a staircase: its deviation from the
+    median held the plateaus, and a soft soil's three drops were found as two (the joint fit then had one
+    impact time 0.25 s off). The drops are found in the change over 2 ms instead."""
+    truth, chan = SOILS["soft"], "plate_displacement_m"
+    rec = reference_record(truth, fs=5_000, impact_time=2.37e-3, drops=3, spacing=0.25, seed=62, channels=(chan,),
+                           name="staircase")
+    x = rec.channels[chan]
+    assert len(detect_drops(x, rec.fs, cumulative=True)) == 3
+    assert len(detect_drops(rec.channels[chan][: int(0.2 * rec.fs)], rec.fs, cumulative=True)) == 1
+    joint = lf.fit(rec, soil=START, channel=chan, joint=True)
+    assert joint.converged and len(joint.impact_time_s) == 3
+    for d, t in enumerate(joint.impact_time_s):
+        assert abs(t - (2.37e-3 + 0.25 * d)) < 0.5 / rec.fs
+    for k in TOL:
+        assert abs(joint.parameters[k] - getattr(truth, k)) < 3 * joint.std[k], k
 
 
 @pytest.mark.parametrize("channel", ["plate_velocity_m_s", "plate_displacement_m", "buffer_force_N"])
