@@ -60,6 +60,20 @@ class Record:
     name: str = "record"
     metadata: dict = dataclasses.field(default_factory=dict)
 
+    def __post_init__(self):
+        # a record built in Python obeys the rules of a record file (finite, uniform, >= 2 kHz, >= 20 ms)
+        where = f"record {self.name}"
+        unknown = [c for c in self.channels if c not in CHANNELS]
+        if unknown:
+            raise RecordError(where, f"unknown channel columns {unknown}; allowed: {', '.join(CHANNELS)}")
+        if not self.channels:
+            raise RecordError(where, f"has no channel; expected one of: {', '.join(CHANNELS)}")
+        t = np.asarray(self.time, dtype=np.float64).reshape(-1)
+        arrays = {c: np.asarray(v, dtype=np.float64) for c, v in self.channels.items()}
+        _validate(t, arrays, where)
+        object.__setattr__(self, "time", t)
+        object.__setattr__(self, "channels", arrays)
+
     @property
     def fs(self) -> float:
         """Sampling rate [Hz]."""
@@ -175,11 +189,20 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
                 raise RecordError(f"{where}: {c}", f"data row {lineno} is not a number: {cell!r}") from None
     arrays = {c: np.asarray(v, dtype=np.float64) for c, v in data.items()}
     t = arrays.pop("time_s")
+    return Record(time=t, channels=arrays, name=name, metadata=metadata)  # validated by Record
+
+
+def _validate(t, arrays: dict, where: str) -> None:
+    """The rules of a record (docs/records.md): finite values, increasing and uniform time, a rate of at
+    least MIN_RATE_HZ, a span of at least MIN_DURATION_S; one-line RecordErrors naming the column."""
+    for c, a in arrays.items():
+        if a.ndim != 1 or len(a) != len(t):
+            raise RecordError(f"{where}: {c}", f"must be 1-D with one value per time sample ({len(t)}), got shape {a.shape}")
     for c, a in [("time_s", t)] + list(arrays.items()):
         bad = ~np.isfinite(a)
         if bad.any():
             k = int(np.argmax(bad))
-            raise RecordError(f"{where}: {c}", f"holds NaN or inf values (first at sample {k}, t = {t[k]!r})")
+            raise RecordError(f"{where}: {c}", f"holds NaN or inf values (first at sample {k}, t = {float(t[k]):g} s)")
     if len(t) < 3:
         raise RecordError(where, f"is too short: {len(t)} samples")
     steps = np.diff(t)
@@ -197,7 +220,6 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
         raise RecordError(f"{where}: time_s", f"sampling rate {1 / dt:.0f} Hz is below the {MIN_RATE_HZ:.0f} Hz minimum")
     if t[-1] - t[0] < MIN_DURATION_S:
         raise RecordError(where, f"is too short to hold an impact: {(t[-1] - t[0]) * 1e3:.1f} ms, needs >= {MIN_DURATION_S * 1e3:.0f} ms")
-    return Record(time=t, channels=arrays, name=name, metadata=metadata)
 
 
 def write_record(path, time, channels: dict, comments: dict | None = None, atomic: bool = True) -> None:

@@ -135,6 +135,23 @@ def test_no_traceback_in_a_real_process(tmp_path):
     assert "NaN" in p.stderr
 
 
+def test_a_record_built_in_python_obeys_the_file_rules():
+    """lf.Record(...) is validated like a file: a NaN used to reach the fit as "holds no impact"."""
+    t = np.arange(1000) / 5_000.0
+    x = np.sin(100.0 * t)
+    x[5] = np.nan
+    with pytest.raises(lf.RecordError, match=r"plate_acceleration_m_s2: holds NaN or inf values \(first at sample 5"):
+        lf.Record(time=t, channels={"plate_acceleration_m_s2": x})
+    with pytest.raises(lf.RecordError, match="one value per time sample"):
+        lf.Record(time=t, channels={"plate_acceleration_m_s2": x[:10]})
+    with pytest.raises(lf.RecordError, match="unknown channel columns"):
+        lf.Record(time=t, channels={"acceleration": np.zeros(1000)})
+    with pytest.raises(lf.RecordError, match="below the 2000 Hz minimum"):
+        lf.Record(time=10 * t, channels={"plate_acceleration_m_s2": np.zeros(1000)})
+    rec = lf.Record(time=list(t), channels={"plate_velocity_m_s": list(np.zeros(1000))})
+    assert rec.channels["plate_velocity_m_s"].dtype == np.float64 and rec.fs == pytest.approx(5_000.0)
+
+
 def test_record_round_trip(tmp_path):
     rec = lf.Record(time=np.arange(300) / 10_000.0, channels={"plate_acceleration_m_s2": np.sin(np.arange(300.0))},
                     metadata={"band_limit_hz": "8, 100"})
