@@ -68,7 +68,9 @@ class Record:
             raise RecordError(where, f"unknown channel columns {unknown}; allowed: {', '.join(CHANNELS)}")
         if not self.channels:
             raise RecordError(where, f"has no channel; expected one of: {', '.join(CHANNELS)}")
-        t = np.asarray(self.time, dtype=np.float64).reshape(-1)
+        t = np.asarray(self.time, dtype=np.float64)
+        if t.ndim != 1:
+            raise RecordError(f"{where}: time_s", f"must be 1-D, got shape {t.shape}")
         arrays = {c: np.asarray(v, dtype=np.float64) for c, v in self.channels.items()}
         _validate(t, arrays, where)
         object.__setattr__(self, "time", t)

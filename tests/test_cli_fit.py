@@ -148,6 +148,8 @@ def test_a_record_built_in_python_obeys_the_file_rules():
         lf.Record(time=t, channels={"acceleration": np.zeros(1000)})
     with pytest.raises(lf.RecordError, match="below the 2000 Hz minimum"):
         lf.Record(time=10 * t, channels={"plate_acceleration_m_s2": np.zeros(1000)})
+    with pytest.raises(lf.RecordError, match="time_s: must be 1-D"):
+        lf.Record(time=t[None, :], channels={"plate_acceleration_m_s2": np.zeros(1000)})
     rec = lf.Record(time=list(t), channels={"plate_velocity_m_s": list(np.zeros(1000))})
     assert rec.channels["plate_velocity_m_s"].dtype == np.float64 and rec.fs == pytest.approx(5_000.0)
 
