@@ -69,8 +69,6 @@ class Record:
         if not self.channels:
             raise RecordError(where, f"has no channel; expected one of: {', '.join(CHANNELS)}")
         t = np.asarray(self.time, dtype=np.float64)
-        if t.ndim != 1:
-            raise RecordError(f"{where}: time_s", f"must be 1-D, got shape {t.shape}")
         arrays = {c: np.asarray(v, dtype=np.float64) for c, v in self.channels.items()}
         _validate(t, arrays, where)
         object.__setattr__(self, "time", t)
@@ -197,6 +195,8 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
 def _validate(t, arrays: dict, where: str) -> None:
     """The rules of a record (docs/records.md): finite values, increasing and uniform time, a rate of at
     least MIN_RATE_HZ, a span of at least MIN_DURATION_S; one-line RecordErrors naming the column."""
+    if t.ndim != 1:
+        raise RecordError(f"{where}: time_s", f"must be 1-D, got shape {t.shape}")
     for c, a in arrays.items():
         if a.ndim != 1 or len(a) != len(t):
             raise RecordError(f"{where}: {c}", f"must be 1-D with one value per time sample ({len(t)}), got shape {a.shape}")
@@ -266,7 +266,9 @@ def detect_drops(signal, fs: float, min_gap_s: float = 0.2, level: float = 0.5,
     x = np.asarray(signal, float)
     if cumulative:
         lag = max(1, int(round(STEP_SPAN_S * fs)))
-        x = np.abs(np.concatenate([x[lag:] - x[:-lag], np.zeros(min(lag, len(x)))]))[: len(x)]
+        change = np.zeros(len(x))  # |x(t + span) - x(t)|, zero over the last span
+        change[:-lag] = np.abs(x[lag:] - x[:-lag])
+        x = change
     else:
         x = np.abs(x - np.median(x))
     peak = x.max()
