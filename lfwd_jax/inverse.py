@@ -425,7 +425,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     trial whose Gauss-Newton prediction cannot beat the best cost is dropped after one evaluation.
     Velocity and displacement records have no such jump (v has a kink at the impact, z not even that): their
     impact times are never confined, and not tried across edges. Confined, a chain started 3 samples early
-    on a velocity record stopped at the edge of a wrong interval with the moduli 4-7 std off.
+    on a 2 kHz velocity record stopped in a wrong interval with the moduli 5-7 std off (docs/fit.md).
     """
     m_valid = jnp.sum(obs["mask"])
     scale = spec.scale()
