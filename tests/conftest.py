@@ -7,7 +7,10 @@ session (keyed by the repr of the frozen dataclasses, which shows every paramete
 from __future__ import annotations
 
 import os
+import shutil
 import sys
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +21,25 @@ sys.path.insert(0, os.path.dirname(__file__))
 from reference import reference_solution  # noqa: E402  (tests/reference.py, numpy/scipy only)
 
 G = 9.81
+
+
+def pytest_configure(config):
+    """One persistent compilation cache for the whole run: both xdist workers, and the ``lfwd`` commands,
+    notebooks and scripts that the tests start (through ``$LFWD_CACHE_DIR``), so that a program compiled by
+    one of them is not compiled again by another. A cache hit returns the executable XLA built for the same
+    program, so no result depends on it. The folder lies in pytest's temporary folder of this run (a new one
+    each run: nothing is carried over from an earlier run); a run without xdist removes its own at the end.
+    """
+    workerinput = getattr(config, "workerinput", None)
+    if workerinput is not None:  # an xdist worker: the run's base folder is its own folder's parent
+        path = Path(config.option.basetemp).parent / "jax-compilation-cache"
+    elif getattr(config.option, "numprocesses", None):
+        return  # the xdist controller compiles nothing
+    else:
+        path = Path(tempfile.mkdtemp(prefix="lfwd_jax-test-cache-"))
+        config.add_cleanup(lambda: shutil.rmtree(path, ignore_errors=True))
+    os.environ["LFWD_CACHE_DIR"] = str(path)
+    lf.enable_compilation_cache(str(path))
 
 #: Options shared across the modules (each distinct one costs a compile per soil type).
 OPT = lf.Options(dt=1e-5, duration=0.06, drops=1, switching="masked", catch=False)
