@@ -22,7 +22,9 @@ The fit
 Unknowns u: positive parameters by their logarithm, Poisson's ratio by the logit of nu / 0.5, the impact
 time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
 1. Global stage: a scrambled Halton design of ``starts`` soil vectors around the starting values (from the
-   scenario, else from the record), all simulated at once with ``jax.vmap``; the offset is profiled out.
+   scenario, else from the record), simulated with ``jax.vmap`` in passes of ``PASS_ROWS``, a loop whose last
+   pass simulates the costs at the parameters' bounds after step 2 (they flag a parameter the record cannot
+   bound); the offset is profiled out.
 2. Local stage: Levenberg-Marquardt from the ``refine`` best starts, stepped together, with Jacobians
    from ``jax.jacfwd`` through the simulation. The least-cost converged chain wins. Several independent
    chains from different basins guard against the traps a single local fit falls into (e.g. a near-field
@@ -357,8 +359,14 @@ def _residual_parts(spec: Spec, u, obs, soil, device):
     """The masked residual (model - data) over all drops and the samples' square-root weights, flattened.
     The model is the simulated channel (through the filter, if modelled) plus the offset and, with a
     filter, the free response of its state at the segment's start (:meth:`Spec.free_basis`)."""
-    theta, t_imp, off, free = _split_u(spec, u)
+    theta, t_imp, _, _ = _split_u(spec, u)
     pred, sw = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
+    return _residual_of(spec, u, pred, sw, obs)
+
+
+def _residual_of(spec: Spec, u, pred, sw, obs):
+    """:func:`_residual_parts` from the simulated channel ``pred`` and weights ``sw`` at u (both (drops, n))."""
+    _, _, off, free = _split_u(spec, u)
     model = pred + jnp.concatenate([off[:, None], free], axis=1) @ jnp.asarray(spec.linear_basis())
     return jnp.where(obs["mask"], model - obs["data"], 0.0).ravel(), sw.ravel()
 
@@ -656,15 +664,34 @@ def _halton(n: int, d: int) -> np.ndarray:
     return out
 
 
+#: Least number of simulations per pass of :func:`_fit_core`'s loop (a pass also holds the 2 P + 1 edge rows).
+PASS_ROWS = 8
+
+
 @partial(jax.jit, static_argnames=("spec",))
 def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
-    """The whole fit of one record (jit; vmap over records for batches). See the module docstring."""
-    D = spec.drops
+    """The whole fit of one record (jit; vmap over records for batches). See the module docstring.
 
+    The forward simulations of the global design and of the edge costs (after the local stage) are one and
+    the same program: a ``lax.scan`` over passes of R rows simulates the design R starts at a time, runs the
+    local stage in a ``lax.cond`` after the design's last pass, and simulates the edge rows in its final
+    pass. Two copies of the simulation in the program instead of three (the design's, the edges' and the
+    Levenberg-Marquardt's forward-mode one): the simulations are most of the fit's trace and compile time.
+    The pass index is not batched, so under ``vmap`` the ``cond`` stays a branch.
+    """
+    D, P, Dt, n_u = spec.drops, spec.n_theta, spec.n_time, spec.n_u
+    N = theta_starts.shape[0]
+    R = max(2 * P + 1, PASS_ROWS)
+    n_design = -(-N // R)  # passes of the design; one more simulates the edge rows
+    pad = n_design * R - N
+    design = jnp.concatenate([theta_starts, jnp.broadcast_to(theta_starts[:1], (pad, P))]).reshape(n_design, R, P)
+    times0 = t_imp0[:Dt]
     basis = jnp.asarray(spec.linear_basis())  # the offset and the filter's start state
 
-    def profiled_cost(theta, t_imp=t_imp0):
-        pred, sw = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
+    def simulate(theta, t_imp):
+        return _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
+
+    def profiled_cost(pred, sw):
         data, mask = obs["data"], obs["mask"]
         w = mask.astype(pred.dtype) * sw
         # the linear unknowns of each drop (offset, the filter's start state) by weighted least squares
@@ -676,46 +703,74 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
         c = 0.5 * jnp.sum(r * r)
         return jnp.where(jnp.isfinite(c), c, jnp.inf), jnp.concatenate([lin[:, 0], lin[:, 1:].ravel()])
 
-    costs, lins = jax.vmap(profiled_cost)(theta_starts)
-    order = jnp.argsort(costs)[: spec.refine]
-    times = jnp.broadcast_to(t_imp0, (spec.refine, D))[:, : spec.n_time]
-    u_starts = jnp.concatenate([theta_starts[order], times, lins[order]], axis=1)
-    u_starts = jnp.clip(u_starts, lo, hi)
-    if spec.first_order is not None and spec.first_order_steps > 0:
-        u_starts = jax.vmap(lambda u: _first_order(spec, u, obs, soil, device, lo, hi))(u_starts)
-    chains = _levenberg_marquardt(spec, u_starts, obs, soil, device, lo, hi)
-    converged = jnp.isin(chains["code"], jnp.asarray(_CONVERGED_CODES))
-    key = jnp.where(converged, chains["cost"], jnp.inf)
-    best = jnp.where(jnp.any(converged), jnp.argmin(key), jnp.argmin(chains["cost"]))
-    pick = jax.tree.map(lambda x: x[best], chains)
-    pick["chain_costs"] = chains["cost"]
-    pick["chain_codes"] = chains["code"]
-    pick["chain_u"] = chains["u"]
-    pick["start_costs"] = costs
-    # cost with one parameter at a bound of its range and the other unknowns re-adjusted by one linearised
-    # Gauss-Newton step (an approximate profile): where it is within the 95 % threshold of the minimum, the record cannot
-    # bound the parameter on that side
-    P, n_u = spec.n_theta, spec.n_u
-    u_b, J_b = pick["u"], pick["J"]
+    def local_stage(costs, lins):
+        """The Levenberg-Marquardt chains from the best starts; the best chain and the edge rows."""
+        costs, lins = costs.reshape(-1)[:N], lins.reshape(n_design * R, -1)[:N]
+        order = jnp.argsort(costs)[: spec.refine]
+        times = jnp.broadcast_to(t_imp0, (spec.refine, D))[:, :Dt]
+        u_starts = jnp.clip(jnp.concatenate([theta_starts[order], times, lins[order]], axis=1), lo, hi)
+        if spec.first_order is not None and spec.first_order_steps > 0:
+            u_starts = jax.vmap(lambda u: _first_order(spec, u, obs, soil, device, lo, hi))(u_starts)
+        chains = _levenberg_marquardt(spec, u_starts, obs, soil, device, lo, hi)
+        converged = jnp.isin(chains["code"], jnp.asarray(_CONVERGED_CODES))
+        key = jnp.where(converged, chains["cost"], jnp.inf)
+        best = jnp.where(jnp.any(converged), jnp.argmin(key), jnp.argmin(chains["cost"]))
+        pick = jax.tree.map(lambda x: x[best], chains)
+        pick["chain_costs"] = chains["cost"]
+        pick["chain_codes"] = chains["code"]
+        pick["chain_u"] = chains["u"]
+        # the edge rows: each parameter at the low and the high bound of its range with the other unknowns at
+        # the best position, then the best position itself (its unweighted residual is reported)
+        idx = jnp.concatenate([jnp.arange(P), jnp.arange(P), jnp.full(R - 2 * P, -1)])
+        vals = jnp.concatenate([lo[:P], hi[:P], jnp.broadcast_to(pick["u"][:1], (R - 2 * P,))])
+        others = 1.0 - jax.nn.one_hot(idx, n_u, dtype=pick["u"].dtype)  # (R, n_u); idx -1: none
+        return pick, others, jnp.where(others > 0, pick["u"][None, :], vals[:, None])
 
-    def edge_cost(i, value):
-        others = 1.0 - jax.nn.one_hot(i, n_u, dtype=u_b.dtype)  # i = -1: the best position itself
-        u_e = jnp.where(others > 0, u_b, value)
-        r_plain, sw = _residual_parts(spec, u_e, obs, soil, device)
-        r_e = sw * r_plain
-        Jo = J_b * others
-        H = Jo.T @ Jo + jnp.diag(1.0 - others) + 1e-12 * jnp.diag(jnp.diag(Jo.T @ Jo))
-        step = -others * jnp.linalg.solve(H, Jo.T @ r_e)
+    costs0 = jnp.full((n_design, R), jnp.inf, dtype=jnp.float64)
+    lins0 = jnp.zeros((n_design, R, D * (1 + spec.n_free)), dtype=jnp.float64)
+    # the local stage's outputs as zeros for the loop's start: its shapes from a trace that the cond reuses
+    # (an inner jit caches its trace; tracing the local stage twice cost 2 s)
+    local_stage = jax.jit(local_stage)
+    stage0 = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(local_stage, costs0, lins0))
+    sims0 = (jnp.zeros((R, D, spec.n)), jnp.zeros((R, D, spec.n)))  # a pass's simulated channels and weights
+
+    def one_pass(c, p):
+        costs, lins, stage, _ = c
+        in_design = p < n_design
+        theta = jnp.where(in_design, design[jnp.minimum(p, n_design - 1)], stage[2][:, :P])
+        t_rows = jnp.where(in_design, jnp.broadcast_to(times0, (R, Dt)), stage[2][:, P:P + Dt])
+        pred, sw = jax.vmap(simulate)(theta, t_rows)
+        cost, lin = jax.vmap(profiled_cost)(pred, sw)
+        cost = jnp.where(p * R + jnp.arange(R) < N, cost, jnp.inf)  # the padding rows never count
+        this = jnp.arange(n_design) == p
+        costs = jnp.where(this[:, None], cost[None, :], costs)
+        lins = jnp.where(this[:, None, None], lin[None], lins)
+        stage = jax.lax.cond(p == n_design - 1, local_stage, lambda *_: stage, costs, lins)
+        return (costs, lins, stage, (pred, sw)), None
+
+    (costs, _, (pick, others, u_rows), (pred, sw)), _ = jax.lax.scan(
+        one_pass, (costs0, lins0, stage0, sims0), jnp.arange(n_design + 1))
+    pick["start_costs"] = costs.reshape(-1)[:N]
+
+    # cost with one parameter at a bound of its range and the other unknowns re-adjusted by one linearised
+    # Gauss-Newton step (an approximate profile): where it is within the 95 % threshold of the minimum, the
+    # record cannot bound the parameter on that side
+    J_b = pick["J"]
+
+    def edge_cost(others_e, u_e, pred_e, sw_e):
+        r_plain, sw_flat = _residual_of(spec, u_e, pred_e, sw_e, obs)
+        r_e = sw_flat * r_plain
+        Jo = J_b * others_e
+        H = Jo.T @ Jo + jnp.diag(1.0 - others_e) + 1e-12 * jnp.diag(jnp.diag(Jo.T @ Jo))
+        step = -others_e * jnp.linalg.solve(H, Jo.T @ r_e)
         r_c = r_e + Jo @ step  # linearised re-adjustment (no second simulation: one scan less to compile)
         c_e, c_c = 0.5 * jnp.sum(r_e * r_e), 0.5 * jnp.sum(r_c * r_c)
         c = jnp.minimum(jnp.where(jnp.isfinite(c_e), c_e, jnp.inf), jnp.where(jnp.isfinite(c_c), c_c, jnp.inf))
         return c, r_plain
 
-    idx = jnp.concatenate([jnp.arange(P), jnp.arange(P), jnp.asarray([-1])])
-    vals = jnp.concatenate([lo[:P], hi[:P], u_b[:1]])
-    costs_e, plain = jax.vmap(edge_cost)(idx, vals)  # one more lane of the same program: the unweighted residual
+    costs_e, plain = jax.vmap(edge_cost)(others, u_rows, pred, sw)
     pick["edge_costs"] = costs_e[: 2 * P].reshape(2, P)
-    pick["r_plain"] = plain[-1]
+    pick["r_plain"] = plain[2 * P]
     return pick
 
 
