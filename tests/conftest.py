@@ -41,6 +41,19 @@ def pytest_configure(config):
     os.environ["LFWD_CACHE_DIR"] = str(path)
     lf.enable_compilation_cache(str(path))
 
+
+#: The slowest test files, longest first (per-test durations of .ci/run on the 2-core machine). The two
+#: xdist workers take whole files in collection order (addopts: --dist loadfile --no-loadscope-reorder), so
+#: these go first and the short files fill in at the end: a long file taken last left one worker idle for
+#: ten minutes of a twenty-minute run.
+SLOW_FILES = ("test_fit.py", "test_gradients.py", "test_notebooks.py", "test_cli_fit.py", "test_montecarlo.py",
+              "test_cli.py", "test_reference.py", "test_xla.py", "test_examples.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))  # stable: the rest keep their order
+
 #: Options shared across the modules (each distinct one costs a compile per soil type).
 OPT = lf.Options(dt=1e-5, duration=0.06, drops=1, switching="masked", catch=False)
 

@@ -80,12 +80,13 @@ opt = lf.Options(dt=1e-4, duration=0.04)
 def s_max(E):
     soil = lf.SawToothNearField(E_dyn_l=E, E_dyn_u=2.0 * E, K_p=E)
     return lf.run(lf.Device(), soil, opt, keep=("zp",))[1]["s_max_mm"][0]
-figures = [float(jax.jit(s_max)(8e7)), float(jax.jit(jax.grad(s_max))(8e7))]
+figures = [float(jax.jit(s_max)(8e7)), float(jax.jit(jax.jacfwd(s_max))(8e7))]
 """
 
 
 def test_same_numbers_as_with_xla_default_threshold():
-    """The whole-loop compilation is an execution strategy: s_max and its gradient equal XLA's default
+    """The whole-loop compilation is an execution strategy: s_max and its derivative (forward mode, as the
+    fit takes it; reverse mode is tests/test_gradients.py's) equal XLA's default
     (threshold 1024 bytes, one dispatch per kernel) to round-off."""
     default = json.loads(_python(FIGURES + "import json; print(json.dumps(figures))",
                                  f"--xla_backend_extra_options={_xla.SMALL_LOOP_KEY}=1024"))
