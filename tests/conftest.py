@@ -46,8 +46,8 @@ def pytest_configure(config):
 #: xdist workers take whole files in collection order (addopts: --dist loadfile --no-loadscope-reorder), so
 #: these go first and the short files fill in at the end: a long file taken last left one worker idle for
 #: ten minutes of a twenty-minute run.
-SLOW_FILES = ("test_fit.py", "test_gradients.py", "test_notebooks.py", "test_cli_fit.py", "test_montecarlo.py",
-              "test_cli.py", "test_reference.py", "test_xla.py", "test_examples.py")
+SLOW_FILES = ("test_fit.py", "test_fit_modes.py", "test_gradients.py", "test_notebooks.py", "test_cli_fit.py",
+              "test_montecarlo.py", "test_cli.py", "test_reference.py", "test_xla.py", "test_examples.py")
 
 
 def pytest_collection_modifyitems(config, items):

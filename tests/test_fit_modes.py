@@ -1,0 +1,240 @@
+"""Back-calculation, second half: other channels and soil models, starting values from the record alone,
+failed fits, the first-order stage, batches with broken records, band-limited records, the load-driven mode
+and pre-triggers. The records are made by tests/reference.py, as in test_fit.py (whose soils, start and
+tolerances these share). A separate file so that the two test workers can share the fit tests.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import lfwd_jax as lf
+from lfwd_jax import inverse
+from records_ref import reference_record
+from test_fit import SOILS, START, TOL, _impact
+
+
+@pytest.mark.parametrize("channel", ["plate_velocity_m_s", "plate_displacement_m", "buffer_force_N"])
+def test_other_channels(channel):
+    truth = SOILS["medium"]
+    rec = reference_record(truth, fs=5_000, impact_time=_impact(4), seed=3, channels=(channel,), name=channel)
+    res = lf.fit(rec, soil=START, channel=channel)
+    assert res.converged, res.message
+    assert abs(res.parameters["E_dyn_l"] / truth.E_dyn_l - 1) < 0.02
+    assert res.r_squared > 0.99
+
+
+def test_non_convergence_is_reported_as_failure_without_nan():
+    rec = reference_record(SOILS["stiff"], fs=5_000, seed=1)
+    res = lf.fit(rec, soil=START, max_iter=1)
+    assert not res.converged
+    assert "max_iter" in res.message
+    assert any("did not converge" in w for w in res.warnings)
+    doc = res.summary_dict()
+    assert doc["converged"] is False
+
+    def finite(x):
+        if isinstance(x, dict):
+            return all(finite(v) for v in x.values())
+        if isinstance(x, (list, tuple)):
+            return all(finite(v) for v in x)
+        return not (isinstance(x, float) and not math.isfinite(x))
+
+    assert finite(doc)
+
+
+def test_poorly_identifiable_parameter_is_flagged():
+    """A near field 250 x stiffer than the cone is hard to tell from an infinitely stiff one."""
+    truth = lf.NearField(E_dyn=8e7, K_p=5e9)
+    rec = reference_record(truth, fs=5_000, seed=2, name="stiff_nearfield")
+    start = lf.NearField(E_dyn=1e8, K_p=1e9)
+    res = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)}, dt_max=2e-5)  # a stiff node needs fine steps
+    assert abs(res.parameters["E_dyn"] / 8e7 - 1) < 0.01
+    assert any("K_p" in w and "poorly determined" in w for w in res.warnings)
+    assert not any("stiff near field" in w for w in res.warnings)  # the step is fine enough now
+    lo, hi = res.ci95["K_p"]
+    assert lo < 5e9 < hi and hi / lo > 2
+
+
+def test_starting_values_from_the_record_alone():
+    truth = SOILS["stiff"]
+    rec = reference_record(truth, fs=5_000, impact_time=_impact(5), seed=9, name="no_scenario")
+    res = lf.fit(rec, soil="sawtooth+nearfield")
+    assert res.converged
+    for k, tol in TOL.items():
+        assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
+
+
+def test_lumped_soil_from_the_record_alone():
+    """soil="lumped": K from the record's settlement and C at a damping ratio of 1/2 (it started at
+    K = C = 1e8 before, an overdamped plate far from any record, and stalled there)."""
+    truth = lf.Lumped(K=4.0e7, C=2.0e4)
+    rec = reference_record(truth, fs=5_000, impact_time=_impact(3), seed=4, name="lumped")
+    res = lf.fit(rec, soil="lumped", starts=8)
+    assert res.converged and res.r_squared > 0.99
+    assert abs(res.parameters["K"] / truth.K - 1) < 0.01
+    assert abs(res.parameters["C"] / truth.C - 1) < 0.03
+
+
+def test_record_that_starts_after_the_impact_is_a_failed_fit():
+    """A record whose first sample lies 0.3 ms after the impact (no pre-trigger): the fitted impact time
+    stops at its lower bound, the segment's first sample, and the moduli come out 15-30 % high. That is
+    reported as a failed fit with a warning that says why, not as converged."""
+    from lfwd_jax.records import Record
+
+    rec = reference_record(SOILS["medium"], fs=10_000, impact_time=3.0e-3, seed=2, name="late")
+    k = 33
+    late = Record(time=rec.time[k:] - rec.time[k], channels={c: v[k:] for c, v in rec.channels.items()}, name="late",
+                  metadata=rec.metadata)
+    res = lf.fit(late, soil=START)
+    assert not res.converged
+    assert any("precedes the record" in w for w in res.warnings), res.warnings
+    assert res.impact_time_s[0] < 1e-6
+
+
+def test_record_of_pure_noise_is_a_failed_fit():
+    """No impact in the record at all: whatever the optimiser stops at explains none of it (R^2 <= 0), and
+    that is reported as a failure, not as converged."""
+    from lfwd_jax.records import Record
+
+    rng = np.random.default_rng(0)
+    rec = Record(time=np.arange(800) / 10_000, channels={"plate_acceleration_m_s2": rng.standard_normal(800)},
+                 name="noise", metadata={})
+    res = lf.fit(rec, soil=START)
+    assert not res.converged and res.r_squared <= 0
+    assert any("explains none of the record" in w for w in res.warnings), res.warnings
+
+
+def test_optax_first_order_stage():
+    import optax
+
+    truth = SOILS["medium"]
+    rec = reference_record(truth, fs=5_000, impact_time=_impact(1), seed=4, name="optax")
+    res = lf.fit(rec, soil=START, first_order=optax.adam(2e-2), first_order_steps=20)
+    assert res.converged
+    assert abs(res.parameters["E_dyn_l"] / truth.E_dyn_l - 1) < 0.01
+
+
+def test_batch_keeps_going_past_broken_records(tmp_path):
+    good = reference_record(SOILS["soft"], fs=5_000, seed=21, name="good.csv")
+    good.write(tmp_path / "good.csv")
+    (tmp_path / "bad.csv").write_text("time_s,plate_acceleration_m_s2\n0,1\n0.0002,nan\n")
+    flat = lf.Record(time=np.arange(400) / 5000.0, channels={"plate_acceleration_m_s2": np.zeros(400)}, name="flat.csv")
+    flat.write(tmp_path / "flat.csv")
+    files = [tmp_path / n for n in ("good.csv", "bad.csv", "flat.csv", "missing.csv")]
+    batch = lf.fit_many(files, soil=START, progress=False)
+    assert batch.results[0] is not None and batch.results[0].converged
+    assert batch.results[1] is None and "NaN" in batch.errors[1]
+    assert batch.results[2] is None and "no impact" in batch.errors[2]
+    assert batch.results[3] is None and "not found" in batch.errors[3]
+    rows = batch.rows()
+    assert [r["status"] for r in rows] == ["ok", "error", "error", "error"]
+    with pytest.raises(lf.ParameterError, match="--fit"):
+        lf.fit_many(files, soil=START, parameters="E_dyn_l,nonsense", progress=False)
+
+
+def test_band_limited_record_is_fitted_through_the_same_filter():
+    """The record went through the device's 8-100 Hz chain (scipy's Butterworth sections, not ours)."""
+    from scipy.signal import butter, sosfilt
+
+    truth = SOILS["medium"]
+    fs = 5_000.0
+    clean = reference_record(truth, fs=fs, impact_time=_impact(3), noise=0.0, offset=0.0, name="clean")
+    x = clean.channels["plate_acceleration_m_s2"]
+    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
+    y = sosfilt(sos, x)
+    y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(8).standard_normal(len(y))
+    rec = lf.Record(clean.time, {"plate_acceleration_m_s2": y}, name="band_limited",
+                    metadata={"band_limit_hz": "8, 100"})
+    res = lf.fit(rec, soil=START)  # band_limit="record": the metadata says the chain filters
+    assert res.converged and res.band == (8.0, 100.0)
+    assert abs(res.parameters["E_dyn_l"] / truth.E_dyn_l - 1) < 0.02
+    raw = lf.fit(rec, soil=START, band_limit=None)  # ignoring the filter fits much worse
+    assert raw.rms_residual > 3 * res.rms_residual
+
+
+def test_load_driven_mode_recovers_the_soil():
+    """A load-cell record (buffer force and plate acceleration from the reference solver) drives the plate."""
+    truth = SOILS["medium"]
+    rec = reference_record(truth, fs=10_000, impact_time=_impact(6), seed=13, noise=0.0, offset=0.0,
+                           channels=("buffer_force_N", "plate_acceleration_m_s2"), name="load_cell")
+    a = rec.channels["plate_acceleration_m_s2"]
+    noisy = a + 0.2 + 0.01 * np.max(np.abs(a)) * np.random.default_rng(3).standard_normal(len(a))
+    rec = lf.Record(rec.time, {"buffer_force_N": rec.channels["buffer_force_N"], "plate_acceleration_m_s2": noisy},
+                    name="load_cell")
+    res = lf.fit(rec, soil=START, driven=True)
+    assert res.converged, res.message
+    for k, tol in TOL.items():
+        assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
+    with pytest.raises(lf.ParameterError, match="--channel"):
+        lf.fit(rec, soil=START, driven=True, channel="buffer_force_N")
+
+
+def _through_the_filter(truth, impact, offset_frac, seed, duration=0.07, fs=5_000.0):
+    """A reference record that went through the device's 8-100 Hz chain (scipy's sections) from its first
+    sample, with a sensor offset (a fraction of the peak) added before the filter and 1 % noise after it."""
+    from scipy.signal import butter, sosfilt
+
+    clean = reference_record(truth, fs=fs, impact_time=impact, noise=0.0, offset=0.0, duration=duration, name="chain")
+    x = clean.channels["plate_acceleration_m_s2"]
+    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
+    y = sosfilt(sos, x + offset_frac * np.max(np.abs(x)))
+    y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(seed).standard_normal(len(y))
+    return lf.Record(clean.time, {"plate_acceleration_m_s2": y}, name=f"chain{seed}", metadata={"band_limit_hz": "8, 100"})
+
+
+def test_offset_through_the_filter_and_a_long_pre_trigger():
+    """Through a high-pass an offset is no constant: from the filter's start it decays over tens of ms (the
+    fit adds the filter's free responses, the state it had at the segment's start, to the offset). One
+    record with offsets of 0 and +-2 % of the peak before the filter must give the same soil (the old
+    model, an offset after the filter, moved E_dyn_l by 3.9 %). Records with a 30 ms pre-trigger: a chain
+    that ends 0.39 samples inside the sample interval next to the impact's is tried across the edge (before:
+    the stiff soil's E_dyn_u 10-11 % and K_p 26-27 % off, intervals excluding the truth)."""
+    truth = SOILS["medium"]
+    recs = [_through_the_filter(truth, 3.25e-3, off, seed=43) for off in (0.0, 0.02, -0.02)]
+    long_pre = [(truth, 33.59e-3 + 0.07e-3 * k, 0.01, 50 + k) for k in range(2)]
+    long_pre += [(SOILS["stiff"], 33.59e-3, 0.0, 113), (SOILS["stiff"], 33.59e-3, 0.0, 114)]
+    recs += [_through_the_filter(s, t, o, seed=sd, duration=0.1) for s, t, o, sd in long_pre]
+    batch = lf.fit_many(recs, soil=START, progress=False, chunk=len(recs))
+    res = batch.results
+    assert all(r is not None and r.converged for r in res), [r and r.message for r in res]
+    for k in TOL:
+        same = [r.parameters[k] for r in res[:3]]
+        assert max(same) / min(same) - 1 < 2e-3, (k, same)  # the offset does not move the estimate
+    for r, (s, t, _, _) in zip(res, [(truth, 3.25e-3, 0, 0)] * 3 + long_pre):
+        assert abs(r.impact_time_s[0] - t) < 0.25 / 5_000.0, (r.record, r.impact_time_s)
+        for k in TOL:
+            v = getattr(s, k)
+            assert abs(r.parameters[k] / v - 1) < {"E_dyn_l": 0.02, "E_dyn_u": 0.03, "K_p": 0.08}[k], (r.record, k)
+            assert r.ci95[k][0] <= v <= r.ci95[k][1], (r.record, k, r.ci95[k])
+
+
+def test_onset_is_not_taken_from_a_noise_sample_of_a_long_pre_trigger():
+    """inverse._onset on 400 samples of noise (sd 4 % of the peak) before a half-sine pulse: a noise
+    sample beyond 10 % of the peak (2.5 sd) comes long before the pulse; the onset must be the pulse's."""
+    rng = np.random.default_rng(5)
+    x = 0.04 * rng.standard_normal(600)
+    x[400:440] += np.sin(np.pi * np.arange(40) / 40)
+    assert np.any(np.abs(x[:400]) > 0.1)  # the plain 10 % threshold would fire in the pre-trigger
+    _, k1, k_peak = inverse._onset(x, fs=10_000.0)
+    assert 400 <= k1 <= 405 and 415 <= k_peak <= 425
+
+
+def test_short_pre_trigger_at_a_high_rate():
+    """A pre-trigger shorter than the 2 ms baseline window (here 0.85 ms at 25 kHz, precompressed buffer:
+    the acceleration jumps at impact). The median of the first 2 ms then fell inside the pulse, every
+    pre-trigger sample counted as the onset, and the fit converged (code 'ftol') 20 samples early with
+    K_p at its upper bound and the moduli 37-44 % low. The baseline must come from before the pulse."""
+    truth = SOILS["medium"]
+    device = lf.Device(buffer_precompression=0.003)
+    fs, t_true = 25_000.0, 21.2 / 25_000.0
+    rec = reference_record(truth, fs=fs, impact_time=t_true, seed=4001, device=device, name="short")
+    _, k1, _ = inverse._onset(rec.channels["plate_acceleration_m_s2"], fs)
+    assert k1 == 22  # the first sample after the impact
+    res = lf.fit(rec, soil=START, device=device)
+    assert res.converged
+    for k, tol in TOL.items():
+        assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
+    assert abs(res.impact_time_s[0] - t_true) < 0.1 / fs
