@@ -100,7 +100,7 @@ PRE_WINDOW_S = 0.01
 
 #: Near field stiffer than this multiple of the cone's loading stiffness needs steps <= STIFF_DT [s]: its
 #: node reacts within microseconds, and the plate acceleration just after a switch is then only resolved
-#: with fine steps (at 0.1 ms its error there reaches ~2 % of the peak for K_p = 250 K; tests/test_fit.py).
+#: with fine steps (at 0.1 ms its error there reaches ~2 % of the peak for K_p = 250 K; tests/test_fit_modes.py).
 STIFF_NEARFIELD = 50.0
 STIFF_DT = 2e-5
 
