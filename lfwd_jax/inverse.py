@@ -707,7 +707,7 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
         """The Levenberg-Marquardt chains from the best starts; the best chain and the edge rows."""
         costs, lins = costs.reshape(-1)[:N], lins.reshape(n_design * R, -1)[:N]
         order = jnp.argsort(costs)[: spec.refine]
-        times = jnp.broadcast_to(t_imp0, (spec.refine, D))[:, :Dt]
+        times = jnp.broadcast_to(times0, (spec.refine, Dt))
         u_starts = jnp.clip(jnp.concatenate([theta_starts[order], times, lins[order]], axis=1), lo, hi)
         if spec.first_order is not None and spec.first_order_steps > 0:
             u_starts = jax.vmap(lambda u: _first_order(spec, u, obs, soil, device, lo, hi))(u_starts)
