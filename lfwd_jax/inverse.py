@@ -40,7 +40,8 @@ Stopping (MINPACK-like, per chain): relative cost decrease < ``ftol``, largest s
 (1e-5 in log units for parameters, in samples for impact times), or scaled gradient < ``gtol``: converged;
 ``max_iter`` reached or the damping grew without bound: not converged, reported as a failure.
 An optional first-order stage with any optax optimiser (``first_order=optax.adam(1e-2)``, ``first_order_steps``) runs
-before Levenberg-Marquardt, for users who prefer it on badly scaled problems.
+before Levenberg-Marquardt, for users who prefer it on badly scaled problems: each chain's first steps in the
+same loop, with the gradient J^T r of the Levenberg-Marquardt's own evaluation.
 """
 from __future__ import annotations
 
@@ -443,6 +444,9 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     # velocity and displacement have no jump at the impact (the acceleration's jump makes a kink in v and
     # nothing in z): their cost is continuous in the impact times, which stay free (no intervals, no trials)
     continuous = jnp.isin(obs["chan"], jnp.asarray([SIM_SERIES.index("vp"), SIM_SERIES.index("zp")]))
+    first_order = spec.first_order is not None and spec.first_order_steps > 0
+    if first_order:
+        import optax
 
     def evaluate(u):
         r, J = _residual_and_jacobian(spec, u, obs, soil, device)
@@ -499,35 +503,52 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         pending, fresh = st["pending"], st["fresh"]
         jump = pending | fresh  # evaluate u_next, not a step: a trial's start, or the chain's own start
         u_eval = jnp.where(jump, st["u_next"], u_lm)
+        if first_order:
+            # the optional optax stage: after the start's evaluation, first_order_steps updates of the optimiser
+            # on the cost scaled by the start's (in the variables u / scale), its gradient J^T r from the same
+            # evaluation as the Levenberg-Marquardt steps (one copy of the simulation for both stages)
+            fo_step = (st["fo_left"] > 0) & ~fresh
+            x = u / scale
+            g_x = scale * (J.T @ r) / jnp.maximum(st["c0"], 1e-300)
+            upd, fo_state = spec.first_order.update(jnp.where(jnp.isfinite(g_x), g_x, 0.0), st["fo_state"], x)
+            u_fo = jnp.clip(optax.apply_updates(x, upd), lo / scale, hi / scale) * scale
+            u_eval = jnp.where(fo_step, u_fo, u_eval)
+        else:
+            fo_step = jnp.asarray(False)
         cost_new, J_new, r_new = evaluate(u_eval)
         bad_start = fresh & ~jnp.isfinite(cost_new)
         step = u_lm - u
         predicted = -(g @ step + 0.5 * step @ (H @ step))
         actual = st["cost"] - cost_new
         rho = actual / jnp.where(predicted > 0, predicted, 1e-300)
-        accept = jump | ((actual > 0) & jnp.isfinite(cost_new))
+        accept = jump | ((actual > 0) & jnp.isfinite(cost_new)) | (fo_step & jnp.isfinite(cost_new))
         lam_acc = st["lam"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-        lam = jnp.where(jump, 1e-3, jnp.where(accept, lam_acc, st["lam"] * st["nu"]))
+        lam = jnp.where(jump | fo_step, 1e-3, jnp.where(accept, lam_acc, st["lam"] * st["nu"]))
         nu = jnp.where(accept, 2.0, st["nu"] * 2.0)
-        it = st["it"] + jnp.where(fresh, 0, 1)  # the start's evaluation is no iteration
+        it = st["it"] + jnp.where(fresh | fo_step, 0, 1)  # the start's evaluation and the optax updates are none
         small_f = accept & (actual <= ftol * cost_new)
         small_x = jnp.max(jnp.abs(step) / scale) <= xtol
         gnorm = jnp.max(jnp.where(free, jnp.abs(g) / jnp.sqrt(dH), 0.0)) / jnp.sqrt(jnp.maximum(2.0 * st["cost"], 1e-300))
         code = jnp.where(gnorm <= gtol, 3, jnp.where(small_x & (accept | (lam > 1e10)), 2, jnp.where(small_f, 1, 0)))
         code = jnp.where((code == 0) & (lam > 1e16), 5, code)
-        code = jnp.where(jump, jnp.where(bad_start, 6, 0), code)  # 6: no finite cost at the start
+        code = jnp.where(jump, jnp.where(bad_start, 6, 0), jnp.where(fo_step, 0, code))  # 6: no finite cost at the start
         cur = dict(u=jnp.where(accept, u_eval, u), cost=jnp.where(accept, cost_new, st["cost"]),
                    J=jnp.where(accept, J_new, J), r=jnp.where(accept, r_new, r))
         new = dict(st, **cur, lam=lam, nu=nu, it=it, code=code, pending=jnp.asarray(False), fresh=jnp.asarray(False))
+        if first_order:  # an update to a non-finite cost ends the optax stage where it was
+            new.update(fo_state=jax.tree.map(lambda a, b: jnp.where(fo_step, a, b), fo_state, st["fo_state"]),
+                       fo_left=jnp.where(fo_step, jnp.where(accept, st["fo_left"] - 1, 0), st["fo_left"]),
+                       c0=jnp.where(fresh, cost_new, st["c0"]))
+        lm_step = ~jump & ~fo_step
         if not Dt:
             new["code"] = jnp.where((code == 0) & (it >= max_iter), 4, code)
             return new
         # a rejected step that crossed a sample time: confine the impact times to their intervals from now on
         crossed = jnp.any(interval(u_lm) != interval(u))
-        new["locked"] = (st["locked"] | (~accept & crossed) | pending) & ~continuous
+        new["locked"] = (st["locked"] | (lm_step & ~accept & crossed) | pending) & ~continuous
         # remember, per drop, the edge such a rejected step crossed: the interval beyond it was just found worse
         side = jnp.sign(interval(u_lm) - interval(u))
-        new["rejected_side"] = jnp.where(~accept & ~st["locked"] & (side != 0), side, st["rejected_side"])
+        new["rejected_side"] = jnp.where(lm_step & ~accept & ~st["locked"] & (side != 0), side, st["rejected_side"])
         # a trial in the neighbouring interval whose Gauss-Newton optimum cannot beat the best: drop it
         hopeless = pending & (gn_optimum(u_eval, True, J_new, r_new, cost_new) >= st["best"]["cost"])
         done_here = (code > 0) | hopeless  # this chain position has converged (or stalled, or is abandoned)
@@ -581,9 +602,12 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         J0, r0 = jnp.zeros((m, spec.n_u), u0.dtype), jnp.zeros(m, u0.dtype)
         zero_i, false = jnp.asarray(0), jnp.asarray(False)
         best0 = dict(u=u0, cost=inf, J=J0, r=r0, code=jnp.asarray(4))
-        return dict(u=u0, cost=inf, J=J0, r=r0, lam=jnp.asarray(1e-3), it=zero_i, code=zero_i, nu=jnp.asarray(2.0),
-                    locked=false, trial=false, rejected_side=jnp.zeros(Dt), cursor=zero_i, direction=jnp.asarray(0.0),
-                    pending=false, fresh=jnp.asarray(True), u_next=u0, best=best0)
+        st = dict(u=u0, cost=inf, J=J0, r=r0, lam=jnp.asarray(1e-3), it=zero_i, code=zero_i, nu=jnp.asarray(2.0),
+                  locked=false, trial=false, rejected_side=jnp.zeros(Dt), cursor=zero_i, direction=jnp.asarray(0.0),
+                  pending=false, fresh=jnp.asarray(True), u_next=u0, best=best0)
+        if first_order:
+            st.update(fo_left=jnp.asarray(spec.first_order_steps), fo_state=spec.first_order.init(u0 / scale), c0=inf)
+        return st
 
     def predicted_minimum(st):
         """The cost at the Gauss-Newton optimum of the chain's local linear model."""
@@ -622,31 +646,6 @@ def _levenberg_marquardt(spec: Spec, u_starts, obs, soil, device, lo, hi):
     code = jnp.where(active(st)[1], DROPPED, st["code"])
     return dict(u=st["u"], cost=st["cost"], J=st["J"], r=st["r"], iterations=st["it"], code=code,
                 m=jnp.broadcast_to(m_valid, code.shape))
-
-
-def _first_order(spec: Spec, u0, obs, soil, device, lo, hi):
-    """Optional optax stage: ``first_order_steps`` updates of ``spec.first_order`` on the scaled cost."""
-    import optax
-
-    opt = spec.first_order
-    scale = spec.scale()
-    c0 = 0.5 * jnp.sum(_residual(spec, u0, obs, soil, device) ** 2)
-
-    def loss(x):
-        r = _residual(spec, x * scale, obs, soil, device)
-        return 0.5 * jnp.sum(r * r) / jnp.maximum(c0, 1e-300)
-
-    def step(carry, _):
-        x, s = carry
-        g = jax.jacfwd(loss)(x)  # forward mode: cheaper to compile than reverse mode through the scan
-        g = jnp.where(jnp.isfinite(g), g, 0.0)
-        upd, s = opt.update(g, s, x)
-        x = jnp.clip(optax.apply_updates(x, upd), lo / scale, hi / scale)
-        return (x, s), None
-
-    x0 = u0 / scale
-    (x, _), _ = jax.lax.scan(step, (x0, opt.init(x0)), None, length=spec.first_order_steps)
-    return x * scale
 
 
 def _halton(n: int, d: int) -> np.ndarray:
@@ -709,8 +708,6 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
         order = jnp.argsort(costs)[: spec.refine]
         times = jnp.broadcast_to(times0, (spec.refine, Dt))
         u_starts = jnp.clip(jnp.concatenate([theta_starts[order], times, lins[order]], axis=1), lo, hi)
-        if spec.first_order is not None and spec.first_order_steps > 0:
-            u_starts = jax.vmap(lambda u: _first_order(spec, u, obs, soil, device, lo, hi))(u_starts)
         chains = _levenberg_marquardt(spec, u_starts, obs, soil, device, lo, hi)
         converged = jnp.isin(chains["code"], jnp.asarray(_CONVERGED_CODES))
         key = jnp.where(converged, chains["cost"], jnp.inf)
@@ -1270,7 +1267,7 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
     onset (None: the whole segment). dt_max [s]: largest simulation step (q = ceil(T / dt_max) substeps).
     starts / refine: size of the global design and number of Levenberg-Marquardt chains; max_iter, ftol,
     xtol, gtol: stopping criteria; bounds: {name: (low, high)}; first_order: an optax optimiser run for
-    first_order_steps before Levenberg-Marquardt. driven: load-driven mode - the record's buffer_force_N
+    first_order_steps before Levenberg-Marquardt (pass the same object to every call: a new one compiles again). driven: load-driven mode - the record's buffer_force_N
     column drives the plate (:func:`lfwd_jax.driven.run_driven`) and a motion channel is fitted; there is
     no impact time to fit.
 

@@ -113,8 +113,44 @@ def test_optax_first_order_stage():
     truth = SOILS["medium"]
     rec = reference_record(truth, fs=5_000, impact_time=_impact(1), seed=4, name="optax")
     res = lf.fit(rec, soil=START, first_order=optax.adam(2e-2), first_order_steps=20)
-    assert res.converged
-    assert abs(res.parameters["E_dyn_l"] / truth.E_dyn_l - 1) < 0.01
+    assert res.converged, res.message
+    for k, tol in TOL.items():
+        assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
+
+
+def test_first_order_step_follows_the_cost_gradient():
+    """One optax update inside a Levenberg-Marquardt chain: plain gradient descent (optax.sgd) on cost / cost(start)
+    in the scaled variables x = u / scale moves u by -lr scale^2 grad(cost) / cost(start), with the gradient from
+    central differences of the residual (the chain takes it as J^T r from its own forward-mode evaluation)."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    lr, steps = 1e-3, 3
+    rec = reference_record(SOILS["medium"], fs=5_000, impact_time=_impact(3), seed=7)
+    p = inverse.prepare(rec, soil=START, first_order=optax.sgd(lr), first_order_steps=steps)
+    spec, obs = p.spec, inverse._obs(p)
+    lo, hi = jnp.asarray(p.lo), jnp.asarray(p.hi)
+    u0 = jnp.asarray(np.concatenate([np.log([7e7, 1.5e8, 1.1e8]), [p.t_imp0[0] + 1e-4], [0.2]]))
+    init, body, _, _ = inverse._lm_chain(spec, obs, p.soil, p.device, lo, hi)
+    start, after = jax.jit(lambda u: (lambda s: (s, body(s)))(body(init(u))))(u0)
+
+    def cost(u):
+        r = inverse._residual(spec, u, obs, p.soil, p.device)
+        return 0.5 * jnp.sum(r * r)
+
+    f = jax.jit(cost)
+    h = np.array([1e-5, 1e-5, 1e-5, 1e-8, 1e-4])
+    grad = np.array([(f(u0 + e) - f(u0 - e)) / (2 * e[i]) for i, e in enumerate(np.diag(h))])
+    c0 = float(f(u0))
+    assert float(start["cost"]) == pytest.approx(c0, rel=1e-12)  # the start's evaluation, no step
+    scale = np.asarray(spec.scale())
+    expected = np.asarray(u0) - lr * scale**2 * grad / c0
+    assert np.all((expected > np.asarray(lo)) & (expected < np.asarray(hi)))  # no bound in the way
+    moved = np.asarray(after["u"]) - np.asarray(u0)
+    np.testing.assert_allclose(moved, expected - np.asarray(u0), rtol=1e-3, atol=1e-6 * np.max(np.abs(moved)))
+    assert int(after["fo_left"]) == steps - 1 and int(after["it"]) == 0 and int(after["code"]) == 0
+    assert float(after["cost"]) < c0
 
 
 def test_batch_keeps_going_past_broken_records(tmp_path):
