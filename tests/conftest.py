@@ -15,7 +15,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import lfwd_jax as lf
+#: LLVM's optimisation level for the suite's programs (set before JAX starts; a level in the caller's
+#: XLA_FLAGS is kept). The suite is bound by XLA's compile time, of which LLVM's passes are the larger part:
+#: at level 0 the fit's program compiles in 12.7 s instead of 20.6 s and runs in 0.27 s instead of 0.06 s,
+#: and a clean-clone .ci/run took 15:49 instead of 20:35 (user CPU 31 instead of 40 min). It changes the
+#: machine code, not the arithmetic: tests/test_xla.py compares the numbers with XLA's defaults in a
+#: subprocess. Users and benchmarks/ get XLA's default level.
+SUITE_OPT_LEVEL = "--xla_backend_optimization_level=0"
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {SUITE_OPT_LEVEL}".strip()
+
+import lfwd_jax as lf  # noqa: E402  (after the flags)
 
 sys.path.insert(0, os.path.dirname(__file__))
 from reference import reference_solution  # noqa: E402  (tests/reference.py, numpy/scipy only)

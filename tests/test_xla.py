@@ -87,10 +87,13 @@ figures = [float(jax.jit(s_max)(8e7)), float(jax.jit(jax.jacfwd(s_max))(8e7))]
 def test_same_numbers_as_with_xla_default_threshold():
     """The whole-loop compilation is an execution strategy: s_max and its derivative (forward mode, as the
     fit takes it; reverse mode is tests/test_gradients.py's) equal XLA's default
-    (threshold 1024 bytes, one dispatch per kernel) to round-off."""
+    (threshold 1024 bytes, one dispatch per kernel) to round-off. The subprocess also runs at XLA's default
+    optimisation level, which the suite lowers for its compile time (tests/conftest.py): that is an
+    execution strategy too."""
     default = json.loads(_python(FIGURES + "import json; print(json.dumps(figures))",
                                  f"--xla_backend_extra_options={_xla.SMALL_LOOP_KEY}=1024"))
     here: dict = {}
     exec(FIGURES, here)
     assert OPTION in os.environ["XLA_FLAGS"]
+    assert "--xla_backend_optimization_level" in os.environ["XLA_FLAGS"]  # the suite's level (conftest.py)
     np.testing.assert_allclose(here["figures"], default, rtol=1e-12)
