@@ -1,7 +1,8 @@
 """The ``lfwd fit`` command line: outputs, JSON keys, batches, and one-line errors for bad input.
 
-Runs go through ``lfwd_jax.cli.main`` in-process (so compiled fits are shared with test_fit.py), and one
-bad record through a real subprocess to check that no traceback reaches the user.
+Runs go through ``lfwd_jax.cli.main`` in-process (no interpreter start per run; compiled programs come from
+the run's shared compilation cache, tests/conftest.py), and one bad record through a real subprocess to
+check that no traceback reaches the user.
 """
 from __future__ import annotations
 
