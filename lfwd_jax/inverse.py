@@ -48,6 +48,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import warnings
 from functools import lru_cache, partial
 
 import jax
@@ -1199,6 +1200,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
                 starts=starts, refine=refine,
                 first_order=first_order, first_order_steps=first_order_steps if first_order is not None else 0,
                 driven=bool(driven), substeps=default_substeps(fs) if driven else 1)
+    _note_optimiser(spec)
     theta0 = np.array([p.encode(getattr(soil if p.section == "soil" else device, p.name)) for p in params])
     design = _design(params, theta0, starts)
     Dt = spec.n_time
@@ -1207,6 +1209,24 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     hi = np.concatenate([[p.encode(p.high) for p in params], np.full(Dt, (n - 20) * T), np.full(L, np.inf)])
     return Prepared(rec, channel, spec, data, mask, design, np.asarray(t_imp0), t_start, lo, hi, soil, device, band,
                     (float(ftol), float(xtol), float(gtol), float(max_iter)), force)
+
+
+#: The last optax optimiser object seen for each fit setting (the Spec without it): see _note_optimiser.
+_OPTIMISERS: dict = {}
+
+
+def _note_optimiser(spec: Spec) -> None:
+    """Warn when a fit setting comes back with a new optimiser object: the optimiser is part of the compiled
+    program's key and optax compares optimisers by identity, so ``first_order=optax.adam(...)`` written in
+    each call compiles the whole fit again (about 20 s) although nothing else changed."""
+    if spec.first_order is None:
+        return
+    key = dataclasses.replace(spec, first_order=None)
+    seen = _OPTIMISERS.get(key)
+    if seen is not None and seen is not spec.first_order:
+        warnings.warn("first_order: a new optimiser object compiles the fit again; build it once and pass the "
+                      "same object to every fit", stacklevel=4)
+    _OPTIMISERS[key] = spec.first_order
 
 
 def _pad(p: Prepared, n: int) -> Prepared:

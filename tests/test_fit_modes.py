@@ -118,6 +118,23 @@ def test_optax_first_order_stage():
         assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
 
 
+def test_a_new_optimiser_object_for_the_same_fit_is_warned_about():
+    """optax compares optimisers by identity, so a new one is a new compiled program: say so."""
+    import warnings
+
+    import optax
+
+    rec = reference_record(SOILS["medium"], fs=5_000, impact_time=_impact(1), seed=4, name="optax")
+    opt = optax.adam(2e-2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        inverse.prepare(rec, soil=START, first_order=opt, first_order_steps=5)
+        inverse.prepare(rec, soil=START, first_order=opt, first_order_steps=5)  # the same object: no warning
+        inverse.prepare(rec, soil=START, first_order=optax.adam(2e-2), first_order_steps=6)  # another setting
+    with pytest.warns(UserWarning, match="first_order: a new optimiser object compiles the fit again"):
+        inverse.prepare(rec, soil=START, first_order=optax.adam(2e-2), first_order_steps=5)
+
+
 def test_first_order_step_follows_the_cost_gradient():
     """One optax update inside a Levenberg-Marquardt chain: plain gradient descent (optax.sgd) on cost / cost(start)
     in the scaled variables x = u / scale moves u by -lr scale^2 grad(cost) / cost(start), with the gradient from
