@@ -532,7 +532,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         gnorm = jnp.max(jnp.where(free, jnp.abs(g) / jnp.sqrt(dH), 0.0)) / jnp.sqrt(jnp.maximum(2.0 * st["cost"], 1e-300))
         code = jnp.where(gnorm <= gtol, 3, jnp.where(small_x & (accept | (lam > 1e10)), 2, jnp.where(small_f, 1, 0)))
         code = jnp.where((code == 0) & (lam > 1e16), 5, code)
-        code = jnp.where(jump, jnp.where(bad_start, 6, 0), jnp.where(fo_step, 0, code))  # 6: no finite cost at the start
+        code = jnp.where(jump | fo_step, jnp.where(bad_start, 6, 0), code)  # 6: no finite cost at the start
         cur = dict(u=jnp.where(accept, u_eval, u), cost=jnp.where(accept, cost_new, st["cost"]),
                    J=jnp.where(accept, J_new, J), r=jnp.where(accept, r_new, r))
         new = dict(st, **cur, lam=lam, nu=nu, it=it, code=code, pending=jnp.asarray(False), fresh=jnp.asarray(False))
@@ -720,7 +720,7 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
         # the edge rows: each parameter at the low and the high bound of its range with the other unknowns at
         # the best position, then the best position itself (its unweighted residual is reported)
         idx = jnp.concatenate([jnp.arange(P), jnp.arange(P), jnp.full(R - 2 * P, -1)])
-        vals = jnp.concatenate([lo[:P], hi[:P], jnp.broadcast_to(pick["u"][:1], (R - 2 * P,))])
+        vals = jnp.concatenate([lo[:P], hi[:P], jnp.zeros(R - 2 * P)])  # the last rows keep every unknown
         others = 1.0 - jax.nn.one_hot(idx, n_u, dtype=pick["u"].dtype)  # (R, n_u); idx -1: none
         return pick, others, jnp.where(others > 0, pick["u"][None, :], vals[:, None])
 
@@ -1287,9 +1287,9 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
     onset (None: the whole segment). dt_max [s]: largest simulation step (q = ceil(T / dt_max) substeps).
     starts / refine: size of the global design and number of Levenberg-Marquardt chains; max_iter, ftol,
     xtol, gtol: stopping criteria; bounds: {name: (low, high)}; first_order: an optax optimiser run for
-    first_order_steps before Levenberg-Marquardt (pass the same object to every call: a new one compiles again). driven: load-driven mode - the record's buffer_force_N
-    column drives the plate (:func:`lfwd_jax.driven.run_driven`) and a motion channel is fitted; there is
-    no impact time to fit.
+    first_order_steps before Levenberg-Marquardt (pass the same object to every call: a new one compiles
+    again). driven: load-driven mode - the record's buffer_force_N column drives the plate
+    (:func:`lfwd_jax.driven.run_driven`) and a motion channel is fitted; there is no impact time to fit.
 
     Returns a :class:`FitResult`; raises RecordError/ParameterError (one line) for bad input.
 
