@@ -88,6 +88,13 @@ def test_95_percent_intervals_cover_the_truth_at_the_nominal_rate():
         assert 0.6 < np.std(vals) / sd < 1.5, k
 
 
+def _gradient_point(p):
+    """A point off the optimum of a 5 kHz acceleration fit (log moduli, impact time, offset) and the
+    central-difference steps of its unknowns, for the gradient checks here and in test_fit_modes.py."""
+    u = jnp.asarray(np.concatenate([np.log([7e7, 1.5e8, 1.1e8]), [p.t_imp0[0] + 1e-4], [0.2]]))
+    return u, np.array([1e-5, 1e-5, 1e-5, 1e-8, 1e-4])
+
+
 def test_loss_gradient_matches_finite_differences():
     rec = reference_record(SOILS["medium"], fs=5_000, impact_time=_impact(3), seed=7)
     p = inverse.prepare(rec, soil=START)
@@ -97,10 +104,9 @@ def test_loss_gradient_matches_finite_differences():
         r = inverse._residual(spec, u, obs, p.soil, p.device)
         return 0.5 * jnp.sum(r * r)
 
-    u = jnp.asarray(np.concatenate([np.log([7e7, 1.5e8, 1.1e8]), [p.t_imp0[0] + 1e-4], [0.2]]))
+    u, steps = _gradient_point(p)
     g = jax.jit(jax.jacfwd(loss))(u)
     f = jax.jit(loss)
-    steps = np.array([1e-5, 1e-5, 1e-5, 1e-8, 1e-4])
     for i, h in enumerate(steps):
         e = np.zeros(len(u))
         e[i] = h

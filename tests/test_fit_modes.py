@@ -13,7 +13,7 @@ import pytest
 import lfwd_jax as lf
 from lfwd_jax import inverse
 from records_ref import reference_record
-from test_fit import SOILS, START, TOL, _impact
+from test_fit import SOILS, START, TOL, _gradient_point, _impact
 
 
 @pytest.mark.parametrize("channel", ["plate_velocity_m_s", "plate_displacement_m", "buffer_force_N"])
@@ -148,7 +148,7 @@ def test_first_order_step_follows_the_cost_gradient():
     p = inverse.prepare(rec, soil=START, first_order=optax.sgd(lr), first_order_steps=steps)
     spec, obs = p.spec, inverse._obs(p)
     lo, hi = jnp.asarray(p.lo), jnp.asarray(p.hi)
-    u0 = jnp.asarray(np.concatenate([np.log([7e7, 1.5e8, 1.1e8]), [p.t_imp0[0] + 1e-4], [0.2]]))
+    u0, h = _gradient_point(p)
     init, body, _, _ = inverse._lm_chain(spec, obs, p.soil, p.device, lo, hi)
     start, after = jax.jit(lambda u: (lambda s: (s, body(s)))(body(init(u))))(u0)
 
@@ -157,7 +157,6 @@ def test_first_order_step_follows_the_cost_gradient():
         return 0.5 * jnp.sum(r * r)
 
     f = jax.jit(cost)
-    h = np.array([1e-5, 1e-5, 1e-5, 1e-8, 1e-4])
     grad = np.array([(f(u0 + e) - f(u0 - e)) / (2 * e[i]) for i, e in enumerate(np.diag(h))])
     c0 = float(f(u0))
     assert float(start["cost"]) == pytest.approx(c0, rel=1e-12)  # the start's evaluation, no step
