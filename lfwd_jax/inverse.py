@@ -55,6 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _programs
 from ._io import CsvOutput, JsonOutput
 from .api import check_inputs
 from .constants import EVD_STRESS
@@ -1246,15 +1247,20 @@ def _run_batch(items: list) -> list:
     spec = items[0].spec
     stack = lambda name: jnp.asarray(np.stack([getattr(p, name) for p in items]))  # noqa: E731
     soil, device = items[0].soil, items[0].device
+    # an optax optimiser is a closure with no lasting name: such a fit is traced in every process
+    key = None if spec.first_order is not None else repr(spec)
     if len(items) == 1:
         p = items[0]
-        out = _fit_core(spec, _obs(p), soil, device, jnp.asarray(p.design),
-                        jnp.asarray(p.t_imp0), jnp.asarray(p.lo), jnp.asarray(p.hi))
+        args = (_obs(p), soil, device, jnp.asarray(p.design), jnp.asarray(p.t_imp0), jnp.asarray(p.lo),
+                jnp.asarray(p.hi))
+        core = partial(_fit_core, spec)
+        out = (_programs.cached("fit", core, key, args) or core)(*args)
         outs = [jax.tree.map(np.asarray, out)]
     else:
         obs = jax.tree.map(lambda *x: jnp.stack(x), *[_obs(p) for p in items])
-        out = _fit_batch(spec, obs, soil, device, stack("design"), stack("t_imp0"),
-                         stack("lo"), stack("hi"))
+        args = (obs, soil, device, stack("design"), stack("t_imp0"), stack("lo"), stack("hi"))
+        batch = partial(_fit_batch, spec)
+        out = (_programs.cached("fit_batch", batch, key, args) or batch)(*args)
         out = jax.tree.map(np.asarray, out)
         outs = [jax.tree.map(lambda x: x[i], out) for i in range(len(items))]
     return [_report(p.record, p.channel, p.spec, o, p.data, p.mask, p.soil, p.device, p.t_start, p.band, p.t_imp0, p.force)

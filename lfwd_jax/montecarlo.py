@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import ndtr, ndtri
 
+from . import _programs
 from ._io import CsvOutput, JsonOutput, commit_outputs, write_atomic
 from .errors import ParameterError, ScenarioError
 from .evaluate import EVALUATION_KEYS
@@ -436,7 +437,9 @@ def compiled_chunk(st: Study):
     key = ("compiled", _width(st), len(jax.devices())) + _key(st)
     if key not in _PROGRAMS:
         x = _put(np.arange(_width(st), dtype=np.int64))
-        _PROGRAMS[key] = _chunk_program(st).lower(x).compile()
+        options = _cpu_compiler_options() if _on_cpu() else None
+        kept = _programs.cached("montecarlo", _chunk_program(st), repr(key), (x,), options)  # a rerun skips the trace
+        _PROGRAMS[key] = kept if kept is not None else _chunk_program(st).lower(x).compile()
     return _PROGRAMS[key]
 
 

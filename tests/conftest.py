@@ -57,7 +57,8 @@ def pytest_configure(config):
 #: these go first and the short files fill in at the end: a long file taken last left one worker idle for
 #: ten minutes of a twenty-minute run.
 SLOW_FILES = ("test_fit.py", "test_fit_modes.py", "test_gradients.py", "test_notebooks.py", "test_cli_fit.py",
-              "test_montecarlo.py", "test_cli.py", "test_reference.py", "test_xla.py", "test_examples.py")
+              "test_montecarlo.py", "test_cli.py", "test_reference.py", "test_xla.py", "test_examples.py",
+              "test_programs.py")
 
 
 def pytest_collection_modifyitems(config, items):
