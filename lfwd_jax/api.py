@@ -139,7 +139,10 @@ def simulate(soil, device: Device | None = None, options: Options | None = None,
     if option_overrides:
         options = options.replace(**option_overrides)
     check_inputs(device, soil, options)
-    series, evaluation = run(device, soil, options)
+    from . import _programs
+
+    args = (device, soil, options)  # the options are static: they are in the arguments' tree structure
+    series, evaluation = (_programs.cached("simulate", run, "run", args) or run)(*args)
     series = {k: np.asarray(v) for k, v in series.items()}
     evaluation = {k: np.asarray(v) for k, v in evaluation.items()}
     return Result(device=device, soil=soil, options=options, series=series, evaluation=evaluation)

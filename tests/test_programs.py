@@ -135,3 +135,20 @@ def test_a_kept_fit_gives_the_same_result(programs, monkeypatch):
         assert res.std == direct.std
         assert res.impact_time_s == direct.impact_time_s
     assert abs(direct.parameters["E_dyn"] / 6e7 - 1) < 0.02
+
+
+def test_a_kept_simulation_gives_the_same_series(programs, monkeypatch):
+    soil = lf.SawToothNearField(E_dyn_l=7e7, E_dyn_u=1.5e8, K_p=9e7)
+    kw = dict(dt=5e-5, duration=0.04, drops=2)
+    monkeypatch.setattr(_programs, "_DIR", None)
+    direct = lf.simulate(soil, **kw)
+    _programs.enable(programs.parent)
+    lf.simulate(soil, **kw)
+    assert len(list(programs.glob("simulate-*.jaxexport"))) == 1
+    attempts = _from_file_only(monkeypatch)
+    kept = lf.simulate(soil, **kw)
+    assert not attempts and len(_programs._LOADED) == 1
+    for k in direct.series:
+        np.testing.assert_array_equal(kept.series[k], direct.series[k])
+    for k in direct.evaluation:
+        np.testing.assert_array_equal(kept.evaluation[k], direct.evaluation[k])
