@@ -6,6 +6,7 @@ from functools import partial
 import jax
 import numpy as np
 
+from . import _programs
 from .device import Device
 from .errors import ParameterError
 from .evaluate import evaluate_drops, running_figures, running_grid, running_init, running_quiet, running_update
@@ -80,8 +81,9 @@ def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True
 def enable_compilation_cache(path=None):
     """Keep compiled programs in JAX's persistent compilation cache, so that a later process that runs the same
     kind of simulation, fit or Monte Carlo skips most of the compilation (the ``lfwd`` command does this).
-    The fit and Monte Carlo programs are also kept as exported (traced and lowered) programs in its
-    ``programs`` sub-folder, so that such a process skips their tracing as well (:mod:`lfwd_jax._programs`).
+    The programs of :func:`simulate`, the fit and Monte Carlo are also kept as exported (traced and lowered)
+    programs in its ``programs`` sub-folder, so that such a process skips tracing them as well
+    (:mod:`lfwd_jax._programs`).
 
     path: the cache folder; default ``$LFWD_CACHE_DIR``, else ``$XDG_CACHE_HOME/lfwd_jax``, else
     ``~/.cache/lfwd_jax``. An empty ``LFWD_CACHE_DIR`` (or ``path=""``) switches it off. Returns the folder
@@ -94,8 +96,6 @@ def enable_compilation_cache(path=None):
         path = os.environ.get("LFWD_CACHE_DIR")
         if path is None:
             path = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "lfwd_jax")
-    from . import _programs
-
     _programs.enable(None)
     if not path:
         return None
@@ -105,7 +105,7 @@ def enable_compilation_cache(path=None):
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)  # the small checks too, not eager ops
     except Exception:  # noqa: BLE001
         return None
-    _programs.enable(path)  # the fit and Monte Carlo programs' traces too (lfwd_jax/_programs.py)
+    _programs.enable(path)  # the traced programs too (lfwd_jax/_programs.py)
     return str(path)
 
 
@@ -139,8 +139,6 @@ def simulate(soil, device: Device | None = None, options: Options | None = None,
     if option_overrides:
         options = options.replace(**option_overrides)
     check_inputs(device, soil, options)
-    from . import _programs
-
     args = (device, soil, options)  # the options are static: they are in the arguments' tree structure
     series, evaluation = (_programs.cached("simulate", run, "run", args) or run)(*args)
     series = {k: np.asarray(v) for k, v in series.items()}
