@@ -4,10 +4,10 @@ JAX's persistent compilation cache (:func:`lfwd_jax.enable_compilation_cache`, w
 turns on) keeps compiled executables, but it is keyed by the lowered program: every new process first traces
 the Python functions and lowers them, and only then finds the executable. For the fit of one record that is
 most of a rerun (about 6 s of tracing and 1.3 s of lowering, then 2 s to load the executable); for a Monte
-Carlo chunk about 1 s, for ``simulate`` 0.7 s. Where the compilation cache is on, those programs are also
-kept as serialized StableHLO in ``<cache folder>/programs``: a later process reads one back (milliseconds)
-and compiles it, which the compilation cache then answers. The program is the one the direct call would trace,
-so the results are bit for bit the same (tests/test_programs.py).
+Carlo chunk about 1 s (the elasticities' program 3 s), for ``simulate`` 0.7 s. Where the compilation cache
+is on, those programs are also kept as serialized StableHLO in ``<cache folder>/programs``: a later process
+reads one back (milliseconds) and compiles it, which the compilation cache then answers. The program is the
+one the direct call would trace, so the results are bit for bit the same (tests/test_programs.py).
 
 A program file is found again only when everything that shaped the trace is the same; its name is a hash of:
 the program's name and its caller's static key (the fit's settings, the Monte Carlo study); the structure,

@@ -841,6 +841,10 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     d = len(wrt)
     width = _padded(min(chunk_size, n) * d)  # pairs (sample, parameter) per call
     pairs = n * d
+    index = _put(np.zeros(width, dtype=np.int64))
+    key = ("elast", wrt, width, len(jax.devices())) + _key(st)
+    options = _cpu_compiler_options() if _on_cpu() else None
+    prog = _programs.cached("elasticities", prog, repr(key), (index, index), options) or prog  # a rerun: no trace
     out = []
     for start in range(0, pairs, width):
         size = min(width, pairs - start)

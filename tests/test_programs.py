@@ -152,3 +152,19 @@ def test_a_kept_simulation_gives_the_same_series(programs, monkeypatch):
         np.testing.assert_array_equal(kept.series[k], direct.series[k])
     for k in direct.evaluation:
         np.testing.assert_array_equal(kept.evaluation[k], direct.evaluation[k])
+
+
+def test_kept_elasticities_are_the_same(programs, monkeypatch):
+    scen = lf.from_dict({"soil": {"model": "cone", "E_dyn": 8e7}})
+    st = montecarlo.study(scen, samples=5, vary={"soil": {"E_dyn": {"dist": "lognormal", "median": 8e7, "cov": 0.3}}},
+                          duration=0.03)
+    monkeypatch.setattr(_programs, "_DIR", None)
+    direct = montecarlo.elasticities(st)["E_dyn"]
+    _programs.enable(programs.parent)
+    montecarlo.elasticities(st)
+    assert len(list(programs.glob("elasticities-*.jaxexport"))) == 1
+    attempts = _from_file_only(monkeypatch)
+    kept = montecarlo.elasticities(st)["E_dyn"]
+    assert not attempts and len(_programs._LOADED) == 1
+    np.testing.assert_array_equal(kept, direct)
+    assert np.all((direct > 0.5) & (direct < 1.5))  # Evd about proportional to E_dyn for a cone
