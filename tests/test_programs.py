@@ -1,6 +1,7 @@
 """Exported programs kept on disk (lfwd_jax/_programs.py): read back, they give the numbers of the direct call
-bit for bit (a Monte Carlo chunk with the sparse event path, a fit); a file is found again only for the same
-trace (static key, argument shapes and dtypes, the package's constants); an unreadable file is exported again.
+bit for bit (a Monte Carlo chunk with the sparse event path, a fit, a simulation, elasticities); a file is
+found again only for the same trace (static key, argument shapes and dtypes, the package's constants); an
+unreadable file is exported again.
 
 Each test gets its own empty program folder (the run's shared one, tests/conftest.py, is set aside), and
 ``jax.export.export`` is made to fail where a program must come from its file.
