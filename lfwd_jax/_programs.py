@@ -47,12 +47,7 @@ def enable(path) -> None:
             d.mkdir(parents=True, exist_ok=True)
             _DIR = d
         except OSError:
-            _DIR = None
-
-
-def folder() -> Path | None:
-    """The folder that holds the programs, or None when they are not kept."""
-    return _DIR
+            pass  # no folder: programs are traced in every process
 
 
 def _simple(v) -> bool:
@@ -114,7 +109,6 @@ def cached(name: str, fn, static_key, args: tuple, compiler_options=None):
     def compiled(exported):
         return jax.jit(exported.call, compiler_options=compiler_options).lower(*leaves).compile()
 
-    program = None
     try:
         program = compiled(jax.export.deserialize(bytearray(path.read_bytes())))
     except Exception:  # noqa: BLE001 - no file yet, or one that cannot be read back: export it again

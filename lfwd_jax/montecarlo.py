@@ -381,6 +381,11 @@ def _cpu_compiler_options():
     return CPU_COMPILER_OPTIONS
 
 
+def _compiler_options():
+    """The compiler options of this package's Monte Carlo programs on the current devices (None: XLA's)."""
+    return _cpu_compiler_options() if _on_cpu() else None
+
+
 def _batched(fn, n_args=1):
     """jit of ``fn``, a function of a batch of samples (arrays with a leading sample axis); on CPU devices a
     loop over CPU_BATCH-sample blocks, run by every device on its own shard (shard_map) when there are
@@ -437,9 +442,9 @@ def compiled_chunk(st: Study):
     key = ("compiled", _width(st), len(jax.devices())) + _key(st)
     if key not in _PROGRAMS:
         x = _put(np.arange(_width(st), dtype=np.int64))
-        options = _cpu_compiler_options() if _on_cpu() else None
-        kept = _programs.cached("montecarlo", _chunk_program(st), repr(key), (x,), options)  # a rerun skips the trace
-        _PROGRAMS[key] = kept if kept is not None else _chunk_program(st).lower(x).compile()
+        prog = _chunk_program(st)
+        kept = _programs.cached("montecarlo", prog, repr(key), (x,), _compiler_options())  # a rerun skips the trace
+        _PROGRAMS[key] = kept if kept is not None else prog.lower(x).compile()
     return _PROGRAMS[key]
 
 
@@ -843,8 +848,8 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     pairs = n * d
     index = _put(np.zeros(width, dtype=np.int64))
     key = ("elast", wrt, width, len(jax.devices())) + _key(st)
-    options = _cpu_compiler_options() if _on_cpu() else None
-    prog = _programs.cached("elasticities", prog, repr(key), (index, index), options) or prog  # a rerun: no trace
+    kept = _programs.cached("elasticities", prog, repr(key), (index, index), _compiler_options())  # a rerun: no trace
+    prog = kept or prog
     out = []
     for start in range(0, pairs, width):
         size = min(width, pairs - start)

@@ -48,7 +48,7 @@ def test_nothing_is_kept_without_a_folder(monkeypatch):
     monkeypatch.setattr(_programs, "_DIR", None)
     assert _programs.cached("t", jax.jit(lambda x: x), "k", (jnp.ones(2),)) is None
     _programs.enable("")
-    assert _programs.folder() is None
+    assert _programs._DIR is None
 
 
 def test_a_program_with_pytree_arguments_is_read_back(programs, monkeypatch):
