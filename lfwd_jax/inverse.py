@@ -1515,8 +1515,8 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
             converged = False
     if not np.isfinite(out["cost"]):
         converged = False
-    if converged and not (np.isfinite(r2) and r2 > 0):  # worse than the record's mean: the optimiser stopped, but
-        # far from any fit (a random sweep found lumped starts and band limits above fs/2 ending here)
+    if not (np.isfinite(r2) and r2 > 0):  # worse than the record's mean: converged or not, far from any fit (a
+        # random sweep found lumped starts and band limits above fs/2 ending here; a record of noise alone)
         warnings.append(f"the fitted model explains none of the record (R^2 = {r2:.3g}): the fit failed; do not use its numbers")
         converged = False
     if converged and np.isfinite(r2) and r2 < 0.9:
