@@ -24,7 +24,8 @@ time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
 1. Global stage: a scrambled Halton design of ``starts`` soil vectors around the starting values (from the
    scenario, else from the record), simulated with ``jax.vmap`` in passes of ``PASS_ROWS``, a loop whose last
    pass simulates the costs at the parameters' bounds after step 2 (they flag a parameter the record cannot
-   bound); the offset is profiled out.
+   bound); the offset is profiled out, and each drop's impact time is taken at the best of whole-interval
+   shifts of its first guess (``DESIGN_SHIFT_S``; the simulated channel shifted, no further simulation).
 2. Local stage: Levenberg-Marquardt from the ``refine`` best starts, stepped together, with Jacobians
    from ``jax.jacfwd`` through the simulation. The least-cost converged chain wins. Several independent
    chains from different basins guard against the traps a single local fit falls into (e.g. a near-field
@@ -109,6 +110,13 @@ STIFF_DT = 2e-5
 
 #: Seconds simulated beyond the window after the onset (the impact may precede the detected onset).
 SIM_MARGIN_S = 0.003
+
+#: Span [s] of the impact times that the multi-start design tries around each drop's first guess, as
+#: (earlier, later): whole sampling intervals, by shifting each design row's simulated channel (no further
+#: simulation). The guess assumes the 10 % crossing a few tenths of a ms after the impact; with a
+#: precompressed buffer or a damped one the acceleration jumps there instead, and the chains then started
+#: one or two intervals early and stayed there (E_dyn 13-15 % off, R^2 0.82; docs/fit.md).
+DESIGN_SHIFT_S = (0.7e-3, 0.3e-3)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -256,6 +264,15 @@ class Spec:
 
     def options(self) -> Options:
         return Options(dt=self.T / self.q, duration=(self.sim_len - 1) * self.T)
+
+    def time_shifts(self) -> np.ndarray:
+        """Whole sampling intervals by which the design shifts the impact times from the centre of the first
+        guess's interval (:data:`DESIGN_SHIFT_S`, one interval more on the later side; none in the
+        load-driven mode)."""
+        if not self.n_time:
+            return np.zeros(1, int)
+        early, late = DESIGN_SHIFT_S
+        return np.arange(-math.ceil(early / self.T - 1e-9), math.ceil(late / self.T - 1e-9) + 2)
 
 
 @lru_cache(maxsize=32)
@@ -432,8 +449,9 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     sample time (or at the first convergence) every impact time is confined to its current sample interval,
     where the cost is smooth. After convergence each drop's impact time is tried once in the neighbouring
     interval across its nearer edge if it lies within ``TRIAL_ZONE`` of it and a rejected step has not just
-    found that interval worse (walking on while that lowers the cost and the time sits at the far edge); a
-    trial whose Gauss-Newton prediction cannot beat the best cost is dropped after one evaluation.
+    found that interval worse (walking on while that lowers the cost and the time lies within ``TRIAL_ZONE`` of
+    the far edge); a trial whose Gauss-Newton prediction cannot beat the best cost is dropped after one
+    evaluation.
     Velocity and displacement records have no such jump (v has a kink at the impact, z not even that): their
     impact times are never confined, and not tried across edges. Confined, a chain started 3 samples early
     on a 2 kHz velocity record stopped in a wrong interval with the moduli 5-7 std off (docs/fit.md).
@@ -563,7 +581,10 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         d = st["cursor"]
         t_d = cur["u"][P + d]
         k0_d = jnp.floor(t_d / T) + 1.0
-        at_far = jnp.where(st["direction"] > 0, t_d >= (k0_d - 2 * EDGE) * T, t_d <= (k0_d - 1.0 + 2 * EDGE) * T)
+        # walk on where the improved trial's time lies within TRIAL_ZONE of the far edge: the optimum in a wrong
+        # interval need not sit at its edge (a jump at the impact from a precompressed buffer, and a modulus
+        # that shifts the pulse: one interval early at 0.69 of it, E_dyn 13 % low; docs/fit.md)
+        at_far = jnp.where(st["direction"] > 0, t_d >= (k0_d - TRIAL_ZONE) * T, t_d <= (k0_d - 1.0 + TRIAL_ZONE) * T)
         walk = st["trial"] & better & at_far
         cursor = jnp.where(st["trial"] & ~walk, d + 1, d)
         # restart from the best position (a failed trial returns there)
@@ -686,13 +707,17 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     n_design = -(-N // R)  # passes of the design; one more simulates the edge rows
     pad = n_design * R - N
     design = jnp.concatenate([theta_starts, jnp.broadcast_to(theta_starts[:1], (pad, P))]).reshape(n_design, R, P)
-    times0 = t_imp0[:Dt]
+    # the design's impact times: the centre of each first guess's sample interval (an impact on a sample
+    # time is ambiguous), shifted by whole intervals below (Spec.time_shifts)
+    times0 = (jnp.floor(t_imp0[:Dt] / spec.T) + 0.5) * spec.T
+    shifts = jnp.asarray(spec.time_shifts())
     basis = jnp.asarray(spec.linear_basis())  # the offset and the filter's start state
 
     def simulate(theta, t_imp):
         return _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
 
-    def profiled_cost(pred, sw):
+    def drop_costs(pred, sw):
+        """Cost per drop (D,) with the linear unknowns profiled out, and those unknowns (D, 1 + n_free)."""
         data, mask = obs["data"], obs["mask"]
         w = mask.astype(pred.dtype) * sw
         # the linear unknowns of each drop (offset, the filter's start state) by weighted least squares
@@ -701,14 +726,36 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
         G = G + 1e-12 * jnp.eye(basis.shape[0]) * jnp.maximum(jnp.trace(G, axis1=1, axis2=2), 1e-300)[:, None, None]
         lin = jnp.linalg.solve(G, (A @ (w * (data - pred))[:, :, None]))[..., 0]  # (D, 1 + n_free)
         r = w * (pred + lin @ basis - data)
-        c = 0.5 * jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(c), c, jnp.inf), jnp.concatenate([lin[:, 0], lin[:, 1:].ravel()])
+        c = 0.5 * jnp.sum(r * r, axis=1)
+        return jnp.where(jnp.isfinite(c), c, jnp.inf), lin
 
-    def local_stage(costs, lins):
+    def profiled_cost(pred, sw, t_row):
+        """A design row's cost with each drop's impact time at the best of its shifts by whole intervals: the
+        simulated channel and weights moved by m samples are those of the impact time moved by m T (the same
+        sub-sample phase; the filter is linear and starts at rest), so no further simulation is needed.
+        Returns (cost, linear unknowns, impact times)."""
+        def at(m):
+            k = jnp.arange(spec.n) - m
+            inside = (k >= 0)[None, :]
+            moved = jnp.clip(k, 0, spec.n - 1)  # beyond the end: hold the last value (at rest)
+            c, lin = drop_costs(jnp.where(inside, pred[:, moved], 0.0), jnp.where(inside, sw[:, moved], 1.0))
+            t = t_row + m * spec.T
+            ok = (t >= lo[P:P + Dt]) & (t <= hi[P:P + Dt])
+            return c.at[:Dt].set(jnp.where(ok, c[:Dt], jnp.inf)), lin
+
+        c, lin = jax.vmap(at)(shifts)  # (S, D), (S, D, 1 + n_free)
+        pick = jnp.argmin(c, axis=0)  # per drop: the drops' costs are separate given the parameters
+        c = jnp.take_along_axis(c, pick[None], axis=0)[0]
+        lin = jnp.take_along_axis(lin, pick[None, :, None], axis=0)[0]
+        total = jnp.sum(c)
+        return (jnp.where(jnp.isfinite(total), total, jnp.inf), jnp.concatenate([lin[:, 0], lin[:, 1:].ravel()]),
+                t_row + shifts[pick[:Dt]] * spec.T)
+
+    def local_stage(costs, lins, times):
         """The Levenberg-Marquardt chains from the best starts; the best chain and the edge rows."""
         costs, lins = costs.reshape(-1)[:N], lins.reshape(n_design * R, -1)[:N]
         order = jnp.argsort(costs)[: spec.refine]
-        times = jnp.broadcast_to(times0, (spec.refine, Dt))
+        times = times.reshape(n_design * R, Dt)[order]
         u_starts = jnp.clip(jnp.concatenate([theta_starts[order], times, lins[order]], axis=1), lo, hi)
         chains = _levenberg_marquardt(spec, u_starts, obs, soil, device, lo, hi)
         converged = jnp.isin(chains["code"], jnp.asarray(_CONVERGED_CODES))
@@ -727,28 +774,30 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
 
     costs0 = jnp.full((n_design, R), jnp.inf, dtype=jnp.float64)
     lins0 = jnp.zeros((n_design, R, D * (1 + spec.n_free)), dtype=jnp.float64)
+    times_0 = jnp.zeros((n_design, R, Dt), dtype=jnp.float64)
     # the local stage's outputs as zeros for the loop's start: its shapes from a trace that the cond reuses
     # (an inner jit caches its trace; tracing the local stage twice cost 2 s)
     local_stage = jax.jit(local_stage)
-    stage0 = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(local_stage, costs0, lins0))
+    stage0 = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(local_stage, costs0, lins0, times_0))
     sims0 = (jnp.zeros((R, D, spec.n)), jnp.zeros((R, D, spec.n)))  # a pass's simulated channels and weights
 
     def one_pass(c, p):
-        costs, lins, stage, _ = c
+        costs, lins, times, stage, _ = c
         in_design = p < n_design
         theta = jnp.where(in_design, design[jnp.minimum(p, n_design - 1)], stage[2][:, :P])
         t_rows = jnp.where(in_design, jnp.broadcast_to(times0, (R, Dt)), stage[2][:, P:P + Dt])
         pred, sw = jax.vmap(simulate)(theta, t_rows)
-        cost, lin = jax.vmap(profiled_cost)(pred, sw)
+        cost, lin, t_best = jax.vmap(profiled_cost)(pred, sw, t_rows)
         cost = jnp.where(p * R + jnp.arange(R) < N, cost, jnp.inf)  # the padding rows never count
         this = jnp.arange(n_design) == p
         costs = jnp.where(this[:, None], cost[None, :], costs)
         lins = jnp.where(this[:, None, None], lin[None], lins)
-        stage = jax.lax.cond(p == n_design - 1, local_stage, lambda *_: stage, costs, lins)
-        return (costs, lins, stage, (pred, sw)), None
+        times = jnp.where(this[:, None, None], t_best[None], times)
+        stage = jax.lax.cond(p == n_design - 1, local_stage, lambda *_: stage, costs, lins, times)
+        return (costs, lins, times, stage, (pred, sw)), None
 
-    (costs, _, (pick, others, u_rows), (pred, sw)), _ = jax.lax.scan(
-        one_pass, (costs0, lins0, stage0, sims0), jnp.arange(n_design + 1))
+    (costs, _, _, (pick, others, u_rows), (pred, sw)), _ = jax.lax.scan(
+        one_pass, (costs0, lins0, times_0, stage0, sims0), jnp.arange(n_design + 1))
     pick["start_costs"] = costs.reshape(-1)[:N]
 
     # cost with one parameter at a bound of its range and the other unknowns re-adjusted by one linearised
@@ -1193,7 +1242,9 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
         if CHANNELS[channel] == "zp":  # a displacement rises like (t - t_imp)^2: extrapolate from two crossings
             t_imp0.append(max(_quadratic_onset(x[a:b], fs), 0.0))
         else:
-            t_imp0.append(max((k1 - 0.5) * T - 3e-4, 0.0))  # the 10 % crossing lies a few tenths of a ms after impact
+            # the 10 % crossing lies a few tenths of a ms after the impact (at once where the acceleration jumps
+            # there: the design tries whole-interval shifts of this guess, DESIGN_SHIFT_S)
+            t_imp0.append(max((k1 - 0.5) * T - 3e-4, 0.0))
         t_start.append(float(rec.time[a]))
     from .driven import default_substeps
 

@@ -191,6 +191,50 @@ def test_chain_started_in_the_wrong_sample_interval_walks_back():
     assert rms < 1.15 * sigma, (rms, sigma)
 
 
+#: A precompressed, damped buffer: the plate acceleration jumps at the impact (by (k z0pre + c v1) / M), so
+#: the 10 % crossing is the first sample after it, where the first guess assumes a few tenths of a ms later.
+JUMP_DEVICE = lf.Device(drop_mass=13.47, plate_mass=16.85, drop_height=0.4445, buffer_stiffness=8.28e5,
+                        buffer_damping=588.0, buffer_precompression=1e-3)
+
+
+def test_chain_started_two_intervals_early_walks_on_past_an_inner_minimum():
+    """From the first guess, two sample intervals early on this record, the chain's first trial finds the
+    next interval better but its minimum there inside the interval (0.69 of it, not at the far edge, with
+    E_dyn 13 % low): the trial must walk on into the interval of the truth (it stopped there, R^2 0.82)."""
+    truth = lf.Cone(E_dyn=9.484e7, poisson=0.228, density=2175.0)
+    fs, t_true = 6_000.0, 5.971e-3
+    rec = reference_record(truth, fs=fs, impact_time=t_true, seed=0, device=JUMP_DEVICE, name="jump")
+    p = inverse.prepare(rec, soil=lf.Cone(E_dyn=1e8, poisson=0.228, density=2175.0), device=JUMP_DEVICE)
+    T, P = p.spec.T, p.spec.n_theta
+    t_rel = t_true - p.t_start[0]
+    assert math.floor(t_rel / T) - math.floor(p.t_imp0[0] / T) == 2  # the case: the guess two intervals early
+    start = np.array([[math.log(1e8), p.t_imp0[0], 0.5]])
+    out = inverse._levenberg_marquardt(p.spec, jnp.asarray(start), inverse._obs(p), p.soil, p.device,
+                                       jnp.asarray(p.lo), jnp.asarray(p.hi))
+    assert int(out["code"][0]) in inverse._CONVERGED_CODES
+    assert math.floor(float(out["u"][0, P]) / T) == math.floor(t_rel / T)
+    assert abs(math.exp(float(out["u"][0, 0])) / truth.E_dyn - 1) < 0.01
+    sigma = 0.01 * np.max(np.abs(rec.channels["plate_acceleration_m_s2"] - 0.5))
+    assert math.sqrt(2.0 * float(out["cost"][0]) / float(out["m"][0])) < 1.15 * sigma
+
+
+def test_impact_two_intervals_after_the_first_guess_is_found_by_the_design():
+    """The same kind of device at 5 kHz: the first guess lies on the sample time two intervals before the
+    impact, and a chain started there stays at the near edge of its interval, pulled away from the truth
+    (E_dyn_l 15 % low, R^2 0.82). The design tries each start at whole-interval shifts of the impact time
+    (inverse.DESIGN_SHIFT_S), so the chains start in the right interval."""
+    truth = lf.SawTooth(E_dyn_l=5.512e7, E_dyn_u=7.168e7, poisson=0.31, density=1994.0)
+    device = dataclasses.replace(JUMP_DEVICE, drop_mass=9.466, plate_mass=18.83, drop_height=0.511,
+                                 buffer_stiffness=4.039e5, buffer_damping=572.5)
+    fs, t_true = 5_000.0, 3.889e-3
+    rec = reference_record(truth, fs=fs, impact_time=t_true, seed=1, device=device, name="jump5k")
+    res = lf.fit(rec, soil=lf.SawTooth(E_dyn_l=1e8, E_dyn_u=2e8, poisson=0.31, density=1994.0), device=device)
+    assert res.converged and res.r_squared > 0.99, res.warnings
+    assert abs(res.impact_time_s[0] - t_true) < 0.1 / fs
+    for k in ("E_dyn_l", "E_dyn_u"):
+        assert abs(res.parameters[k] - getattr(truth, k)) < 3 * res.std[k], k
+
+
 def test_velocity_record_started_early():
     """A velocity has a kink at the impact, not a jump: its cost is continuous in the impact time. Confined
     to sample intervals like the acceleration's, a chain started 4 samples early stopped half a sample to
