@@ -26,7 +26,8 @@ time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
    pass simulates the costs at the parameters' bounds after step 2 (they flag a parameter the record cannot
    bound); the offset is profiled out, and each drop's impact time is taken at the best of whole-interval
    shifts of its first guess (``DESIGN_SHIFT_S``; the simulated channel shifted, no further simulation).
-2. Local stage: Levenberg-Marquardt from the ``refine`` best starts, stepped together, with Jacobians
+2. Local stage: Levenberg-Marquardt from the ``refine`` best starts at the first guess of the impact times
+   and the ``refine`` best at their best shifts, stepped together, with Jacobians
    from ``jax.jacfwd`` through the simulation. The least-cost converged chain wins. Several independent
    chains from different basins guard against the traps a single local fit falls into (e.g. a near-field
    stiffness K_p several times too large); a chain that can no longer beat a converged one is dropped.
@@ -266,9 +267,8 @@ class Spec:
         return Options(dt=self.T / self.q, duration=(self.sim_len - 1) * self.T)
 
     def time_shifts(self) -> np.ndarray:
-        """Whole sampling intervals by which the design shifts the impact times from the centre of the first
-        guess's interval (:data:`DESIGN_SHIFT_S`, one interval more on the later side; none in the
-        load-driven mode)."""
+        """Whole sampling intervals by which the design shifts the impact times from the first guess
+        (:data:`DESIGN_SHIFT_S`, one interval more on the later side; none in the load-driven mode)."""
         if not self.n_time:
             return np.zeros(1, int)
         early, late = DESIGN_SHIFT_S
@@ -707,10 +707,8 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     n_design = -(-N // R)  # passes of the design; one more simulates the edge rows
     pad = n_design * R - N
     design = jnp.concatenate([theta_starts, jnp.broadcast_to(theta_starts[:1], (pad, P))]).reshape(n_design, R, P)
-    # the design's impact times: the centre of each first guess's sample interval (an impact on a sample
-    # time is ambiguous), shifted by whole intervals below (Spec.time_shifts)
-    times0 = (jnp.floor(t_imp0[:Dt] / spec.T) + 0.5) * spec.T
-    shifts = jnp.asarray(spec.time_shifts())
+    times0 = t_imp0[:Dt]
+    shifts = jnp.asarray(spec.time_shifts())  # whole intervals by which the design moves the impact times
     basis = jnp.asarray(spec.linear_basis())  # the offset and the filter's start state
 
     def simulate(theta, t_imp):
@@ -733,7 +731,8 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
         """A design row's cost with each drop's impact time at the best of its shifts by whole intervals: the
         simulated channel and weights moved by m samples are those of the impact time moved by m T (the same
         sub-sample phase; the filter is linear and starts at rest), so no further simulation is needed.
-        Returns (cost, linear unknowns, impact times)."""
+        Returns (cost, linear unknowns, impact times) at the best shifts, then (cost, linear unknowns) at the
+        first guess."""
         def at(m):
             k = jnp.arange(spec.n) - m
             inside = (k >= 0)[None, :]
@@ -745,18 +744,26 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
 
         c, lin = jax.vmap(at)(shifts)  # (S, D), (S, D, 1 + n_free)
         pick = jnp.argmin(c, axis=0)  # per drop: the drops' costs are separate given the parameters
-        c = jnp.take_along_axis(c, pick[None], axis=0)[0]
-        lin = jnp.take_along_axis(lin, pick[None, :, None], axis=0)[0]
-        total = jnp.sum(c)
-        return (jnp.where(jnp.isfinite(total), total, jnp.inf), jnp.concatenate([lin[:, 0], lin[:, 1:].ravel()]),
-                t_row + shifts[pick[:Dt]] * spec.T)
+        flat = lambda total, lin: (jnp.where(jnp.isfinite(total), total, jnp.inf),  # noqa: E731
+                                   jnp.concatenate([lin[:, 0], lin[:, 1:].ravel()]))
+        zero = int(np.flatnonzero(spec.time_shifts() == 0)[0])
+        best = flat(jnp.sum(jnp.take_along_axis(c, pick[None], axis=0)[0]),
+                    jnp.take_along_axis(lin, pick[None, :, None], axis=0)[0])
+        return best + (t_row + shifts[pick[:Dt]] * spec.T,) + flat(jnp.sum(c[zero]), lin[zero])
 
-    def local_stage(costs, lins, times):
-        """The Levenberg-Marquardt chains from the best starts; the best chain and the edge rows."""
-        costs, lins = costs.reshape(-1)[:N], lins.reshape(n_design * R, -1)[:N]
-        order = jnp.argsort(costs)[: spec.refine]
-        times = times.reshape(n_design * R, Dt)[order]
-        u_starts = jnp.clip(jnp.concatenate([theta_starts[order], times, lins[order]], axis=1), lo, hi)
+    def local_stage(costs, lins, times, costs_g, lins_g):
+        """The Levenberg-Marquardt chains from the best starts; the best chain and the edge rows. ``refine``
+        chains start from the best candidates at the first guess of the impact times (``costs_g``,
+        ``lins_g``), ``refine`` more from the best at their best shifts of it: where the acceleration jumps
+        at the impact the guess lies intervals early, and on band-limited records a shift chosen at a
+        candidate's parameters can lead into a worse basin (K_p 59 % high); the least cost wins."""
+        def starts(costs, lins, times):
+            costs, lins = costs.reshape(-1)[:N], lins.reshape(n_design * R, -1)[:N]
+            order = jnp.argsort(costs)[: spec.refine]
+            return jnp.concatenate([theta_starts[order], times[order], lins[order]], axis=1)
+
+        u_starts = jnp.clip(jnp.concatenate([starts(costs_g, lins_g, jnp.broadcast_to(times0, (N, Dt))),
+                                             starts(costs, lins, times.reshape(n_design * R, Dt)[:N])]), lo, hi)
         chains = _levenberg_marquardt(spec, u_starts, obs, soil, device, lo, hi)
         converged = jnp.isin(chains["code"], jnp.asarray(_CONVERGED_CODES))
         key = jnp.where(converged, chains["cost"], jnp.inf)
@@ -778,26 +785,28 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     # the local stage's outputs as zeros for the loop's start: its shapes from a trace that the cond reuses
     # (an inner jit caches its trace; tracing the local stage twice cost 2 s)
     local_stage = jax.jit(local_stage)
-    stage0 = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(local_stage, costs0, lins0, times_0))
+    stage0 = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
+                          jax.eval_shape(local_stage, costs0, lins0, times_0, costs0, lins0))
     sims0 = (jnp.zeros((R, D, spec.n)), jnp.zeros((R, D, spec.n)))  # a pass's simulated channels and weights
 
     def one_pass(c, p):
-        costs, lins, times, stage, _ = c
+        costs, lins, times, costs_g, lins_g, stage, _ = c
         in_design = p < n_design
         theta = jnp.where(in_design, design[jnp.minimum(p, n_design - 1)], stage[2][:, :P])
         t_rows = jnp.where(in_design, jnp.broadcast_to(times0, (R, Dt)), stage[2][:, P:P + Dt])
         pred, sw = jax.vmap(simulate)(theta, t_rows)
-        cost, lin, t_best = jax.vmap(profiled_cost)(pred, sw, t_rows)
-        cost = jnp.where(p * R + jnp.arange(R) < N, cost, jnp.inf)  # the padding rows never count
+        cost, lin, t_best, cost_g, lin_g = jax.vmap(profiled_cost)(pred, sw, t_rows)
+        real = p * R + jnp.arange(R) < N  # the padding rows never count
+        cost, cost_g = jnp.where(real, cost, jnp.inf), jnp.where(real, cost_g, jnp.inf)
         this = jnp.arange(n_design) == p
-        costs = jnp.where(this[:, None], cost[None, :], costs)
-        lins = jnp.where(this[:, None, None], lin[None], lins)
-        times = jnp.where(this[:, None, None], t_best[None], times)
-        stage = jax.lax.cond(p == n_design - 1, local_stage, lambda *_: stage, costs, lins, times)
-        return (costs, lins, times, stage, (pred, sw)), None
+        costs, costs_g = (jnp.where(this[:, None], x[None, :], xs) for x, xs in ((cost, costs), (cost_g, costs_g)))
+        lins, lins_g, times = (jnp.where(this[:, None, None], x[None], xs)
+                               for x, xs in ((lin, lins), (lin_g, lins_g), (t_best, times)))
+        stage = jax.lax.cond(p == n_design - 1, local_stage, lambda *_: stage, costs, lins, times, costs_g, lins_g)
+        return (costs, lins, times, costs_g, lins_g, stage, (pred, sw)), None
 
-    (costs, _, _, (pick, others, u_rows), (pred, sw)), _ = jax.lax.scan(
-        one_pass, (costs0, lins0, times_0, stage0, sims0), jnp.arange(n_design + 1))
+    (_, _, _, costs, _, (pick, others, u_rows), (pred, sw)), _ = jax.lax.scan(
+        one_pass, (costs0, lins0, times_0, costs0, lins0, stage0, sims0), jnp.arange(n_design + 1))
     pick["start_costs"] = costs.reshape(-1)[:N]
 
     # cost with one parameter at a bound of its range and the other unknowns re-adjusted by one linearised
@@ -1342,7 +1351,8 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
     band_limit: "record" (apply the filter the record's metadata names), a (low, high) pair in Hz, True
     (the paper's 8-100 Hz unless the record names one) or None. window [s]: fitted span after the impact
     onset (None: the whole segment). dt_max [s]: largest simulation step (q = ceil(T / dt_max) substeps).
-    starts / refine: size of the global design and number of Levenberg-Marquardt chains; max_iter, ftol,
+    starts / refine: size of the global design and number of Levenberg-Marquardt chains (twice that run:
+    from the first guess of the impact times and from the best shift of it); max_iter, ftol,
     xtol, gtol: stopping criteria; bounds: {name: (low, high)}; first_order: an optax optimiser run for
     first_order_steps before Levenberg-Marquardt (pass the same object to every call: a new one compiles
     again). driven: load-driven mode - the record's buffer_force_N column drives the plate
