@@ -749,7 +749,11 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
         zero = int(np.flatnonzero(spec.time_shifts() == 0)[0])
         best = flat(jnp.sum(jnp.take_along_axis(c, pick[None], axis=0)[0]),
                     jnp.take_along_axis(lin, pick[None, :, None], axis=0)[0])
-        return best + (t_row + shifts[pick[:Dt]] * spec.T,) + flat(jnp.sum(c[zero]), lin[zero])
+        # a chain starts at the centre of the interval that its shift was evaluated in (k0 + m, k0 as in
+        # _predict_drops): t_row + m T itself lies on a sample time where t_row does, and rounding can then
+        # put it into the interval before (a fit at 5 kHz stopped one interval early, E_dyn_l 16 % low)
+        t_best = (jnp.floor(t_row / spec.T) + 0.5 + shifts[pick[:Dt]]) * spec.T
+        return best + (t_best,) + flat(jnp.sum(c[zero]), lin[zero])
 
     def local_stage(costs, lins, times, costs_g, lins_g):
         """The Levenberg-Marquardt chains from the best starts; the best chain and the edge rows. ``refine``

@@ -218,17 +218,28 @@ def test_chain_started_two_intervals_early_walks_on_past_an_inner_minimum():
     assert math.sqrt(2.0 * float(out["cost"][0]) / float(out["m"][0])) < 1.15 * sigma
 
 
-def test_impact_two_intervals_after_the_first_guess_is_found_by_the_design():
+@pytest.mark.parametrize("case", [
+    (dict(E_dyn_l=5.512e7, E_dyn_u=7.168e7, poisson=0.31, density=1994.0),
+     dict(drop_mass=9.466, plate_mass=18.83, drop_height=0.511, buffer_stiffness=4.039e5, buffer_damping=572.5),
+     3.889e-3, 1),
+    (dict(E_dyn_l=1.115e8, E_dyn_u=2.449e8, poisson=0.396, density=1790.0),
+     dict(drop_mass=8.788, plate_mass=13.05, drop_height=0.6334, buffer_stiffness=4.198e5, buffer_damping=580.1),
+     4.851e-3, 5),
+], ids=["two_intervals", "on_a_sample_time"])
+def test_impact_intervals_after_the_first_guess_is_found_by_the_design(case):
     """The same kind of device at 5 kHz: the first guess lies on the sample time two intervals before the
     impact, and a chain started there stays at the near edge of its interval, pulled away from the truth
-    (E_dyn_l 15 % low, R^2 0.82). The design tries each start at whole-interval shifts of the impact time
-    (inverse.DESIGN_SHIFT_S), so the chains start in the right interval."""
-    truth = lf.SawTooth(E_dyn_l=5.512e7, E_dyn_u=7.168e7, poisson=0.31, density=1994.0)
-    device = dataclasses.replace(JUMP_DEVICE, drop_mass=9.466, plate_mass=18.83, drop_height=0.511,
-                                 buffer_stiffness=4.039e5, buffer_damping=572.5)
-    fs, t_true = 5_000.0, 3.889e-3
-    rec = reference_record(truth, fs=fs, impact_time=t_true, seed=1, device=device, name="jump5k")
-    res = lf.fit(rec, soil=lf.SawTooth(E_dyn_l=1e8, E_dyn_u=2e8, poisson=0.31, density=1994.0), device=device)
+    (E_dyn_l 15-16 % low, R^2 0.71-0.82). The design tries each start at whole-interval shifts of the impact
+    time (inverse.DESIGN_SHIFT_S), so the chains start in the right interval: at its centre, since the
+    guess moved by whole intervals lies on a sample time, and rounding put it into the interval before
+    (the second case)."""
+    soil_kw, dev_kw, t_true, seed = case
+    truth = lf.SawTooth(**soil_kw)
+    device = dataclasses.replace(JUMP_DEVICE, **dev_kw)
+    fs = 5_000.0
+    rec = reference_record(truth, fs=fs, impact_time=t_true, seed=seed, device=device, name="jump5k")
+    start = lf.SawTooth(E_dyn_l=1e8, E_dyn_u=2e8, poisson=soil_kw["poisson"], density=soil_kw["density"])
+    res = lf.fit(rec, soil=start, device=device)
     assert res.converged and res.r_squared > 0.99, res.warnings
     assert abs(res.impact_time_s[0] - t_true) < 0.1 / fs
     for k in ("E_dyn_l", "E_dyn_u"):
