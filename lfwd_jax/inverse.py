@@ -708,7 +708,8 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     pad = n_design * R - N
     design = jnp.concatenate([theta_starts, jnp.broadcast_to(theta_starts[:1], (pad, P))]).reshape(n_design, R, P)
     times0 = t_imp0[:Dt]
-    shifts = jnp.asarray(spec.time_shifts())  # whole intervals by which the design moves the impact times
+    shift_list = spec.time_shifts()  # whole intervals by which the design moves the impact times
+    shifts, zero = jnp.asarray(shift_list), int(np.flatnonzero(shift_list == 0)[0])  # zero: the first guess
     basis = jnp.asarray(spec.linear_basis())  # the offset and the filter's start state
 
     def simulate(theta, t_imp):
@@ -746,7 +747,6 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
         pick = jnp.argmin(c, axis=0)  # per drop: the drops' costs are separate given the parameters
         flat = lambda total, lin: (jnp.where(jnp.isfinite(total), total, jnp.inf),  # noqa: E731
                                    jnp.concatenate([lin[:, 0], lin[:, 1:].ravel()]))
-        zero = int(np.flatnonzero(spec.time_shifts() == 0)[0])
         best = flat(jnp.sum(jnp.take_along_axis(c, pick[None], axis=0)[0]),
                     jnp.take_along_axis(lin, pick[None, :, None], axis=0)[0])
         # a chain starts at the centre of the interval that its shift was evaluated in (k0 + m, k0 as in
