@@ -36,8 +36,10 @@ time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
    sample interval, where the cost is smooth, and the neighbouring interval is tried once
    (:func:`_lm_chain`).
 3. Uncertainty: Gauss-Newton covariance sigma^2 (J^T J)^-1 in u, with sigma^2 = SSR / (n - p) estimated
-   from the residuals. 95 % intervals are u +- 1.96 sd mapped back (so they stay positive), the correlation
-   matrix is that of u.
+   from the residuals; where the residuals are correlated (an autoregressive model of them, order chosen by
+   BIC, :func:`residual_autocorrelation`: noise that went through the band limit, a systematic misfit) the
+   sandwich sigma_c^2 (J^T J)^-1 J^T R J (J^T J)^-1 instead. 95 % intervals are u +- 1.96 sd mapped back (so
+   they stay positive), the correlation matrix is that of u.
 Stopping (MINPACK-like, per chain): relative cost decrease < ``ftol``, largest scaled step < ``xtol``
 (1e-5 in log units for parameters, in samples for impact times), or scaled gradient < ``gtol``: converged;
 ``max_iter`` reached or the damping grew without bound: not converged, reported as a failure.
@@ -945,6 +947,9 @@ class FitResult(JsonOutput):
     chains: dict = None
     band: tuple | None = None
     force: np.ndarray = None  # the driving force (drops, n) of a load-driven fit, else None
+    #: the residuals' noise model behind the intervals: AR order (0: independent), lag-1 autocorrelation, and
+    #: the largest factor by which it widened a parameter's interval over the independent-noise one
+    residual_noise: dict = None
 
     @property
     def unit(self) -> str:
@@ -973,6 +978,7 @@ class FitResult(JsonOutput):
             "warnings": list(self.warnings),
             "n_samples": int(self.n_samples),
             "noise_std": f(self.noise_std),
+            "residual_noise": dict(self.residual_noise) if self.residual_noise else None,
             "soil_model": getattr(self.soil, "name", None),
             "band_limit_hz": list(self.band) if self.band else None,
         }
@@ -996,6 +1002,10 @@ class FitResult(JsonOutput):
             label = "impact time" + (f" {i + 1}" if len(self.impact_time_s) > 1 else "")
             lines.append(f"  {label:<14}{t * 1e3:>10.4f} ms   [{a * 1e3:>8.4f}, {b * 1e3:>8.4f}] ms")
         lines.append(f"  RMS residual {self.rms_residual:.4g} {self.unit}, R^2 = {self.r_squared:.6f}")
+        rn = self.residual_noise or {}
+        if rn.get("interval_factor", 1.0) > 1.0:
+            lines.append(f"  residuals correlated (AR({rn['ar_order']}), lag-1 autocorrelation {rn['lag1']:+.2f}): "
+                         f"intervals up to {rn['interval_factor']:.2g} x wider than for independent noise")
         names = list(self.parameters)
         if len(names) > 1:
             lines.append("  correlation: " + ", ".join(
@@ -1498,6 +1508,67 @@ def _design(params, theta0, starts: int) -> np.ndarray:
     return np.array(rows[:starts])
 
 
+#: Largest order of the autoregressive model of the residuals (the intervals' noise model, docs/fit.md).
+AR_MAX_ORDER = 30
+
+
+def residual_autocorrelation(r, mask, max_order: int = AR_MAX_ORDER):
+    """``(order, rho)``: an autoregressive model AR(p) of the fit's residuals and its autocorrelation rho[k] at
+    lags k = 0 .. n - 1 samples (rho[0] = 1).
+
+    r, mask: (drops, n) residuals (zero where not fitted) and the fitted samples. The drops are segments of one
+    noise process, independent of each other: the sample autocovariances c_k = sum_t r_t r_(t+k) / N are
+    pooled over them (N fitted samples in all; the biased estimate, which keeps the model stationary). The
+    AR(p) coefficients solve the Yule-Walker equations (Levinson-Durbin recursion) for p = 0 .. max_order
+    (at most N / 10), and p is the one with the least Bayesian information criterion N ln v_p + p ln N (v_p the
+    innovation variance), so that independent noise gives p = 0 and rho = (1, 0, 0, ...). The model's
+    autocorrelation equals the sample one up to lag p and continues by the AR recursion beyond it.
+    """
+    r = np.where(mask, np.asarray(r, float), 0.0)
+    D, n = r.shape
+    N = int(np.sum(mask))
+    top = int(min(max_order, N // 10, n - 1))
+    c = np.array([np.sum(r[:, : n - k] * r[:, k:]) for k in range(top + 1)]) / max(N, 1)
+    rho = np.zeros(n)
+    rho[0] = 1.0
+    if top < 1 or not c[0] > 0:
+        return 0, rho
+    phi, v = np.zeros(0), c[0]
+    best = (N * math.log(v), 0, phi)
+    for p in range(1, top + 1):  # Levinson-Durbin: the AR(p) fit from the AR(p - 1) one
+        k = (c[p] - phi @ c[p - 1:0:-1]) / v
+        if not abs(k) < 1.0:
+            break
+        phi = np.concatenate([phi - k * phi[::-1], [k]])
+        v = v * (1.0 - k * k)
+        bic = N * math.log(v) + p * math.log(N)
+        if bic < best[0]:
+            best = (bic, p, phi)
+    _, order, phi = best
+    if order == 0:
+        return 0, rho
+    rho[: order + 1] = c[: order + 1] / c[0]
+    for k in range(order + 1, n):
+        rho[k] = phi @ rho[k - 1::-1][:order]  # rho_k = sum_j phi_j rho_(k-j)
+    return order, rho
+
+
+def correlated_information(J, drops: int, rho):
+    """J^T R J for residuals correlated as rho (:func:`residual_autocorrelation`) within each drop and
+    independent between drops: R is the Toeplitz matrix rho[|i - j|] of a drop's n samples, J is (drops n, p).
+    R J is the convolution of each column with rho over lags -(n - 1) .. n - 1, taken by FFT on a grid of at
+    least 2 n - 1 points (no wrap-around), so no n x n matrix is formed."""
+    n = len(rho)
+    Jd = np.asarray(J, float).reshape(drops, n, -1)
+    L = 1 << (2 * n - 1).bit_length()
+    kernel = np.zeros(L)
+    kernel[:n] = rho
+    kernel[L - n + 1:] = rho[:0:-1]  # negative lags
+    RJ = np.fft.irfft(np.fft.rfft(kernel)[None, :, None] * np.fft.rfft(Jd, n=L, axis=1), n=L, axis=1)[:, :n]
+    B = np.einsum("dti,dtj->ij", Jd, RJ)
+    return 0.5 * (B + B.T)
+
+
 def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band, t_imp0=(), force=None) -> FitResult:
     P, D = spec.n_theta, spec.drops
     code = int(out["code"])
@@ -1513,12 +1584,31 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     JtJ = J.T @ J
     dscale = np.sqrt(np.maximum(np.diag(JtJ), 1e-300))
     Hs = JtJ / np.outer(dscale, dscale)
+    # correlated residuals (a band-limited record's filtered noise, a systematic misfit): the covariance of the
+    # least-squares estimate is the sandwich sigma^2 (J^T J)^-1 J^T R J (J^T J)^-1, R the residuals' correlation
+    ar_order, rho = residual_autocorrelation(np.reshape(r, (D, -1)), mask)
     try:
         cond = float(np.linalg.cond(Hs))
-        cov = np.linalg.pinv(Hs, rcond=1e-15) / np.outer(dscale, dscale) * sigma2
+        Hinv = np.linalg.pinv(Hs, rcond=1e-15)
+        cov_white = Hinv / np.outer(dscale, dscale) * sigma2
+        if ar_order > 0:
+            Bs = correlated_information(J, D, rho) / np.outer(dscale, dscale)
+            # E[SSR] = sigma^2 (m - tr(H R)) with H the hat matrix: the fit absorbs more of correlated noise
+            dof_c = max(m - float(np.trace(Hinv @ Bs)), 1.0)
+            sigma2_c = ssr / dof_c
+            cov = Hinv @ Bs @ Hinv / np.outer(dscale, dscale) * sigma2_c
+        else:
+            cov = cov_white
     except np.linalg.LinAlgError:
         cond, cov = float("inf"), np.full((p_all, p_all), np.nan)
+        cov_white = cov
+    with np.errstate(invalid="ignore", divide="ignore"):
+        widen = np.sqrt(np.diag(cov)[:P] / np.diag(cov_white)[:P])
+    if P and not np.any(widen >= 1.0):  # never narrower than for independent noise (spurious negative correlation)
+        cov, widen = cov_white, np.ones(P)
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    noise = dict(ar_order=int(ar_order), lag1=float(rho[1]) if len(rho) > 1 else 0.0,
+                 interval_factor=float(np.nanmax(widen)) if P and np.any(np.isfinite(widen)) else 1.0)
     names = [p.name for p in spec.params]
     with np.errstate(invalid="ignore", divide="ignore"):
         corr_u = cov / np.outer(sd, sd)
@@ -1555,12 +1645,13 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
             if np.isfinite(c) and abs(c) > 0.95:
                 warnings.append(f"{names[i]} and {names[j]} are strongly correlated (r = {c:+.3f}): "
                                 "not separately identifiable from this record")
-    threshold = 0.5 * 3.841 * sigma2  # 95 % of chi-square(1), as a cost difference
+    # 95 % of chi-square(1) as a cost difference, scaled as the parameter's variance for correlated residuals
+    threshold = 0.5 * 3.841 * sigma2 * np.where(np.isfinite(widen), np.maximum(widen, 1.0), 1.0) ** 2
     edge = out.get("edge_costs")
     for i, p in enumerate(spec.params):
         if edge is not None and np.isfinite(out["cost"]):
             for side, (j, bound) in enumerate(((0, p.low), (1, p.high))):
-                if edge[j, i] - out["cost"] < threshold:
+                if edge[j, i] - out["cost"] < threshold[i]:
                     lo_, hi_ = ci[p.name]
                     ci[p.name] = (bound, hi_) if j == 0 else (lo_, bound)
                     word = "below" if j == 0 else "above"
@@ -1618,5 +1709,5 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         n_samples=m, noise_std=math.sqrt(sigma2), soil=est_soil, device=est_dev, time=times,
         measured=np.where(mask, data, np.nan), fitted=np.where(mask, fitted, np.nan), mask=mask,
         chains=dict(costs=ccost, codes=ccodes, start_costs=out["start_costs"]), band=band,
-        force=force if spec.driven else None,
+        force=force if spec.driven else None, residual_noise=noise,
     )

@@ -207,6 +207,62 @@ def test_band_limited_record_is_fitted_through_the_same_filter():
     assert raw.rms_residual > 3 * res.rms_residual
 
 
+def test_noise_that_went_through_the_filter_widens_the_intervals_to_its_scatter():
+    """Sensor noise before the device's 8-100 Hz chain comes out of it coloured: neighbouring residuals are
+    correlated over tens of samples, and the independent-noise covariance made the intervals 4-6 times too
+    narrow (the estimates scattered over seeds 4-6 x their reported sd, the 95 % intervals held the truth in
+    about a third of the fits). With the residuals' AR model (inverse.residual_autocorrelation) the sandwich
+    covariance must match the scatter over 16 noise seeds and cover the truth at about the nominal rate."""
+    from scipy.signal import butter, sosfilt
+
+    truth, fs = SOILS["medium"], 5_000.0
+    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
+    recs = []
+    for seed in range(16):
+        raw = reference_record(truth, fs=fs, impact_time=_impact(seed), seed=300 + seed, offset=0.0, name=f"coloured{seed}")
+        y = sosfilt(sos, raw.channels["plate_acceleration_m_s2"])  # the noise went through the filter too
+        recs.append(lf.Record(raw.time, {"plate_acceleration_m_s2": y}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
+    fits = lf.fit_many(recs, soil=START, progress=False, chunk=len(recs)).results
+    assert all(r is not None and r.converged for r in fits)
+    assert all(r.residual_noise["ar_order"] > 0 and r.residual_noise["interval_factor"] > 2 for r in fits)
+    assert "residuals correlated" in fits[0].summary()
+    for k in TOL:
+        vals = np.array([r.parameters[k] for r in fits])
+        sd = np.median([r.std[k] for r in fits])
+        assert 0.6 < np.std(vals) / sd < 1.8, (k, np.std(vals) / sd)
+        inside = np.mean([r.ci95[k][0] <= getattr(truth, k) <= r.ci95[k][1] for r in fits])
+        assert inside >= 0.75, (k, inside)  # binomial(16, 0.95): 12 of 16 is 3.7 sd below the mean
+
+
+def test_residual_noise_model_against_known_processes():
+    """residual_autocorrelation: independent noise gives order 0; an AR(2) process (a damped oscillation of
+    the noise, as a band-pass makes) gives its theoretical autocorrelation. correlated_information equals
+    J^T R J with the dense Toeplitz R, over several drops and a mask."""
+    rng = np.random.default_rng(11)
+    white = rng.standard_normal((2, 600))
+    mask = np.ones((2, 600), bool)
+    mask[:, :50] = False
+    order, rho = inverse.residual_autocorrelation(white, mask)
+    assert order == 0 and rho[0] == 1.0 and not np.any(rho[1:])
+    a1, a2 = 1.5, -0.8  # x_t = a1 x_(t-1) + a2 x_(t-2) + e_t
+    e = rng.standard_normal(40_000)
+    x = np.zeros_like(e)
+    for t in range(2, len(e)):
+        x[t] = a1 * x[t - 1] + a2 * x[t - 2] + e[t]
+    order, rho = inverse.residual_autocorrelation(x[1000:].reshape(3, -1), np.ones((3, 13_000), bool))
+    theory = np.zeros(40)
+    theory[0], theory[1] = 1.0, a1 / (1 - a2)
+    for k in range(2, 40):
+        theory[k] = a1 * theory[k - 1] + a2 * theory[k - 2]
+    assert order >= 2 and np.max(np.abs(rho[:40] - theory)) < 0.03
+    n, drops = 90, 3
+    J = rng.standard_normal((drops * n, 4))
+    rho = 0.9 ** np.arange(n) * np.cos(0.4 * np.arange(n))
+    R = rho[np.abs(np.subtract.outer(np.arange(n), np.arange(n)))]
+    dense = sum(J[d * n:(d + 1) * n].T @ R @ J[d * n:(d + 1) * n] for d in range(drops))
+    assert np.allclose(inverse.correlated_information(J, drops, rho), dense, rtol=1e-12, atol=1e-9)
+
+
 def test_load_driven_mode_recovers_the_soil():
     """A load-cell record (buffer force and plate acceleration from the reference solver) drives the plate."""
     truth = SOILS["medium"]
