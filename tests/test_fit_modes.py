@@ -187,16 +187,22 @@ def test_batch_keeps_going_past_broken_records(tmp_path):
         lf.fit_many(files, soil=START, parameters="E_dyn_l,nonsense", progress=False)
 
 
-def test_band_limited_record_is_fitted_through_the_same_filter():
-    """The record went through the device's 8-100 Hz chain (scipy's Butterworth sections, not ours)."""
+def _device_chain(x, fs):
+    """x through the device's 8-100 Hz chain as scipy builds it (second-order Butterworth sections each side),
+    from rest: independent of lfwd_jax's own filter."""
     from scipy.signal import butter, sosfilt
 
+    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
+    return sosfilt(sos, x)
+
+
+def test_band_limited_record_is_fitted_through_the_same_filter():
+    """The record went through the device's 8-100 Hz chain (scipy's Butterworth sections, not ours)."""
     truth = SOILS["medium"]
     fs = 5_000.0
     clean = reference_record(truth, fs=fs, impact_time=_impact(3), noise=0.0, offset=0.0, name="clean")
     x = clean.channels["plate_acceleration_m_s2"]
-    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
-    y = sosfilt(sos, x)
+    y = _device_chain(x, fs)
     y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(8).standard_normal(len(y))
     rec = lf.Record(clean.time, {"plate_acceleration_m_s2": y}, name="band_limited",
                     metadata={"band_limit_hz": "8, 100"})
@@ -213,14 +219,11 @@ def test_noise_that_went_through_the_filter_widens_the_intervals_to_its_scatter(
     narrow (the estimates scattered over seeds 4-6 x their reported sd, the 95 % intervals held the truth in
     about a third of the fits). With the residuals' AR model (inverse.residual_autocorrelation) the sandwich
     covariance must match the scatter over 16 noise seeds and cover the truth at about the nominal rate."""
-    from scipy.signal import butter, sosfilt
-
     truth, fs = SOILS["medium"], 5_000.0
-    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
     recs = []
     for seed in range(16):
         raw = reference_record(truth, fs=fs, impact_time=_impact(seed), seed=300 + seed, offset=0.0, name=f"coloured{seed}")
-        y = sosfilt(sos, raw.channels["plate_acceleration_m_s2"])  # the noise went through the filter too
+        y = _device_chain(raw.channels["plate_acceleration_m_s2"], fs)  # the noise went through the filter too
         recs.append(lf.Record(raw.time, {"plate_acceleration_m_s2": y}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
     fits = lf.fit_many(recs, soil=START, progress=False, chunk=len(recs)).results
     assert all(r is not None and r.converged for r in fits)
@@ -283,12 +286,9 @@ def test_load_driven_mode_recovers_the_soil():
 def _through_the_filter(truth, impact, offset_frac, seed, duration=0.07, fs=5_000.0):
     """A reference record that went through the device's 8-100 Hz chain (scipy's sections) from its first
     sample, with a sensor offset (a fraction of the peak) added before the filter and 1 % noise after it."""
-    from scipy.signal import butter, sosfilt
-
     clean = reference_record(truth, fs=fs, impact_time=impact, noise=0.0, offset=0.0, duration=duration, name="chain")
     x = clean.channels["plate_acceleration_m_s2"]
-    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
-    y = sosfilt(sos, x + offset_frac * np.max(np.abs(x)))
+    y = _device_chain(x + offset_frac * np.max(np.abs(x)), fs)
     y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(seed).standard_normal(len(y))
     return lf.Record(clean.time, {"plate_acceleration_m_s2": y}, name=f"chain{seed}", metadata={"band_limit_hz": "8, 100"})
 
