@@ -64,7 +64,7 @@ def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True
     leaves instead.
 
     ``sparse=False``: every step runs the event code for all samples (what suits a GPU); the propagators are
-    still computed batched (:func:`lfwd_jax.solver.expm_fixed` with ``looped``).
+    still computed batched (:func:`lfwd_jax.solver.propagators_many`).
     """
     leaves = jax.tree.leaves((device, soil))
     batch = np.broadcast_shapes(*[np.shape(x) for x in leaves])

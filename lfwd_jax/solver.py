@@ -145,37 +145,46 @@ class Options:
 TAYLOR_ORDER = 12
 
 
-def expm_fixed(Abar, h, squarings: int, looped: bool = False):
+def expm_fixed(Abar, h, squarings: int):
     """exp(Abar h) by a Taylor series of order 12 at h / 2^squarings, then squaring (fixed cost).
 
     The squaring works on E = exp(X) - I, E <- 2 E + E E, so that the small increments are not lost
     against the identity (round-off then stays near machine precision instead of growing with the
-    number of squarings).
-
-    ``looped``: the Horner and squaring passes as ``fori_loop`` s instead of unrolled. The same arithmetic;
-    XLA's CPU backend then compiles each pass as one function, which for a batch of matrices (many
-    samples at once) is 2.6x faster than dispatching its ~100 small kernels one by one (64 samples: 0.63
-    against 1.65 ms), while for a single matrix the unrolled form is faster (0.06 against 0.14 ms).
+    number of squarings). For many matrices at once see :func:`expm_lanes`.
     """
     X = Abar * (h / 2.0**squarings)
     eye = jnp.broadcast_to(jnp.eye(Abar.shape[-1], dtype=X.dtype), X.shape)
-
-    def horner(kk, P):  # (exp(X) - I) X^-1 = I + X/2! + X^2/3! + ..., from the highest order down
-        return eye + (X @ P) / kk
-
-    def square(E):
-        return 2.0 * E + E @ E
-
-    if looped:
-        P = jax.lax.fori_loop(0, TAYLOR_ORDER - 1, lambda i, P: horner(TAYLOR_ORDER - i, P), eye)
-        E = jax.lax.fori_loop(0, squarings, lambda i, E: square(E), X @ P)
-        return eye + E
     P = eye
-    for kk in range(TAYLOR_ORDER, 1, -1):
-        P = horner(kk, P)
+    for kk in range(TAYLOR_ORDER, 1, -1):  # (exp(X) - I) X^-1 = I + X/2! + X^2/3! + ..., from the highest order down
+        P = eye + (X @ P) / kk
     E = X @ P
     for _ in range(squarings):
-        E = square(E)
+        E = 2.0 * E + E @ E
+    return eye + E
+
+
+def _matmul_lanes(A, B):
+    """Products of the (n, n) matrices A[..., l] B[..., l] of every lane l, (n, n, L) arrays: a sum of n
+    broadcast products, elementwise along the lanes."""
+    C = A[:, :1] * B[:1]
+    for k in range(1, A.shape[1]):
+        C = C + A[:, k:k + 1] * B[k:k + 1]
+    return C
+
+
+def expm_lanes(Abar, h, squarings: int):
+    """:func:`expm_fixed` of L matrices at once, laid out (n, n, L) (the matrices' lane axis last).
+
+    The same series and squaring, with each product written as elementwise multiply-adds along the lanes
+    (:func:`_matmul_lanes`), so that XLA vectorises them over the samples: its CPU backend runs a batched
+    product of 7 x 7 matrices matrix by matrix, which made the propagators of a Monte Carlo block cost about
+    as much as 200 of its time steps (docs/performance.md). The passes are ``fori_loop`` s, each compiled as
+    one function. Equal to :func:`expm_fixed` to round-off (the products' terms are added in another order).
+    """
+    X = Abar * (h / 2.0**squarings)
+    eye = jnp.broadcast_to(jnp.eye(Abar.shape[0], dtype=X.dtype)[:, :, None], X.shape)
+    P = jax.lax.fori_loop(0, TAYLOR_ORDER - 1, lambda i, P: eye + _matmul_lanes(X, P) / (TAYLOR_ORDER - i), eye)
+    E = jax.lax.fori_loop(0, squarings, lambda i, E: 2.0 * E + _matmul_lanes(E, E), _matmul_lanes(X, P))
     return eye + E
 
 
@@ -183,12 +192,20 @@ def _modes():
     return ((0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0))  # (contact, branch), index 2 contact + branch
 
 
-def propagators(system: System, options: Options, looped: bool = False):
-    """Phi for the four modes, as a (4, 5, 7) array (the rows of the constant and zpl are trivial).
-    ``looped``: see :func:`expm_fixed` (for batches of systems)."""
+def propagators(system: System, options: Options):
+    """Phi for the four modes, as a (4, 5, 7) array (the rows of the constant and zpl are trivial)."""
     return jnp.stack(
-        [expm_fixed(mode_matrix(system, c, b), options.dt, options.squarings, looped)[:N_STATE] for c, b in _modes()]
+        [expm_fixed(mode_matrix(system, c, b), options.dt, options.squarings)[:N_STATE] for c, b in _modes()]
     )
+
+
+def propagators_many(system: System, options: Options):
+    """:func:`propagators` of a batch of systems (leaves of shape (B,)), as a (B, 4, 5, 7) array, computed
+    with :func:`expm_lanes`."""
+    mats = jnp.stack([jax.vmap(lambda s: mode_matrix(s, c, b))(system) for c, b in _modes()])  # (4, B, 7, 7)
+    lanes = jnp.moveaxis(mats, 1, -1)  # (4, 7, 7, B)
+    tables = jnp.stack([expm_lanes(lanes[m], options.dt, options.squarings)[:N_STATE] for m in range(len(mats))])
+    return jnp.moveaxis(tables, -1, 0)
 
 
 def _pattern(system: System, driven: bool = False) -> np.ndarray:
@@ -921,7 +938,7 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
         last, acc = lanes.unpack(packed)
         return dict(zip(RECORD, last)), acc
 
-    tables = jax.vmap(lambda s: propagators(s, options, looped=True))(system) if batched else None
+    tables = propagators_many(system, options) if batched else None
     return _drops(system, options, one_drop, tables)
 
 

@@ -121,3 +121,31 @@ def test_leaves_of_different_batch_shapes_are_an_error():
     soil = lf.SawToothNearField(E_dyn_l=jnp.ones((2, 3)) * 8e7, E_dyn_u=1.6e8, K_p=8e7)
     with pytest.raises(lf.ParameterError, match="device/soil"):
         run_reduced_many(lf.Device(), soil, OPT)
+
+
+def test_propagators_of_a_batch_against_scipy_expm():
+    """The batched propagators (elementwise along the lanes, solver.expm_lanes) against scipy.linalg.expm and
+    the per-sample solver.expm_fixed, for the four mode matrices of sampled saw-tooth + near-field soils at
+    two steps (the stiff near-field node makes rate dt up to ~10 here)."""
+    from scipy.linalg import expm
+
+    from lfwd_jax.solver import N_STATE, _modes, expm_fixed, propagators_many
+    from lfwd_jax.system import assemble, mode_matrix
+
+    device = lf.Device()
+    members, stacked = _batch(lf.SawToothNearField, 12, seed=6)
+    system = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float64), (12,)),
+                          assemble(device, stacked.coefficients(device.plate_radius)))
+    for dt in (1e-4, 2e-4):
+        options = OPT.replace(dt=dt)
+        tables = np.asarray(jax.jit(lambda s: propagators_many(s, options))(system))
+        assert tables.shape == (12, 4, N_STATE, 7)
+        for i in (0, 5, 11):
+            one = jax.tree.map(lambda x: x[i], system)
+            for m, (c, b) in enumerate(_modes()):
+                A = np.asarray(mode_matrix(one, c, b))
+                exact = expm(A * dt)[:N_STATE]
+                scale = np.abs(exact).max(axis=1, keepdims=True)
+                np.testing.assert_allclose(tables[i, m] / scale, exact / scale, rtol=0, atol=1e-12)
+                fixed = np.asarray(expm_fixed(A, dt, options.squarings))[:N_STATE]
+                np.testing.assert_allclose(tables[i, m] / scale, fixed / scale, rtol=0, atol=1e-14)
