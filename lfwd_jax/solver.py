@@ -865,7 +865,7 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
     (is_quiet, quiet_update)`` and masked switching. Every sample first takes :func:`_quiet_step` and is
     folded by ``quiet_update(acc, r1)``, which must give what ``update`` gives where ``is_quiet(acc, r0,
     r1)`` holds. The samples where a switch crossed or ``is_quiet`` fails ("loud") then take the full step,
-    EVENT_GROUP at a time: gathered, stepped and put back by a select, in a ``lax.while_loop`` that runs
+    EVENT_GROUP at a time: gathered, stepped and put back lane by lane, in a ``lax.while_loop`` that runs
     only as many groups as there are loud samples (most steps of a drop have no switch and no peak). Every
     sample's result comes from the same code whatever the other samples of the batch, so it does not depend
     on them. The while loop admits forward-mode derivatives only (``jvp``, ``jacfwd``); under ``vmap`` it
@@ -919,9 +919,14 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
                 # record's first rows), so the groups need no propagator tables
                 y1_k = tuple(jnp.take(new[:N_AUG], idx, axis=1, mode="clip"))
                 step = _Lanes.pack(step_and_fold(s_k, None, r_k, acc_k, zp0_k, n, y1_k))
-                back = jnp.take(step, jnp.clip(rank - first, 0, group - 1), axis=1, mode="clip")
-                mine = loud & (rank >= first) & (rank < first + group)  # gathers and selects, no scatter
-                return g + 1, jnp.where(mine[None, :], back, out)
+                # put back column by column, in place (no scatter, and no gather over all lanes, which cost
+                # more than the step itself); the slots past the last loud sample rewrite their lane as it is
+                lane = jnp.minimum(idx, width - 1)
+                valid = first + jnp.arange(group) < count
+                for j in range(group):
+                    now = jax.lax.dynamic_slice_in_dim(out, lane[j], 1, axis=1)
+                    out = jax.lax.dynamic_update_slice_in_dim(out, jnp.where(valid[j], step[:, j:j + 1], now), lane[j], axis=1)
+                return g + 1, out
 
             # as many groups as there are loud samples (most steps of a drop have none)
             _, out = jax.lax.while_loop(lambda c: c[0] * group < count, one_group, (jnp.int32(0), new))
