@@ -364,21 +364,30 @@ def _outside_whole_loops(i):
 
 
 #: XLA options of the Monte Carlo programs on CPU devices: XLA's LLVM IR fusion emitters instead of its
-#: newer MLIR ones (default since about JAX 0.5), and LLVM's -O2 instead of XLA's default -O3 (backend
-#: optimization level 3). Both compile the large time loop of ``run_reduced_many`` faster, and its code is
-#: no slower; measured in docs/performance.md. The same arithmetic: the table is bit for bit the same with
-#: and without.
-CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 2}
+#: newer MLIR ones (default since about JAX 0.5), LLVM's -O2 instead of XLA's default -O3 (backend
+#: optimization level 3), and vectors of 512 bits where the CPU has them (AVX-512; XLA's default prefers 256,
+#: a CPU without them is unaffected). The first two compile the large time loop of ``run_reduced_many``
+#: faster, and its code is no slower; the third makes it faster. Measured in docs/performance.md. The same
+#: arithmetic: the table is bit for bit the same with and without.
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 2,
+                        "xla_cpu_prefer_vector_width": 512}
+
+
+def _known(options) -> bool:
+    try:
+        jax.jit(lambda x: x + 1.0, compiler_options=options).lower(1.0).compile()
+    except Exception:  # noqa: BLE001 - an unknown option
+        return False
+    return True
 
 
 @lru_cache(maxsize=None)
 def _cpu_compiler_options():
-    """CPU_COMPILER_OPTIONS where this jaxlib knows them (a probe compile, once), else None."""
-    try:
-        jax.jit(lambda x: x + 1.0, compiler_options=CPU_COMPILER_OPTIONS).lower(1.0).compile()
-    except Exception:  # noqa: BLE001 - an unknown option: XLA's defaults
-        return None
-    return CPU_COMPILER_OPTIONS
+    """The CPU_COMPILER_OPTIONS that this jaxlib knows (probe compiles, once), or None for XLA's defaults."""
+    if _known(CPU_COMPILER_OPTIONS):
+        return CPU_COMPILER_OPTIONS
+    known = {k: v for k, v in CPU_COMPILER_OPTIONS.items() if _known({k: v})}
+    return known or None
 
 
 def _compiler_options():
