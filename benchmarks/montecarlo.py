@@ -18,7 +18,8 @@ Also printed: the first call of lf.montecarlo including compilation, the cost of
 relative to the forward run, and the FLOP rate against the CPU's peak: the floating-point operations per
 sample-step that run (the quiet step counted in the optimised HLO of the time loop, plus the full step's
 count for the share of samples that run it, measured on the samples' series), times the steps and the
-measured rate.
+measured rate; and where a sample's time goes: what it pays once (parameters, propagators, figures) and
+per step, from the chunk program run over two record lengths.
 
 Ours shards over jax.devices(); this script asks XLA for one host device per core (as the lfwd command
 does), and times diffrax both on one device and sharded the same way, reporting its faster layout.
@@ -219,6 +220,46 @@ def sparse_work(st, full, blocks=8):
     groups = float(np.mean(np.ceil(count / EVENT_GROUP)))
     share = groups * EVENT_GROUP / CPU_BATCH
     return quiet[0] + share * full[0], quiet[1] + share * full[1], groups
+
+
+def time_split(st_base, samples, dt=1e-4, short=0.004, reps=3):
+    """Where a sample's time goes at dt: the study run over two record lengths (``short`` and DURATION), so
+    that time = fixed + steps x per step; the fixed part is paid once per sample (its parameters, the four
+    modes' propagators, the figures). Also the propagators of one block of CPU_BATCH samples alone, on one
+    core. Returns (fixed, per step, propagators), in seconds per sample and core (wall time per sample
+    times the device count)."""
+    from lfwd_jax.montecarlo import CPU_BATCH, _compiler_options, _parameters
+    from lfwd_jax.solver import propagators_many
+    from lfwd_jax.system import assemble
+
+    per = []
+    for duration in (short, DURATION):
+        st = study(st_base.scenario, samples=samples, chunk_size=samples, dt=dt, duration=duration)
+        compiled_chunk(st)
+        run_chunks(st)
+        best = np.inf
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            run_chunks(st)
+            best = min(best, time.perf_counter() - t0)
+        per.append(best / samples * len(jax.devices()))
+    steps = [int(round(d / dt)) for d in (short, DURATION)]
+    step = (per[1] - per[0]) / (steps[1] - steps[0])
+    fixed = per[0] - steps[0] * step
+
+    st = study(st_base.scenario, samples=CPU_BATCH, chunk_size=CPU_BATCH, dt=dt, duration=DURATION)
+    theta = jax.vmap(lambda k: _parameters(st, k))(jnp.arange(CPU_BATCH))
+    device, soil = _models(st, [theta[:, j] for j in range(theta.shape[1])])
+    system = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float64), (CPU_BATCH,)),
+                          assemble(device, soil.coefficients(device.plate_radius)))
+    prop = jax.jit(lambda s: propagators_many(s, st.options), compiler_options=_compiler_options()).lower(system).compile()
+    jax.block_until_ready(prop(system))
+    best = np.inf
+    for _ in range(20):
+        t0 = time.perf_counter()
+        jax.block_until_ready(prop(system))
+        best = min(best, time.perf_counter() - t0)
+    return fixed, step, best / CPU_BATCH
 
 
 def peak_flops():
@@ -453,6 +494,9 @@ def main():
     print(f"compile of the chunk program: {ours_rows[0]['compile']:.2f} s (dt = 1e-4 s)")
     print(f"elasticities (3 parameters, one jvp each) / forward, per sample: {t_grad / t_fwd:.2f} "
           f"({t_grad / t_fwd / 3:.2f} per parameter)")
+    fixed, step, prop = time_split(st, min(args.samples, 8192))
+    print(f"time per sample and core at dt = 1e-4 s: {fixed * 1e6:.1f} us once (parameters, propagators, figures; the "
+          f"propagators of a block alone {prop * 1e6:.1f} us per sample) + {step * 1e9:.0f} ns per step x 400 steps")
     full = step_ops(ours_rows[0]["st"])
     print(f"full step (event code): {full[0]:,.0f} flops and {full[1]:,.0f} vector operations per sample-step "
           f"(optimised HLO of the time loop of the vmapped run_reduced)")
