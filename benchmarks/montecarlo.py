@@ -1,10 +1,10 @@
-"""Monte Carlo throughput: ours (blocks of 64, sharded over jax.devices()) against scipy and diffrax, in one run.
+"""Monte Carlo throughput: ours (blocks of 128, sharded over jax.devices()) against scipy and diffrax, in one run.
 
 All three simulate the same full saw-tooth + near-field model (standard device) over 40 ms records for the
 same sampled parameters (E_dyn_l, E_dyn_u lognormal, K_p uniform), and are scored against the event-located
 reference solver (tests/reference.py) on s_max.
 
-- ours: ``lfwd_jax.montecarlo`` chunk program (run_reduced_many: the solver's step for a block of 64
+- ours: ``lfwd_jax.montecarlo`` chunk program (run_reduced_many: the solver's step for a block of 128
   samples in one scan, the event code only for the samples with a switch or a peak in the step, figures as
   running maxima, no series), dt = 1e-4 s (and 2e-4 s);
 - scipy: ``solve_ivp`` with located terminal events, phase by phase, sample by sample
@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import lfwd_jax as lf
-from lfwd_jax.montecarlo import OUTPUT_KEYS, _models, compiled_chunk, elasticities, run_chunks, study
+from lfwd_jax.montecarlo import CPU_BATCH, OUTPUT_KEYS, _models, compiled_chunk, elasticities, run_chunks, study
 from scipy_baseline import simulate_scipy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -469,7 +469,7 @@ def main():
     print("| method | setting | sims/s | vs scipy | max rel. error of s_max |")
     print("|---|---|---|---|---|")
     for r in ours_rows:
-        print(f"| lfwd_jax (blocks of 64, sparse events, {len(jax.devices())} device(s)) | dt = {r['dt']:g} s | {r['rate']:,.0f} | "
+        print(f"| lfwd_jax (blocks of {CPU_BATCH}, sparse events, {len(jax.devices())} device(s)) | dt = {r['dt']:g} s | {r['rate']:,.0f} | "
               f"{r['rate'] / sc_rate:,.0f}x | {acc(r['smax']):.1e} |")
     if dx is None:
         print("| diffrax | not installed | - | - | - |")

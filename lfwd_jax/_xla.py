@@ -12,7 +12,7 @@ analysis counts fewer bytes than ``xla_cpu_small_while_loop_byte_threshold`` (de
 function instead (SmallWhileLoopHoistingPass). lfwd_jax raises the threshold so that its time loops are
 compiled that way. Measured on the project's 2-core development machine (docs/performance.md): one 40 ms
 run 1.6 -> 0.5 ms, its forward-mode derivative 7 -> 1.2 ms, one record's fit 149 -> 27 ms; wide vmapped
-batches, already bound by arithmetic, gain little (Monte Carlo therefore runs in narrow 64-sample blocks).
+batches, already bound by arithmetic, gain little (Monte Carlo therefore runs in narrow blocks of 128 samples).
 The results are the same to round-off (tests/test_xla.py compares them with XLA's default).
 
 A threshold the user gives in ``XLA_FLAGS`` is kept: to restore XLA's default, set

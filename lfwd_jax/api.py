@@ -54,7 +54,7 @@ def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True
     samples with a switch or a peak in it run the event code (switch location, peak refinement), 8 at a
     time: :func:`lfwd_jax.solver.reduce_system`'s sparse mode. Each sample's figures are those of
     :func:`run_reduced` (to round-off) and do not depend on the other samples of the batch. This is what
-    ``lf.montecarlo`` runs, in batches of 64. Returns a dict of (drops, B) arrays.
+    ``lf.montecarlo`` runs, in batches of 128. Returns a dict of (drops, B) arrays.
 
     Derivatives: forward mode (``jax.jvp``, ``jacfwd``), which the Monte Carlo elasticities use (tested
     against finite differences). Reverse mode (``jax.grad``) through the sparse scan raises JAX's error for

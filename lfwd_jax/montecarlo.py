@@ -320,9 +320,10 @@ def _mesh():
 #: blocks of exactly this many samples (the share padded to whole blocks), so that the step's arrays stay in
 #: the core's cache and every sample is computed by the same program whatever the device count and chunk
 #: size (bit for bit: XLA compiles the time loop whole, see lfwd_jax/_xla.py, and its code depends on the
-#: array shape). Measured on the 2-core CPU (dt = 1e-4 s, 16384 samples, 2 devices): 27,300 sims/s at
-#: 32-128, 25,500 at 256, 21,300 at 2048.
-CPU_BATCH = 64
+#: array shape). Measured on the 2-core AMD EPYC with AVX-512 (in-process A/B, 8192 samples, one device,
+#: median of 7): 38,347 / 41,206 / 42,723 sims/s at 64 / 96 / 128 and dt = 1e-4 s, 58,828 / 63,123 / 64,033 at
+#: 2e-4 s, 38,073 at 256; wider blocks fill the groups of the event code better (docs/montecarlo.md).
+CPU_BATCH = 128
 
 
 def _on_cpu() -> bool:
