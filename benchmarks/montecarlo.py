@@ -228,9 +228,9 @@ def time_split(st_base, samples, dt=1e-4, short=0.004, reps=3):
     modes' propagators, the figures). Also the propagators of one block of CPU_BATCH samples alone, on one
     core. Returns (fixed, per step, propagators), in seconds per sample and core (wall time per sample
     times the device count)."""
-    from lfwd_jax.montecarlo import CPU_BATCH, _compiler_options, _parameters
+    from lfwd_jax.api import batched_system
+    from lfwd_jax.montecarlo import _compiler_options, _parameters
     from lfwd_jax.solver import propagators_many
-    from lfwd_jax.system import assemble
 
     per = []
     for duration in (short, DURATION):
@@ -249,9 +249,7 @@ def time_split(st_base, samples, dt=1e-4, short=0.004, reps=3):
 
     st = study(st_base.scenario, samples=CPU_BATCH, chunk_size=CPU_BATCH, dt=dt, duration=DURATION)
     theta = jax.vmap(lambda k: _parameters(st, k))(jnp.arange(CPU_BATCH))
-    device, soil = _models(st, [theta[:, j] for j in range(theta.shape[1])])
-    system = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float64), (CPU_BATCH,)),
-                          assemble(device, soil.coefficients(device.plate_radius)))
+    _, system = batched_system(*_models(st, [theta[:, j] for j in range(theta.shape[1])]))
     prop = jax.jit(lambda s: propagators_many(s, st.options), compiler_options=_compiler_options()).lower(system).compile()
     jax.block_until_ready(prop(system))
     best = np.inf

@@ -66,16 +66,23 @@ def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True
     ``sparse=False``: every step runs the event code for all samples (what suits a GPU); the propagators are
     still computed batched (:func:`lfwd_jax.solver.propagators_many`).
     """
+    device, system = batched_system(device, soil)
+    quiet = (partial(running_quiet, dt=options.dt), running_grid) if sparse else None
+    acc, info = reduce_system(system, options, running_init, partial(running_update, dt=options.dt), quiet=quiet)
+    return running_figures(acc, info, device.plate_radius)
+
+
+def batched_system(device: Device, soil):
+    """``(device, system)`` for B samples: the Device and the assembled System with every leaf of shape (B,),
+    constants included, from Device and soil leaves of shape (B,) or scalars (what :func:`run_reduced_many`
+    and :func:`lfwd_jax.solver.propagators_many` take)."""
     leaves = jax.tree.leaves((device, soil))
     batch = np.broadcast_shapes(*[np.shape(x) for x in leaves])
     if len(batch) != 1:
         raise ParameterError("device/soil", f"run_reduced_many needs leaves of shape (B,) or scalars, got shape {batch}")
     widen = lambda x: jax.numpy.broadcast_to(jax.numpy.asarray(x, jax.numpy.float64), batch)  # noqa: E731
     device, soil = jax.tree.map(widen, (device, soil))
-    system = jax.tree.map(widen, assemble(device, soil.coefficients(device.plate_radius)))  # constants too
-    quiet = (partial(running_quiet, dt=options.dt), running_grid) if sparse else None
-    acc, info = reduce_system(system, options, running_init, partial(running_update, dt=options.dt), quiet=quiet)
-    return running_figures(acc, info, device.plate_radius)
+    return device, jax.tree.map(widen, assemble(device, soil.coefficients(device.plate_radius)))
 
 
 def enable_compilation_cache(path=None):

@@ -129,13 +129,12 @@ def test_propagators_of_a_batch_against_scipy_expm():
     two steps (the stiff near-field node makes rate dt up to ~10 here)."""
     from scipy.linalg import expm
 
+    from lfwd_jax.api import batched_system
     from lfwd_jax.solver import N_STATE, _modes, expm_fixed, propagators_many
-    from lfwd_jax.system import assemble, mode_matrix
+    from lfwd_jax.system import mode_matrix
 
-    device = lf.Device()
-    members, stacked = _batch(lf.SawToothNearField, 12, seed=6)
-    system = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float64), (12,)),
-                          assemble(device, stacked.coefficients(device.plate_radius)))
+    _, stacked = _batch(lf.SawToothNearField, 12, seed=6)
+    _, system = batched_system(lf.Device(), stacked)
     for dt in (1e-4, 2e-4):
         options = OPT.replace(dt=dt)
         tables = np.asarray(jax.jit(lambda s: propagators_many(s, options))(system))
