@@ -58,6 +58,14 @@ def with_device_count(flags: str, count: int) -> str:
     return f"{flags} --xla_force_host_platform_device_count={count}".strip()
 
 
+def given_in_flags(options: dict, flags: str) -> dict:
+    """``options`` (per-compile XLA options) without those that ``flags`` (an XLA_FLAGS string) sets: a
+    per-compile option overrides the flag, and a value the user gives in XLA_FLAGS is theirs to keep (the
+    test suite, for one, lowers the LLVM level of every program this way, tests/conftest.py)."""
+    named = set(re.findall(r"--(xla_[a-z0-9_]+)=", flags))
+    return {k: v for k, v in options.items() if k not in named}
+
+
 def backends_started(modules) -> bool:
     """Whether JAX (in ``modules``, i.e. ``sys.modules``) has already created a backend, after which XLA no
     longer reads XLA_FLAGS. True when it cannot tell."""

@@ -34,6 +34,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import shutil
 import sys
 from functools import lru_cache
@@ -44,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import ndtr, ndtri
 
-from . import _programs
+from . import _programs, _xla
 from ._io import CsvOutput, JsonOutput, commit_outputs, write_atomic
 from .errors import ParameterError, ScenarioError
 from .evaluate import EVALUATION_KEYS
@@ -370,6 +371,7 @@ def _outside_whole_loops(i):
 #: a CPU without them is unaffected). The first two compile the large time loop of ``run_reduced_many``
 #: faster, and its code is no slower; the third makes it faster. Measured in docs/performance.md. The same
 #: arithmetic: the table is bit for bit the same with and without.
+#: An option that ``XLA_FLAGS`` sets is left to the flag (a per-compile option would override it).
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 2,
                         "xla_cpu_prefer_vector_width": 512}
 
@@ -384,10 +386,14 @@ def _known(options) -> bool:
 
 @lru_cache(maxsize=None)
 def _cpu_compiler_options():
-    """The CPU_COMPILER_OPTIONS that this jaxlib knows (probe compiles, once), or None for XLA's defaults."""
-    if _known(CPU_COMPILER_OPTIONS):
-        return CPU_COMPILER_OPTIONS
-    known = {k: v for k, v in CPU_COMPILER_OPTIONS.items() if _known({k: v})}
+    """The CPU_COMPILER_OPTIONS that this jaxlib knows (probe compiles, once) and that ``XLA_FLAGS`` does not
+    set (the user's value is kept, :func:`lfwd_jax._xla.given_in_flags`), or None for XLA's defaults."""
+    wanted = _xla.given_in_flags(CPU_COMPILER_OPTIONS, os.environ.get("XLA_FLAGS", ""))
+    if not wanted:
+        return None
+    if _known(wanted):
+        return wanted
+    known = {k: v for k, v in wanted.items() if _known({k: v})}
     return known or None
 
 

@@ -16,14 +16,35 @@ import numpy as np
 import pytest
 
 #: LLVM's optimisation level for the suite's programs (set before JAX starts; a level in the caller's
-#: XLA_FLAGS is kept). The suite is bound by XLA's compile time, of which LLVM's passes are the larger part:
-#: at level 0 the fit's program compiles in 12.7 s instead of 20.6 s and runs in 0.27 s instead of 0.06 s,
-#: and a clean-clone .ci/run took 15:49 instead of 20:35 (user CPU 31 instead of 40 min). It changes the
-#: machine code, not the arithmetic: tests/test_xla.py compares the numbers with XLA's defaults in a
-#: subprocess. Users and benchmarks/ get XLA's default level.
+#: XLA_FLAGS is kept). The suite is bound by XLA's compile time. At level 0 a clean-clone .ci/run took
+#: 15:49 instead of 20:35 when it was introduced; on the slow host of 2026-12-21 it no longer changed the
+#: fit's compile measurably (29.6 / 29.3 s against 24.5 / 28.4 s), but the Monte Carlo programs, which ask
+#: for level 2 per compile unless XLA_FLAGS names a level (lfwd_jax._xla.given_in_flags), compile much
+#: faster at it: the elasticities of tests/test_programs.py in 9.1 instead of 27.3 s (JAX_LOG_COMPILES).
+#: It changes the machine code and with it the last bits (1e-14 relative in a Monte Carlo table):
+#: tests/test_xla.py compares the numbers with XLA's defaults in a subprocess, and the suite's subprocesses
+#: that must match this process bit for bit get the same flags. Users and benchmarks/ get XLA's defaults.
 SUITE_OPT_LEVEL = "--xla_backend_optimization_level=0"
+#: XLA's older LLVM IR fusion emitters, which compile the fit's program about a fifth faster (29 -> 23 s on
+#: the slow host of 2026-12-21, one sawtooth + near-field fit, JAX_LOG_COMPILES), the fitted values the same to
+#: 1e-14 (lfwd_jax.montecarlo already compiles its programs so). Given only where this jaxlib knows the flag: XLA
+#: aborts the process on an unknown one, so a subprocess tries it first.
+SUITE_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _xla_knows(flag: str) -> bool:
+    import subprocess
+
+    env = dict(os.environ, XLA_FLAGS=flag)
+    code = "import jax.numpy as jnp; jnp.ones(1).block_until_ready()"
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True).returncode == 0
+
+
+# the xdist workers inherit the controller's XLA_FLAGS, so only the first process probes
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {SUITE_OPT_LEVEL}".strip()
+    _suite = [SUITE_OPT_LEVEL] + ([SUITE_EMITTERS] if "xla_cpu_use_fusion_emitters" not in os.environ.get(
+        "XLA_FLAGS", "") and _xla_knows(SUITE_EMITTERS) else [])
+    os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", "")] + _suite).strip()
 
 import lfwd_jax as lf  # noqa: E402  (after the flags)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -211,8 +212,11 @@ K_p = { dist = "uniform", low = 4e7, high = 2e8 }
 
 
 def _env(tmp):
+    """The environment of an ``lfwd`` subprocess: the suite's XLA flags (tests/conftest.py: they change the
+    compiled code, so a table compared bit for bit with this process's needs them), no device count (the
+    command asks for one per core)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT), LFWD_CACHE_DIR=str(tmp / "cache"))
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = re.sub(r"--xla_force_host_platform_device_count=\d+", "", env.get("XLA_FLAGS", "")).strip()
     return env
 
 
@@ -284,7 +288,7 @@ np.save(sys.argv[2], rows)
 
 def test_sharding_over_four_devices_equals_single_device(cli_dir, tmp_path):
     env = _env(tmp_path)
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    env["XLA_FLAGS"] += " --xla_force_host_platform_device_count=4"
     out = tmp_path / "sharded.npy"
     proc = subprocess.run([sys.executable, "-c", SHARDED, str(cli_dir / "mc.toml"), str(out)], env=env,
                           capture_output=True, text=True, timeout=300)

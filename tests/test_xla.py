@@ -42,6 +42,18 @@ def test_device_count_only_when_not_given():
     assert _xla.with_device_count(given, 2) == given
 
 
+def test_per_compile_options_leave_what_the_flags_set():
+    options = {"xla_backend_optimization_level": 2, "xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
+    flags = "--xla_backend_optimization_level=0 --xla_force_host_platform_device_count=4"
+    assert _xla.given_in_flags(options, flags) == {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
+    assert _xla.given_in_flags(options, "") == options
+    # a key named only inside the backend's extra options is not an XLA flag of that name
+    assert _xla.given_in_flags(options, f"--xla_backend_extra_options={OPTION}") == options
+    # this suite sets the LLVM level in XLA_FLAGS (tests/conftest.py): the Monte Carlo programs follow it
+    montecarlo = sys.modules["lfwd_jax.montecarlo"]
+    assert "xla_backend_optimization_level" not in (montecarlo._cpu_compiler_options() or {})
+
+
 def test_backends_started():
     assert not _xla.backends_started({})
     jax.numpy.ones(1).block_until_ready()  # a backend now exists
