@@ -105,7 +105,10 @@ def test_loss_gradient_matches_finite_differences():
         return 0.5 * jnp.sum(r * r)
 
     u, steps = _gradient_point(p)
-    g = jax.jit(jax.jacfwd(loss))(u)
+    # the gradient as the fit takes it, J^T r from its own forward-mode Jacobian (a plain jax.jacfwd of the
+    # loss compiles in 37 s instead of about 15 on the slow host of 2026-12-21: inverse._residual_and_jacobian)
+    r, J = jax.jit(lambda u: inverse._residual_and_jacobian(spec, u, obs, p.soil, p.device))(u)
+    g = np.asarray(J).T @ np.asarray(r)
     f = jax.jit(loss)
     for i, h in enumerate(steps):
         e = np.zeros(len(u))

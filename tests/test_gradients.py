@@ -114,7 +114,7 @@ def test_reverse_mode_equals_forward_mode():
         _, ev = lf.run(lf.Device(), lf.SawToothNearField(E_dyn_l=E, E_dyn_u=2 * E, K_p=E), opt, keep=("zp",))
         return ev["s_max_mm"][0]
 
-    g_rev = float(jax.grad(f)(8e7))
-    g_fwd = float(jax.jacfwd(f)(8e7))
+    g_rev = float(jax.jit(jax.grad(f))(8e7))
+    g_fwd = float(jax.jit(jax.jacfwd(f))(8e7))
     assert np.isfinite(g_rev) and g_rev < 0
     assert abs(g_rev - g_fwd) <= 1e-9 * abs(g_fwd)
