@@ -440,9 +440,10 @@ def main():
         first_cached = fresh_process(cache)
 
     # elasticities (3 parameters by jvp) against the forward run, per sample
-    n_el = min(4096, args.samples)
+    # (more samples than montecarlo.QUICK_SAMPLES: the programs of a large study, compiled at LLVM level 2)
+    n_el = min(8192, args.samples)
     st_el = study(st.scenario, samples=n_el, chunk_size=n_el, dt=1e-4, duration=DURATION)
-    elasticities(st_el, samples=1024)  # compile (the default chunk of 1024 samples)
+    elasticities(st_el)  # compile (the default chunk of 1024 samples), and a first run
     t0 = time.perf_counter()
     elasticities(st_el)
     t_grad = (time.perf_counter() - t0) / n_el

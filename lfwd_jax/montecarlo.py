@@ -397,20 +397,38 @@ def _cpu_compiler_options():
     return known or None
 
 
-def _compiler_options():
-    """The compiler options of this package's Monte Carlo programs on the current devices (None: XLA's)."""
-    return _cpu_compiler_options() if _on_cpu() else None
+#: Studies (and elasticity calls) of at most this many samples compile their programs at LLVM's level 0
+#: instead of CPU_COMPILER_OPTIONS' level 2 ("quick"): XLA's compile is most of a small study's first call,
+#: and level 0 compiles it in about 60 % of the time while its code runs about 9x slower, which costs less
+#: than the compile saves up to about this many samples (docs/performance.md, "LLVM optimisation level").
+#: The numbers differ from level 2's in the last bits (1e-14 relative), so a study of at most QUICK_SAMPLES
+#: samples and a larger one with the same seed agree to round-off, not bit for bit; the chunk size and the
+#: device count still change nothing. A level named in XLA_FLAGS is used instead, for every study.
+QUICK_SAMPLES = 4096
 
 
-def _batched(fn, n_args=1):
+def _quick(samples: int) -> bool:
+    return samples <= QUICK_SAMPLES
+
+
+def _compiler_options(quick: bool = False):
+    """The compiler options of this package's Monte Carlo programs on the current devices (None: XLA's);
+    ``quick``: a small study's (LLVM level 0, see :data:`QUICK_SAMPLES`)."""
+    options = _cpu_compiler_options() if _on_cpu() else None
+    if quick and options is not None and "xla_backend_optimization_level" in options:
+        options = {**options, "xla_backend_optimization_level": 0}
+    return options
+
+
+def _batched(fn, n_args=1, quick=False):
     """jit of ``fn``, a function of a batch of samples (arrays with a leading sample axis); on CPU devices a
     loop over CPU_BATCH-sample blocks, run by every device on its own shard (shard_map) when there are
-    several, compiled with CPU_COMPILER_OPTIONS. Elsewhere the whole sharded batch in one call."""
+    several, compiled with :func:`_compiler_options`. Elsewhere the whole sharded batch in one call."""
     def local(*xs):
         return _in_blocks(fn, xs)
 
     if _on_cpu():
-        options = _cpu_compiler_options()
+        options = _compiler_options(quick)
         if len(jax.devices()) == 1:
             return jax.jit(local, compiler_options=options)
         from jax.sharding import PartitionSpec
@@ -423,7 +441,7 @@ def _batched(fn, n_args=1):
 
 def _chunk_program(st: Study):
     """jit of the batch i -> (theta_i, figures_i) of sample indices, the sample axis sharded over jax.devices()."""
-    key = ("chunk",) + _key(st)
+    key = ("chunk", _quick(st.samples)) + _key(st)
     if key not in _PROGRAMS:
 
         def batch(i):
@@ -431,7 +449,7 @@ def _chunk_program(st: Study):
             f = _figures_many(st, theta)
             return theta, jnp.stack([f[k] for k in OUTPUT_KEYS], axis=1)
 
-        _PROGRAMS[key] = _batched(batch)
+        _PROGRAMS[key] = _batched(batch, quick=_quick(st.samples))
     return _PROGRAMS[key]
 
 
@@ -455,11 +473,12 @@ def _width(st: Study) -> int:
 
 def compiled_chunk(st: Study):
     """The compiled chunk program (ahead of time, cached), so that compilation is timed apart."""
-    key = ("compiled", _width(st), len(jax.devices())) + _key(st)
+    quick = _quick(st.samples)
+    key = ("compiled", _width(st), len(jax.devices()), quick) + _key(st)
     if key not in _PROGRAMS:
         x = _put(np.arange(_width(st), dtype=np.int64))
         prog = _chunk_program(st)
-        kept = _programs.cached("montecarlo", prog, repr(key), (x,), _compiler_options())  # a rerun skips the trace
+        kept = _programs.cached("montecarlo", prog, repr(key), (x,), _compiler_options(quick))  # a rerun skips the trace
         _PROGRAMS[key] = kept if kept is not None else prog.lower(x).compile()
     return _PROGRAMS[key]
 
@@ -834,8 +853,8 @@ def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False
 # elasticities
 
 
-def _elasticity_program(st: Study, wrt):
-    key = ("elast", wrt) + _key(st)
+def _elasticity_program(st: Study, wrt, quick=False):
+    key = ("elast", wrt, quick) + _key(st)
     if key not in _PROGRAMS:
         extra = tuple(n for n in wrt if n not in st.names)
         base = {n: float(getattr(st.scenario.device if n.startswith("device.") else st.scenario.soil,
@@ -858,7 +877,7 @@ def _elasticity_program(st: Study, wrt):
             direction = (jnp.arange(len(names))[None, :] == cols[j][:, None]).astype(jnp.float64)
             return jax.jvp(log_evd, (jnp.log(full),), (direction,))[1]  # d ln Evd / d ln x
 
-        _PROGRAMS[key] = _batched(batch, n_args=2)
+        _PROGRAMS[key] = _batched(batch, n_args=2, quick=quick)
     return _PROGRAMS[key]
 
 
@@ -880,13 +899,14 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     n = st.samples if samples is None else min(int(samples), st.samples)
     if n < 1:
         raise ParameterError("samples", f"must be >= 1, got {samples!r}")
-    prog = _elasticity_program(st, wrt)
+    quick = _quick(n)
+    prog = _elasticity_program(st, wrt, quick)
     d = len(wrt)
     width = _padded(min(chunk_size, n) * d)  # pairs (sample, parameter) per call
     pairs = n * d
     index = _put(np.zeros(width, dtype=np.int64))
-    key = ("elast", wrt, width, len(jax.devices())) + _key(st)
-    kept = _programs.cached("elasticities", prog, repr(key), (index, index), _compiler_options())  # a rerun: no trace
+    key = ("elast", wrt, width, len(jax.devices()), quick) + _key(st)
+    kept = _programs.cached("elasticities", prog, repr(key), (index, index), _compiler_options(quick))  # a rerun: no trace
     prog = kept or prog
     out = []
     for start in range(0, pairs, width):

@@ -130,6 +130,23 @@ def test_chunk_size_does_not_change_results(st, table):
     np.testing.assert_array_equal(other, table)
 
 
+def test_a_small_study_compiles_quick_and_agrees_to_round_off(st, table, monkeypatch):
+    """Without a level in XLA_FLAGS (this suite gives one, tests/conftest.py, so it is set aside here) a study
+    of at most QUICK_SAMPLES samples compiles at LLVM level 0 and a larger one at CPU_COMPILER_OPTIONS' level
+    2: the two tables agree to round-off, and each is its own program."""
+    montecarlo = sys.modules["lfwd_jax.montecarlo"]
+    monkeypatch.setattr(montecarlo, "_cpu_compiler_options", lambda: dict(montecarlo.CPU_COMPILER_OPTIONS))
+    monkeypatch.setattr(montecarlo, "_PROGRAMS", {})
+    assert montecarlo._compiler_options(quick=True)["xla_backend_optimization_level"] == 0
+    assert montecarlo._compiler_options()["xla_backend_optimization_level"] == 2
+    quick, _ = run_chunks(st)
+    monkeypatch.setattr(montecarlo, "QUICK_SAMPLES", st.samples - 1)  # the same study counted as a large one
+    full, _ = run_chunks(st)
+    assert sorted(k[3] for k in montecarlo._PROGRAMS if k[0] == "compiled") == [False, True]
+    np.testing.assert_allclose(quick, full, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(quick, table, rtol=1e-12, atol=0)
+
+
 def test_elasticities_against_finite_differences(st, table):
     from lfwd_jax.api import run_reduced
 
