@@ -19,7 +19,7 @@ import numpy as np
 import lfwd_jax as lf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from conftest import ref_params  # noqa: E402
+from params_ref import ref_params  # noqa: E402
 from reference_driven import reference_driven  # noqa: E402
 
 DEVICE = lf.Device()

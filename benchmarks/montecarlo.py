@@ -49,7 +49,7 @@ from lfwd_jax.montecarlo import CPU_BATCH, OUTPUT_KEYS, _models, compiled_chunk,
 from scipy_baseline import simulate_scipy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from conftest import ref_params  # noqa: E402
+from params_ref import ref_params  # noqa: E402
 from reference import reference_solution  # noqa: E402
 
 SCENARIO = {

@@ -25,7 +25,7 @@ import numpy as np
 import lfwd_jax as lf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from conftest import ref_params  # noqa: E402
+from params_ref import ref_params  # noqa: E402
 from reference import reference_solution  # noqa: E402
 
 SEED = int(sys.argv[1]) if len(sys.argv) > 1 else 1
@@ -96,7 +96,7 @@ def snippet_single(model, dev_p, soil_p, opt):
     dev, soil, o = snippet_objects(model, dev_p, soil_p, opt)
     return f"""# from the repository root: PYTHONPATH=tests python
 import numpy as np, lfwd_jax as lf
-from conftest import ref_params
+from params_ref import ref_params
 from reference import reference_solution
 dev = {dev}
 soil = {soil}

@@ -51,7 +51,7 @@ import lfwd_jax as lf  # noqa: E402  (after the flags)
 sys.path.insert(0, os.path.dirname(__file__))
 from reference import reference_solution  # noqa: E402  (tests/reference.py, numpy/scipy only)
 
-G = 9.81
+from params_ref import G, ref_params, system_of  # noqa: E402,F401  (re-exported for the tests)
 
 
 def pytest_configure(config):
@@ -106,23 +106,6 @@ def standard_soils():
         "lumped": lf.Lumped(K=2.0e7, C=3.0e4, dM=5.0),
         "rigid": lf.Rigid(),
     }
-
-
-def system_of(device, soil):
-    """(SoilCoefficients, System) of a device and soil."""
-    co = soil.coefficients(device.plate_radius)
-    return co, lf.assemble(device, co)
-
-
-def ref_params(device, soil) -> dict:
-    """The parameter dict of tests/reference.py for a device and soil model."""
-    co, s = system_of(device, soil)
-    f = float
-    return dict(
-        m=f(s.m), M=f(s.M), k=f(s.k), c=f(s.c), z0pre=f(s.z0pre), v1=f(s.v1), g=G,
-        K_l=f(s.K_l), K_u=f(s.K_u), C_l=f(s.C_l), C_u=f(s.C_u),
-        K_p=f(s.K_p) if co.nearfield else None, rigid=bool(co.rigid),
-    )
 
 
 def time_grid(options) -> np.ndarray:
