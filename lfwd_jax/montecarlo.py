@@ -400,7 +400,7 @@ def _cpu_compiler_options():
 #: Studies (and elasticity calls) of at most this many samples compile their programs at LLVM's level 0
 #: instead of CPU_COMPILER_OPTIONS' level 2 ("quick"): XLA's compile is most of a small study's first call,
 #: and level 0 compiles it in about 60 % of the time while its code runs about 9x slower, which costs less
-#: than the compile saves up to about this many samples (docs/performance.md, "LLVM optimisation level").
+#: than the compile saves up to about this many samples (docs/performance.md, "Small studies compile quick").
 #: The numbers differ from level 2's in the last bits (1e-14 relative), so a study of at most QUICK_SAMPLES
 #: samples and a larger one with the same seed agree to round-off, not bit for bit; the chunk size and the
 #: device count still change nothing. A level named in XLA_FLAGS is used instead, for every study.

@@ -41,10 +41,12 @@ def _xla_knows(flag: str) -> bool:
 
 
 # the xdist workers inherit the controller's XLA_FLAGS, so only the first process probes
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    _suite = [SUITE_OPT_LEVEL] + ([SUITE_EMITTERS] if "xla_cpu_use_fusion_emitters" not in os.environ.get(
-        "XLA_FLAGS", "") and _xla_knows(SUITE_EMITTERS) else [])
-    os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", "")] + _suite).strip()
+_given = os.environ.get("XLA_FLAGS", "")
+if "--xla_backend_optimization_level" not in _given:
+    _suite = [SUITE_OPT_LEVEL]
+    if "xla_cpu_use_fusion_emitters" not in _given and _xla_knows(SUITE_EMITTERS):
+        _suite.append(SUITE_EMITTERS)
+    os.environ["XLA_FLAGS"] = " ".join([_given] + _suite).strip()
 
 import lfwd_jax as lf  # noqa: E402  (after the flags)
 
