@@ -14,8 +14,8 @@ reference solver (tests/reference.py) on s_max.
   ``lax.while_loop``, vmapped; the vector field is lfwd_jax.system.vector_field (the same equations). Its
   tolerance is chosen like scipy's.
 
-Also printed: the first call of lf.montecarlo including compilation, the cost of the elasticities (jvp)
-relative to the forward run, and the FLOP rate against the CPU's peak: the floating-point operations per
+Also printed: the first call of lf.montecarlo including compilation, the cost of the elasticities (all
+three, the program that finds the s_max steps included) relative to the forward run, and the FLOP rate against the CPU's peak: the floating-point operations per
 sample-step that run (the quiet step counted in the optimised HLO of the time loop, plus the full step's
 count for the share of samples that run it, measured on the samples' series), times the steps and the
 measured rate; and where a sample's time goes: what it pays once (parameters, propagators, figures) and
@@ -444,16 +444,19 @@ def main():
     n_el = min(8192, args.samples)
     st_el = study(st.scenario, samples=n_el, chunk_size=n_el, dt=1e-4, duration=DURATION)
     elasticities(st_el)  # compile (the default chunk of 1024 samples), and a first run
-    t0 = time.perf_counter()
-    elasticities(st_el)
-    t_grad = (time.perf_counter() - t0) / n_el
     compiled_chunk(st_el)
     run_chunks(st_el)
-    t0 = time.perf_counter()
-    run_chunks(st_el)
-    t_fwd = (time.perf_counter() - t0) / n_el
+    ratios = []
+    for _ in range(5):  # alternated, so that a change of the machine's load hits both alike
+        t0 = time.perf_counter()
+        elasticities(st_el)
+        t_grad = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        run_chunks(st_el)
+        ratios.append(t_grad / (time.perf_counter() - t0))
 
-    print(f"first call {first_call:.2f} s; elasticities / forward {t_grad / t_fwd:.2f}", flush=True)
+    print(f"first call {first_call:.2f} s; elasticities / forward {np.median(ratios):.2f} (median of 5, "
+          f"{min(ratios):.2f}-{max(ratios):.2f})", flush=True)
     sc_tol, sc_rate, sc_smax = scipy_run(st, thetas, s_ref, args.scipy)
     print(f"scipy rtol {sc_tol}: {sc_rate:.1f} sims/s", flush=True)
     dx = diffrax_run(st, thetas, s_ref, args.diffrax)
@@ -491,8 +494,9 @@ def main():
         errs = [np.max(np.abs(r["cols"][k][:n_ref] / ref[k] - 1)) for k in REFERENCE_OUTPUTS]
         print(f"| {r['dt']:g} s | " + " | ".join(f"{e:.1e}" for e in errs) + " |")
     print(f"compile of the chunk program: {ours_rows[0]['compile']:.2f} s (dt = 1e-4 s)")
-    print(f"elasticities (3 parameters, one jvp each) / forward, per sample: {t_grad / t_fwd:.2f} "
-          f"({t_grad / t_fwd / 3:.2f} per parameter)")
+    grad = float(np.median(ratios))
+    print(f"elasticities of 3 parameters (s_max steps + one jvp per parameter up to them) / forward, per sample: "
+          f"{grad:.2f} ({grad / 3:.2f} per parameter; median of 5 alternated runs)")
     fixed, step, prop = time_split(st, min(args.samples, 8192))
     print(f"time per sample and core at dt = 1e-4 s: {fixed * 1e6:.1f} us once (parameters, propagators, figures; the "
           f"propagators of a block alone {prop * 1e6:.1f} us per sample) + {step * 1e9:.0f} ns per step x 400 steps")

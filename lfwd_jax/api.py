@@ -9,7 +9,7 @@ import numpy as np
 from . import _programs
 from .device import Device
 from .errors import ParameterError
-from .evaluate import evaluate_drops, running_figures, running_grid, running_init, running_quiet, running_update
+from .evaluate import evaluate_drops, running_figures, running_fold, s_max_figures
 from .soil import SOIL_MODELS
 from .solver import PEAKS, SERIES, Options, check_resolution, reduce_system, simulate_system
 from .system import assemble
@@ -42,12 +42,13 @@ def run_reduced(device: Device, soil, options: Options):
     so memory does not grow with the record length. Pure: use under ``jax.jit``/``vmap``/``jacfwd``.
     """
     system = assemble(device, soil.coefficients(device.plate_radius))
-    acc, info = reduce_system(system, options, running_init, partial(running_update, dt=options.dt))
+    init, update, _ = running_fold(options.dt)
+    acc, info = reduce_system(system, options, init, update)
     return running_figures(acc, info, device.plate_radius)
 
 
-@partial(jax.jit, static_argnames=("sparse",))
-def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True):
+@partial(jax.jit, static_argnames=("sparse", "s_max_only"))
+def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True, steps=None, s_max_only: bool = False):
     """:func:`run_reduced` for B samples at once: Device and soil leaves of shape (B,) (or scalars), no vmap.
 
     The B drops advance together in one scan. At each step every sample takes a short step, and only the
@@ -65,10 +66,18 @@ def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True
 
     ``sparse=False``: every step runs the event code for all samples (what suits a GPU); the propagators are
     still computed batched (:func:`lfwd_jax.solver.propagators_many`).
+
+    ``s_max_only``: only ``s_max_mm``, ``Evd_MN_m2`` and ``s_max_step``, the step of the record after which
+    s_max is reached (int); the other peaks are not refined, so fewer steps take the event code. ``steps``
+    (an integer, may be traced): end the records after that many steps, which leaves s_max, Evd and their
+    derivatives as they are where ``steps`` is at least every sample's s_max_step (this is how the Monte
+    Carlo elasticities skip the rest of the record, :func:`lfwd_jax.evaluate.with_peak_step`).
     """
     device, system = batched_system(device, soil)
-    quiet = (partial(running_quiet, dt=options.dt), running_grid) if sparse else None
-    acc, info = reduce_system(system, options, running_init, partial(running_update, dt=options.dt), quiet=quiet)
+    init, update, quiet = running_fold(options.dt, sparse=sparse, s_max_only=s_max_only)
+    acc, info = reduce_system(system, options, init, update, quiet=quiet, steps=steps)
+    if s_max_only:
+        return {**s_max_figures(acc["s"], device.plate_radius), "s_max_step": acc["n_s"]}
     return running_figures(acc, info, device.plate_radius)
 
 

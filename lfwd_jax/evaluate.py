@@ -7,6 +7,8 @@ All functions are jax-traceable (vmap, grad).
 """
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 
@@ -58,11 +60,15 @@ def first_impact_mask(event):
     return jnp.cumsum(event == 3, axis=-1) == 0
 
 
+def s_max_figures(s_max, plate_radius):
+    """s_max_mm and Evd_MN_m2 from s_max [m]."""
+    return {"s_max_mm": s_max * 1e3, "Evd_MN_m2": evd(s_max, plate_radius) / 1e6}
+
+
 def _figures(s_max, v_max, Fb_max, Fs_max, a_max, info, plate_radius):
     """The evaluation dict from the peaks of the first impact and the per-drop ``info`` of the solver."""
     return {
-        "s_max_mm": s_max * 1e3,
-        "Evd_MN_m2": evd(s_max, plate_radius) / 1e6,
+        **s_max_figures(s_max, plate_radius),
         "s_over_v_ms": s_max / v_max * 1e3,
         "plate_velocity_max_m_s": v_max,
         "buffer_force_max_N": Fb_max,
@@ -105,51 +111,63 @@ def evaluate_drops(series, info, dt, plate_radius):
 
 _PEAKS = ("s", "v", "Fb", "Fs", "a")
 
+#: The sampled value behind each running peak.
+_GRID = dict(s="zp", v="vp", Fb="Fb", Fs="Fs", a="ap")
+
 #: The refined peaks of the running figures: (accumulator key, sampled value, its rate), in the order of
 #: the solver's PEAKS (whose record holds each value's peak inside a step with a switch as value + "_event").
 _REFINED = tuple((key, value, rate) for key, (value, rate) in zip(("s", "v", "Fb", "Fs"), PEAKS))
 
+# ``peaks``: the running peaks kept (default all; ("s",) for s_max alone, see :func:`running_fold`).
 
-def running_init(r):
+
+def _refined(peaks):
+    return tuple(x for x in _REFINED if x[0] in peaks)
+
+
+def running_init(r, peaks=_PEAKS):
     """Accumulator at a drop's first grid point (its first-impact flag and the peaks on that sample)."""
     first = r["event"] != 3
-    grid = lambda x: jnp.where(first, x, -jnp.inf)  # noqa: E731
-    return dict(first=first, s=grid(r["zp"]), v=grid(r["vp"]), Fb=grid(r["Fb"]), Fs=grid(r["Fs"]), a=grid(r["ap"]))
+    return dict(first=first, **{k: jnp.where(first, r[_GRID[k]], -jnp.inf) for k in peaks})
 
 
-def running_update(acc, r0, r1, dt):
+def running_update(acc, r0, r1, dt, peaks=_PEAKS):
     """Fold the step from grid point r0 to r1 into the accumulator (masks exactly as in evaluate_drops)."""
+    refined = _refined(peaks)
     first1 = acc["first"] & (r1["event"] != 3)
     samples = jnp.stack([acc["first"], first1], axis=-1)  # time last: works for batched records too
     step_ok = first1 & (r1["event"] == 0)
     in_contact = (r1["contact"] > 0.5) & (r0["contact"] > 0.5)
 
-    # the four refined peaks in one call (one Newton iteration in the program instead of four); a step with a
+    # the refined peaks in one call (one Newton iteration in the program instead of four); a step with a
     # switch has its own peaks in the record (the rates jump at the switch)
     both = lambda k: jnp.stack([r0[k], r1[k]], axis=-1)  # noqa: E731 - time last: batched records work too
-    x = jnp.stack([both(a) for _, a, _ in _REFINED])
-    dx = jnp.stack([both(b) for _, _, b in _REFINED])
-    valid = jnp.stack([step_ok, step_ok, step_ok & in_contact, step_ok])[..., None]
-    s_p, v_p, Fb_p, Fs_p = refined_max(x, dx, dt, valid=valid, samples=jnp.broadcast_to(samples, x.shape))
+    x = jnp.stack([both(a) for _, a, _ in refined])
+    dx = jnp.stack([both(b) for _, _, b in refined])
+    valid_of = dict(s=step_ok, v=step_ok, Fb=step_ok & in_contact, Fs=step_ok)
+    valid = jnp.stack([valid_of[k] for k, _, _ in refined])[..., None]
+    inside = refined_max(x, dx, dt, valid=valid, samples=jnp.broadcast_to(samples, x.shape))
     new = {key: jnp.maximum(p, jnp.where(first1, r1[value + "_event"], -jnp.inf))
-           for (key, value, _), p in zip(_REFINED, (s_p, v_p, Fb_p, Fs_p))}
-    new["a"] = jnp.where(first1, r1["ap"], -jnp.inf)
-    out = {k: jnp.maximum(acc[k], new[k]) for k in _PEAKS}
+           for (key, value, _), p in zip(refined, inside)}
+    if "a" in peaks:
+        new["a"] = jnp.where(first1, r1["ap"], -jnp.inf)
+    out = {k: jnp.maximum(acc[k], new[k]) for k in peaks}
     out["first"] = first1
     return out
 
 
-def running_quiet(acc, r0, r1, dt):
+def running_quiet(acc, r0, r1, dt, peaks=_PEAKS):
     """True where :func:`running_update` of a step without a switch reduces to :func:`running_grid`: for each
     refined peak (zp with vp, vp with ap, Fb with dFb, Fs with dFs) the rate does not turn inside the step,
-    or the step cannot raise the running maximum, or the first impact is over. The four are evaluated as one
-    stacked array (as one expression per peak they cost the Monte Carlo a sixth of its throughput).
+    or the step cannot raise the running maximum, or the first impact is over. The peaks are evaluated as
+    one stacked array (as one expression per peak they cost the Monte Carlo a sixth of its throughput).
 
     The bound: on [0, 1] the cubic Hermite interpolant p = h00 x0 + h10 d0 + h01 x1 + h11 d1 has
     h00 + h01 = 1 (both >= 0) and |h10|, |h11| <= 4/27, so p <= max(x0, x1) + 4/27 (|d0| + |d1|) (slopes
     d = rate dt). Below the running maximum such a step changes nothing.
     """
-    stack = lambda rec, i: jnp.stack([rec[k[i]] for k in _REFINED])  # noqa: E731
+    refined = _refined(peaks)
+    stack = lambda rec, i: jnp.stack([rec[k[i]] for k in refined])  # noqa: E731
     x0, x1, d0, d1 = stack(r0, 1), stack(r1, 1), stack(r0, 2), stack(r1, 2)
     best = stack(acc, 0)
     turns = (d0 > 0) & (d1 <= 0)
@@ -158,16 +176,56 @@ def running_quiet(acc, r0, r1, dt):
     return quiet | jnp.logical_not(acc["first"])
 
 
-def running_grid(acc, r1):
+def running_grid(acc, r1, peaks=_PEAKS):
     """:func:`running_update` for a quiet step (no switch, no peak inside it): fold the grid point r1.
 
     Exact: the accumulator already holds the step's first grid point, so the maximum over both grid points
     equals the maximum with the last one."""
     first = acc["first"]
-    grid = {"s": r1["zp"], "v": r1["vp"], "Fb": r1["Fb"], "Fs": r1["Fs"], "a": r1["ap"]}
-    out = {k: jnp.maximum(acc[k], jnp.where(first, grid[k], -jnp.inf)) for k in _PEAKS}
+    out = {k: jnp.maximum(acc[k], jnp.where(first, r1[_GRID[k]], -jnp.inf)) for k in peaks}
     out["first"] = first
     return out
+
+
+def running_fold(dt, sparse=False, s_max_only=False):
+    """``(init, update, quiet)`` for :func:`lfwd_jax.solver.reduce_system`: the running figures at step
+    ``dt`` [s], with the sparse pair ``quiet`` (else None).
+
+    ``s_max_only``: only the running s_max, and the step that set it (:func:`with_peak_step`): the other
+    peaks neither kept nor refined, so that only the steps with a switch or with the peak of zp take the
+    event code.
+    """
+    peaks = ("s",) if s_max_only else _PEAKS
+    fold = (partial(running_init, peaks=peaks), partial(running_update, dt=dt, peaks=peaks),
+            (partial(running_quiet, dt=dt, peaks=peaks), partial(running_grid, peaks=peaks)) if sparse else None)
+    return with_peak_step(*fold) if s_max_only else fold
+
+
+def with_peak_step(init, update, quiet=None):
+    """``(init, update, quiet)`` of the running figures (:func:`running_init`, :func:`running_update` and
+    the sparse pair of :func:`running_quiet`, :func:`running_grid`) that also count the steps: ``acc["n"]``
+    the steps folded, ``acc["n_s"]`` the step after which the running s_max last rose.
+
+    A record ended after ``n_s`` steps (:func:`lfwd_jax.solver.reduce_system`'s ``steps``) has the same
+    s_max as the whole record, bit for bit, and so the same Evd and the same derivatives of both: the
+    running maximum takes the value (and the tangent) of the step that set it.
+    """
+    def counted(acc, out):
+        n = acc["n"] + 1
+        return {**out, "n": n, "n_s": jnp.where(out["s"] > acc["s"], n, acc["n_s"])}
+
+    def init_n(r):
+        acc = init(r)
+        zero = jnp.zeros(jnp.shape(acc["s"]), jnp.int32)
+        return {**acc, "n": zero, "n_s": zero}
+
+    def update_n(acc, r0, r1):
+        return counted(acc, update(acc, r0, r1))
+
+    if quiet is None:
+        return init_n, update_n, None
+    is_quiet, quiet_update = quiet
+    return init_n, update_n, (is_quiet, lambda acc, r1: counted(acc, quiet_update(acc, r1)))
 
 
 def running_figures(acc, info, plate_radius):

@@ -293,13 +293,14 @@ def _models(st: Study, theta, names=None):
     return device, soil_m
 
 
-def _figures_many(st: Study, thetas, names=None):
+def _figures_many(st: Study, thetas, names=None, steps=None, s_max_only=False):
     """The figures of a batch of samples, thetas (B, d): one scan for all of them
-    (:func:`lfwd_jax.api.run_reduced_many`; its sparse event path on CPU devices). A dict of (B,) arrays."""
+    (:func:`lfwd_jax.api.run_reduced_many`, with its ``steps`` and ``s_max_only``; its sparse event path on
+    CPU devices). A dict of (B,) arrays."""
     from .api import run_reduced_many
 
     device, soil = _models(st, [thetas[:, j] for j in range(thetas.shape[1])], names)
-    ev = run_reduced_many(device, soil, st.options, sparse=_on_cpu())
+    ev = run_reduced_many(device, soil, st.options, sparse=_on_cpu(), steps=steps, s_max_only=s_max_only)
     return {k: v[0] for k, v in ev.items()}
 
 
@@ -311,10 +312,19 @@ def _key(st: Study):
 _PROGRAMS: dict = {}
 
 
-def _mesh():
+def _devices(quick: bool = False) -> list:
+    """The devices that a program's samples are sharded over: ``jax.devices()``, or for the programs of a
+    small study on CPU devices (``quick``, :data:`QUICK_SAMPLES`) the first one alone: they compile faster for
+    one device (1000 samples: the first call 2.8-2.9 s instead of 3.2 s, docs/performance.md), and their run
+    is short. The device count changes no number."""
+    devices = jax.devices()
+    return devices[:1] if quick and _on_cpu() else devices
+
+
+def _mesh(quick: bool = False):
     from jax.sharding import Mesh
 
-    return Mesh(np.array(jax.devices()), ("samples",))
+    return Mesh(np.array(_devices(quick)), ("samples",))
 
 
 #: Samples per vectorised pass on a CPU device: each device runs its share of the chunk as a loop over
@@ -429,12 +439,12 @@ def _batched(fn, n_args=1, quick=False):
 
     if _on_cpu():
         options = _compiler_options(quick)
-        if len(jax.devices()) == 1:
+        if len(_devices(quick)) == 1:
             return jax.jit(local, compiler_options=options)
         from jax.sharding import PartitionSpec
 
         spec = PartitionSpec("samples")
-        return jax.jit(jax.shard_map(local, mesh=_mesh(), in_specs=(spec,) * n_args, out_specs=spec,
+        return jax.jit(jax.shard_map(local, mesh=_mesh(quick), in_specs=(spec,) * n_args, out_specs=spec,
                                      check_vma=False), compiler_options=options)
     return jax.jit(fn)
 
@@ -453,30 +463,31 @@ def _chunk_program(st: Study):
     return _PROGRAMS[key]
 
 
-def _padded(n: int) -> int:
-    nd = len(jax.devices())
+def _padded(n: int, quick: bool = False) -> int:
+    nd = len(_devices(quick))
     return -(-n // nd) * nd
 
 
-def _put(x):
-    if len(jax.devices()) == 1:
-        return jnp.asarray(x)
+def _put(x, quick: bool = False):
+    """x on the devices of :func:`_devices`, sharded on its first axis."""
+    if len(_devices(quick)) == 1:
+        return jax.device_put(x, _devices(quick)[0])
     from jax.sharding import NamedSharding, PartitionSpec
 
-    return jax.device_put(x, NamedSharding(_mesh(), PartitionSpec("samples")))
+    return jax.device_put(x, NamedSharding(_mesh(quick), PartitionSpec("samples")))
 
 
 def _width(st: Study) -> int:
     """Samples per program call: the chunk size (at most the sample count), padded to the device count."""
-    return _padded(min(st.chunk_size, st.samples))
+    return _padded(min(st.chunk_size, st.samples), _quick(st.samples))
 
 
 def compiled_chunk(st: Study):
     """The compiled chunk program (ahead of time, cached), so that compilation is timed apart."""
     quick = _quick(st.samples)
-    key = ("compiled", _width(st), len(jax.devices()), quick) + _key(st)
+    key = ("compiled", _width(st), len(_devices(quick)), quick) + _key(st)
     if key not in _PROGRAMS:
-        x = _put(np.arange(_width(st), dtype=np.int64))
+        x = _put(np.arange(_width(st), dtype=np.int64), quick)
         prog = _chunk_program(st)
         kept = _programs.cached("montecarlo", prog, repr(key), (x,), _compiler_options(quick))  # a rerun skips the trace
         _PROGRAMS[key] = kept if kept is not None else prog.lower(x).compile()
@@ -486,14 +497,16 @@ def compiled_chunk(st: Study):
 def simulate_chunk(st: Study, start: int, size: int) -> np.ndarray:
     """Rows (size, d + len(OUTPUT_KEYS)) of samples start .. start + size - 1 (chunk_size-padded program)."""
     idx = np.arange(start, start + _width(st), dtype=np.int64)
-    theta, out = compiled_chunk(st)(_put(idx))
+    theta, out = compiled_chunk(st)(_put(idx, _quick(st.samples)))
     return np.concatenate([np.asarray(theta), np.asarray(out)], axis=1)[:size]
 
 
 def _parameter_program(st: Study):
+    """jit of sample indices -> their parameters (what :func:`check_samples` bounds; compiled quick: the
+    simulation's programs draw their own)."""
     key = ("params",) + _key(st)
     if key not in _PROGRAMS:
-        _PROGRAMS[key] = jax.jit(jax.vmap(lambda i: _parameters(st, i)))
+        _PROGRAMS[key] = jax.jit(jax.vmap(lambda i: _parameters(st, i)), compiler_options=_compiler_options(quick=True))
     return _PROGRAMS[key]
 
 
@@ -510,7 +523,7 @@ def check_samples(st: Study) -> None:
     width = _width(st)
     for start in range(0, st.samples, width):
         size = min(width, st.samples - start)
-        theta = np.asarray(prog(jnp.arange(start, start + width, dtype=jnp.int64)))[:size]
+        theta = np.asarray(prog(np.arange(start, start + width, dtype=np.int64)))[:size]
         lo, hi = np.minimum(lo, theta.min(0)), np.maximum(hi, theta.max(0))
     _validate_values(st, lo, hi)
 
@@ -853,6 +866,19 @@ def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False
 # elasticities
 
 
+def _peak_step_program(st: Study, quick=False):
+    """jit of sample indices i -> the step of each sample's record after which its s_max is reached."""
+    key = ("peak step", quick) + _key(st)
+    if key not in _PROGRAMS:
+
+        def batch(i):
+            theta = jax.vmap(lambda k: _parameters(st, k))(i)
+            return _figures_many(st, theta, s_max_only=True)["s_max_step"]
+
+        _PROGRAMS[key] = _batched(batch, quick=quick)
+    return _PROGRAMS[key]
+
+
 def _elasticity_program(st: Study, wrt, quick=False):
     key = ("elast", wrt, quick) + _key(st)
     if key not in _PROGRAMS:
@@ -863,27 +889,41 @@ def _elasticity_program(st: Study, wrt, quick=False):
         names = st.names + extra
         cols = jnp.asarray([names.index(n) for n in wrt])
 
-        def batch(i, j):
-            """Elasticities of samples i with respect to wrt[j]: one forward-mode tangent (jvp) per pair,
-            the pairs of a block in one scan (a jacfwd would carry all tangents of every sample; XLA compiles
-            that ~4x slower)."""
+        def batch(i, j, stop):
+            """Elasticities of samples i with respect to wrt[j]: one forward-mode tangent (jvp) per pair, the
+            pairs of a block in one scan (a jacfwd would carry all tangents of every sample; XLA compiles
+            that ~4x slower). The scan ends after the largest of the pairs' ``stop``, the steps after which
+            their s_max is reached: the rest of the record changes neither Evd nor its derivatives."""
             theta = jax.vmap(lambda k: _parameters(st, k))(i)
             full = jnp.concatenate([theta, jnp.broadcast_to(jnp.asarray([base[n] for n in extra], jnp.float64),
                                                             (theta.shape[0], len(extra)))], axis=1)
+            steps = jnp.max(stop)
 
             def log_evd(log_x):
-                return jnp.log(_figures_many(st, jnp.exp(log_x), names)["Evd_MN_m2"])
+                return jnp.log(_figures_many(st, jnp.exp(log_x), names, steps=steps, s_max_only=True)["Evd_MN_m2"])
 
             direction = (jnp.arange(len(names))[None, :] == cols[j][:, None]).astype(jnp.float64)
             return jax.jvp(log_evd, (jnp.log(full),), (direction,))[1]  # d ln Evd / d ln x
 
-        _PROGRAMS[key] = _batched(batch, n_args=2, quick=quick)
+        _PROGRAMS[key] = _batched(batch, n_args=3, quick=quick)
     return _PROGRAMS[key]
+
+
+def _balanced_order(stop, devices: int):
+    """An order of the pairs by their ``stop`` (stable) dealt round-robin to the devices' shards: each block
+    of a shard then holds pairs of about the same length, and every shard gets the same mix of lengths."""
+    order = np.argsort(stop, kind="stable")
+    return np.concatenate([order[d::devices] for d in range(devices)])
 
 
 def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> dict:
     """d ln Evd / d ln theta per sample (forward mode, vmapped) for the first ``samples`` samples.
 
+    Two programs: the first finds each sample's s_max step (a forward run of the whole record, no
+    derivatives), the second runs one jvp per (sample, parameter) pair over the record up to the latest of
+    those steps in its block of pairs (pairs sorted by it), which gives the derivatives of the whole record
+    bit for bit (:func:`lfwd_jax.evaluate.with_peak_step`): the peak comes about a quarter into a 40 ms
+    record.
     Only fields with positive values can be differentiated logarithmically (a zero precompression cannot).
     """
     fields = _varied_fields(st.scenario)
@@ -900,19 +940,33 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     if n < 1:
         raise ParameterError("samples", f"must be >= 1, got {samples!r}")
     quick = _quick(n)
-    prog = _elasticity_program(st, wrt, quick)
+    options = _compiler_options(quick)
     d = len(wrt)
-    width = _padded(min(chunk_size, n) * d)  # pairs (sample, parameter) per call
-    pairs = n * d
-    index = _put(np.zeros(width, dtype=np.int64))
-    key = ("elast", wrt, width, len(jax.devices()), quick) + _key(st)
-    kept = _programs.cached("elasticities", prog, repr(key), (index, index), _compiler_options(quick))  # a rerun: no trace
+    devices = len(_devices(quick))
+    per_call = min(chunk_size, n)
+    width_s = _padded(per_call, quick)  # samples per call of the peak-step program
+    width = _padded(per_call * d, quick)  # pairs (sample, parameter) per call of the elasticity program
+    base = ("elast", wrt, width, devices, quick) + _key(st)
+    index = _put(np.zeros(width_s, dtype=np.int64), quick)
+    peaks = _programs.cached("peak_step", _peak_step_program(st, quick), repr(base + (width_s,)), (index,), options)
+    peaks = peaks or _peak_step_program(st, quick)
+    pair = _put(np.zeros(width, dtype=np.int64), quick)
+    stop0 = _put(np.zeros(width, dtype=np.int32), quick)
+    prog = _elasticity_program(st, wrt, quick)
+    kept = _programs.cached("elasticities", prog, repr(base), (pair, pair, stop0), options)  # a rerun: no trace
     prog = kept or prog
     out = []
-    for start in range(0, pairs, width):
-        size = min(width, pairs - start)
-        k = np.arange(start, start + width, dtype=np.int64)
-        out.append(np.asarray(prog(_put(k // d), _put(k % d)))[:size])
+    for first in range(0, n, per_call):
+        size = min(per_call, n - first)
+        steps = np.asarray(peaks(_put(np.arange(first, first + width_s, dtype=np.int64), quick)))[:size]
+        k = np.arange(width, dtype=np.int64)
+        i, j = first + k // d, k % d
+        stop = np.zeros(width, dtype=np.int32)  # the padding pairs (dropped) stop at once
+        stop[:size * d] = np.repeat(steps, d)
+        order = _balanced_order(stop, devices)
+        e = np.empty(width)
+        e[order] = np.asarray(prog(*(_put(x[order], quick) for x in (i, j, stop))))
+        out.append(e[:size * d])
     e = np.concatenate(out).reshape(n, d)
     cols = [n_.split(".", 1)[1] if [w.split(".", 1)[1] for w in wrt].count(n_.split(".", 1)[1]) == 1 else n_ for n_ in wrt]
     return {c: e[:, j] for j, c in enumerate(cols)}

@@ -869,7 +869,7 @@ class _Lanes:
 EVENT_GROUP = 8
 
 
-def reduce_system(system: System, options: Options, init, update, quiet=None):
+def reduce_system(system: System, options: Options, init, update, quiet=None, steps=None):
     """Like :func:`simulate_system`, but keep no series: fold every step into running figures instead.
 
     ``init(record)`` and ``update(acc, record_before, record_after)`` see the records of the grid points as
@@ -886,6 +886,11 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
     sample's result comes from the same code whatever the other samples of the batch, so it does not depend
     on them. The while loop admits forward-mode derivatives only (``jvp``, ``jacfwd``); under ``vmap`` it
     would run every group for every sample: batch the leaves instead.
+
+    ``steps``: an integer (it may be traced) that ends every drop's record after that many steps (at most
+    ``options.n_steps``), by a ``lax.while_loop`` instead of the scan; the figures are then those of the
+    shortened record, bit for bit its first steps. The Monte Carlo elasticities use it to stop where every
+    sample of a block has reached its s_max (:func:`lfwd_jax.evaluate.with_peak_step`).
     """
     batched = jnp.ndim(system.m) == 1
     sparse = quiet is not None and options.switching == "masked"
@@ -951,13 +956,20 @@ def reduce_system(system: System, options: Options, init, update, quiet=None):
         r0 = _initial(system, zp0, zpl0, branch0)
         c0 = (r0, init(shifted(r0, zp0)))
         if not sparse:
-            (last, acc), _ = jax.lax.scan(body, c0, jnp.arange(options.n_steps))
+            last, acc = time_loop(body, c0)
             return dict(zip(RECORD, last)), acc
         constants = _Lanes((system, zp0))  # packed once per drop, outside the time loop
         lanes = _Lanes(c0)
-        packed, _ = jax.lax.scan(body, lanes.packed, jnp.arange(options.n_steps))
+        packed = time_loop(body, lanes.packed)
         last, acc = lanes.unpack(packed)
         return dict(zip(RECORD, last)), acc
+
+    def time_loop(body, c0):
+        if steps is None:
+            return jax.lax.scan(body, c0, jnp.arange(options.n_steps))[0]
+        n0 = jnp.arange(1)[0]  # the step counter of the scan's own dtype
+        last = jnp.minimum(jnp.asarray(steps, n0.dtype), options.n_steps)
+        return jax.lax.while_loop(lambda c: c[0] < last, lambda c: (c[0] + 1, body(c[1], c[0])[0]), (n0, c0))[1]
 
     tables = propagators_many(system, options) if batched else None
     return _drops(system, options, one_drop, tables)

@@ -117,6 +117,38 @@ def test_derivatives_against_central_differences():
     assert np.all(np.abs(fd) > 0.1)
 
 
+def test_records_ended_at_the_s_max_step_keep_s_max_and_its_derivative():
+    """``s_max_only`` gives the step in which s_max is reached: the grid maximum of lf.run's zp series is one of
+    its ends. A record ended there (``steps``, what the Monte Carlo elasticities do) has the whole record's
+    s_max and d s_max / d E_dyn_l bit for bit; one step earlier the latest sample loses its peak. s_max
+    alone equals s_max among all the figures (to round-off: the other peaks are not refined)."""
+    device = lf.Device()
+    members, stacked = _batch(lf.SawToothNearField, 12, seed=7)
+    steps = np.asarray(jax.jit(lambda s: run_reduced_many(device, s, OPT, s_max_only=True))(stacked)["s_max_step"])[0]
+    for i, soil in enumerate(members):
+        zp = np.asarray(lf.run(device, soil, OPT, keep=("zp",))[0]["zp"])[0]
+        assert int(np.argmax(zp)) in (steps[i] - 1, steps[i]), i
+    assert 0 < steps.max() < OPT.n_steps // 2  # the peak comes early in a 40 ms record
+
+    @jax.jit
+    def s_max(n):
+        def f(scale):
+            soil = dataclasses.replace(stacked, E_dyn_l=stacked.E_dyn_l * jnp.exp(scale))
+            return run_reduced_many(device, soil, OPT, steps=n, s_max_only=True)["s_max_mm"][0]
+
+        return jax.jvp(f, (jnp.zeros(12),), (jnp.ones(12),))
+
+    whole, ended, early = s_max(OPT.n_steps), s_max(steps.max()), s_max(steps.max() - 1)
+    all_figures = jax.jit(lambda s: run_reduced_many(device, s, OPT))(stacked)["s_max_mm"]
+    np.testing.assert_allclose(np.asarray(whole[0]), np.asarray(all_figures)[0], rtol=1e-14)
+    for a, b in zip(whole, ended):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    latest = np.flatnonzero(steps == steps.max())
+    assert np.all(np.asarray(early[0])[latest] < np.asarray(whole[0])[latest])
+    others = steps < steps.max() - 1
+    np.testing.assert_array_equal(np.asarray(early[1])[others], np.asarray(whole[1])[others])
+
+
 def test_leaves_of_different_batch_shapes_are_an_error():
     soil = lf.SawToothNearField(E_dyn_l=jnp.ones((2, 3)) * 8e7, E_dyn_u=1.6e8, K_p=8e7)
     with pytest.raises(lf.ParameterError, match="device/soil"):

@@ -169,6 +169,25 @@ def test_elasticities_against_finite_differences(st, table):
             assert e[col][i] == pytest.approx(fd, abs=2e-5), n
 
 
+def test_elasticities_equal_those_of_the_whole_record(st, monkeypatch):
+    """The elasticity program ends the records of a block of pairs after the latest of their s_max steps
+    (pairs sorted by it, tests/test_batch.py checks the steps): the same numbers as over the whole record,
+    bit for bit, over two calls of shuffled pairs."""
+    montecarlo = sys.modules["lfwd_jax.montecarlo"]
+    ended = elasticities(st, samples=20, chunk_size=10)
+    steps = np.concatenate([np.asarray(montecarlo._peak_step_program(st, True)(jnp.arange(k, k + 10)))
+                            for k in (0, 10)])
+    assert np.unique(steps).size > 3 and steps.max() < st.options.n_steps // 2
+
+    def whole_record(st_, quick=False):
+        return lambda i: jnp.full(i.shape, st_.options.n_steps, jnp.int32)
+
+    monkeypatch.setattr(montecarlo, "_peak_step_program", whole_record)
+    whole = elasticities(st, samples=20, chunk_size=10)
+    for k in whole:
+        np.testing.assert_array_equal(ended[k], whole[k], err_msg=k)
+
+
 # ---------------------------------------------------------------------------------------------- bad input
 
 
@@ -295,10 +314,14 @@ def test_cli_bad_input(tmp_path, name):
 SHARDED = """
 import sys, numpy as np, jax
 import lfwd_jax as lf
+montecarlo = sys.modules["lfwd_jax.montecarlo"]
 from lfwd_jax.montecarlo import run_chunks, study
-assert len(jax.devices()) == 4, jax.devices()
+montecarlo.QUICK_SAMPLES = 0  # a small study would run on one device (montecarlo._devices)
+assert len(montecarlo._devices(quick=False)) == 4, jax.devices()
 scen = lf.load(sys.argv[1])
 rows, _ = run_chunks(study(scen, samples=37, chunk_size=10))
+(key,) = [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]
+assert key[2] == 4, key  # the chunk program ran on four devices
 np.save(sys.argv[2], rows)
 """
 

@@ -102,7 +102,7 @@ def test_a_kept_monte_carlo_chunk_gives_the_same_table(programs, monkeypatch):
     vary = {"soil": {"E_dyn_l": {"dist": "lognormal", "median": 8e7, "cov": 0.3},
                      "K_p": {"dist": "uniform", "low": 4e7, "high": 2e8}}}
     st = montecarlo.study(scen, samples=70, vary=vary, seed=3)
-    x = montecarlo._put(np.arange(montecarlo._width(st), dtype=np.int64))
+    x = montecarlo._put(np.arange(montecarlo._width(st), dtype=np.int64), montecarlo._quick(st.samples))
     theta, direct = montecarlo._chunk_program(st).lower(x).compile()(x)
     monkeypatch.setattr(montecarlo, "_PROGRAMS", dict(montecarlo._PROGRAMS))
     for key in [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]:
@@ -164,8 +164,9 @@ def test_kept_elasticities_are_the_same(programs, monkeypatch):
     _programs.enable(programs.parent)
     montecarlo.elasticities(st)
     assert len(list(programs.glob("elasticities-*.jaxexport"))) == 1
+    assert len(list(programs.glob("peak_step-*.jaxexport"))) == 1  # the s_max steps that end its records
     attempts = _from_file_only(monkeypatch)
     kept = montecarlo.elasticities(st)["E_dyn"]
-    assert not attempts and len(_programs._LOADED) == 1
+    assert not attempts and len(_programs._LOADED) == 2
     np.testing.assert_array_equal(kept, direct)
     assert np.all((direct > 0.5) & (direct < 1.5))  # Evd about proportional to E_dyn for a cone
