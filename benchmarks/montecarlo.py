@@ -434,7 +434,8 @@ def main():
 
     import tempfile
 
-    first_call = fresh_process("")
+    colds = [fresh_process("") for _ in range(3)]  # the host's speed drifts: the median of three
+    first_call = float(np.median(colds))
     with tempfile.TemporaryDirectory() as cache:
         fresh_process(cache)
         first_cached = fresh_process(cache)
@@ -486,6 +487,7 @@ def main():
         print(f"\nours / diffrax: {ours_rows[0]['rate'] / dx['rate']:.1f}x at dt = 1e-4 s "
               f"(diffrax first call incl. compile {dx['first']:.1f} s)")
     print(f"first call of lf.montecarlo (fresh process: import + trace + compile + 1000 samples): {first_call:.2f} s "
+          f"(median of {', '.join(f'{c:.2f}' for c in colds)}) "
           f"without a compilation cache, {first_cached:.2f} s with a filled persistent cache")
     print(f"\nours against the reference solver, max |value / reference - 1| over the first {n_ref} samples:\n")
     print("| dt | " + " | ".join(REFERENCE_OUTPUTS) + " |")
