@@ -25,7 +25,8 @@ How it works
   switches and switches are located inside the step, so a coarse dt costs little accuracy
   (docs/montecarlo.md).
 - Chunks. Samples are processed ``chunk_size`` at a time (the last chunk is padded, so one program serves
-  all chunks); each chunk is sharded over ``jax.devices()`` on the sample axis. :func:`run_chunks` writes
+  all chunks); each chunk is sharded over ``jax.devices()`` on the sample axis (a small study's programs run
+  on the first device, :func:`_devices`). :func:`run_chunks` writes
   each finished chunk to a parts directory, from which an interrupted run resumes.
 """
 from __future__ import annotations
@@ -315,8 +316,8 @@ _PROGRAMS: dict = {}
 def _devices(quick: bool = False) -> list:
     """The devices that a program's samples are sharded over: ``jax.devices()``, or for the programs of a
     small study on CPU devices (``quick``, :data:`QUICK_SAMPLES`) the first one alone: they compile faster for
-    one device (1000 samples: the first call 2.8-2.9 s instead of 3.2 s, docs/performance.md), and their run
-    is short. The device count changes no number."""
+    one device (0.1-0.4 s of a first call of about 3 s, docs/performance.md "Small studies also run on one
+    device"), and their run is short. The device count changes no number."""
     devices = jax.devices()
     return devices[:1] if quick and _on_cpu() else devices
 
