@@ -227,6 +227,11 @@ def cmd_montecarlo(args) -> int:
     elast = 0
     if args.elasticities is not None:
         elast = _positive_int("--elasticities")(args.elasticities)
+    wrt = None
+    if args.wrt is not None:
+        if not (args.elasticities is not None or args.tornado):
+            raise ParameterError("--wrt", "needs --elasticities or --tornado (the elasticities it names)")
+        wrt = "all" if args.wrt.strip() == "all" else tuple(x.strip() for x in args.wrt.split(","))
     keep = _sample_indices("--series", args.series) if args.series is not None else ()
     if args.series_dir is not None and not keep:
         raise ParameterError("--series-dir", "needs --series (the sample indices whose time series to write)")
@@ -236,7 +241,7 @@ def cmd_montecarlo(args) -> int:
     progress = not args.quiet and sys.stderr.isatty()
     res = run_to_files(st, args.output, json_path=args.json, plot_path=args.plot, resume=args.resume,
                        progress=progress, elasticity_samples=elast, tornado_path=args.tornado,
-                       keep_series=keep, series_dir=args.series_dir)
+                       keep_series=keep, series_dir=args.series_dir, elasticity_wrt=wrt)
     if not args.quiet:
         print(res.summary())
     return 0
@@ -295,6 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--chunk-size", help="samples per chunk (overrides montecarlo.chunk_size)")
     m.add_argument("--elasticities", help="also compute d ln Evd / d ln theta for the first N samples")
     m.add_argument("--tornado", help="write a tornado plot of the elasticities (.png, .pdf or .svg)")
+    m.add_argument("--wrt", help="the fields of the elasticities: comma-separated (soil.K_p,device.drop_height), "
+                   "or all (every positive device and soil field); default the varied ones")
     m.add_argument("--series", help="also write the full time series of these samples (comma-separated rows of "
                    "OUTPUT from 0, at most 100), one CSV each as written by lfwd simulate")
     m.add_argument("--series-dir", help="folder for the --series CSVs (default: OUTPUT's name with _series, beside it)")

@@ -750,8 +750,9 @@ class MonteCarloResult(JsonOutput, CsvOutput):
         """Per-sample elasticities d ln Evd / d ln theta (jacfwd), for the first ``samples`` samples.
 
         ``wrt``: dotted fields (``soil.K_p``, ``device.drop_height``), default the varied ones; any numeric
-        device or soil field of the scenario may be named. Returns {column: (n,) array}; also kept for
-        :meth:`summary_dict` and :meth:`tornado`.
+        device or soil field of the scenario may be named, and ``"all"`` names the varied ones and every other
+        field with a positive value. Returns {column: (n,) array}; also kept for :meth:`summary_dict` and
+        :meth:`tornado`.
         """
         self._elasticities = elasticities(self.study, samples=samples, wrt=wrt, chunk_size=chunk_size)
         return self._elasticities
@@ -830,20 +831,22 @@ def series_dir_for(output) -> Path:
 
 
 def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False, progress=False,
-                 elasticity_samples: int = 0, tornado_path=None, keep_series=(), series_dir=None) -> MonteCarloResult:
+                 elasticity_samples: int = 0, tornado_path=None, keep_series=(), series_dir=None,
+                 elasticity_wrt=None) -> MonteCarloResult:
     """What ``lfwd montecarlo`` does: chunks to ``OUTPUT.parts``, then all outputs at once, atomically.
 
     ``keep_series``: sample indices (rows of the table, from 0) whose full time series are also written,
     each as ``sample_<i>.csv`` in ``series_dir`` (default :func:`series_dir_for`), in the format of
-    ``lfwd simulate -o``.
+    ``lfwd simulate -o``. ``elasticity_wrt``: the fields of the elasticities (:func:`check_wrt`).
     """
     keep = check_keep_series(st, keep_series, field="--series")
+    wrt = check_wrt(st, elasticity_wrt, field="--wrt")
     check_samples(st)
     parts = parts_dir(output)
     rows, rate = run_chunks(st, parts=parts, resume=resume, progress=progress)
     res = _result(st, rows, rate, keep)
     if elasticity_samples or tornado_path:
-        res.elasticities(samples=elasticity_samples or None)
+        res.elasticities(samples=elasticity_samples or None, wrt=wrt)
     writers = [(output, res.write_csv_to)]
     if json_path:
         writers.append((json_path, res.write_json_to))
@@ -917,8 +920,39 @@ def _balanced_order(stop, devices: int):
     return np.concatenate([order[d::devices] for d in range(devices)])
 
 
+def check_wrt(st: Study, wrt=None, field: str = "wrt") -> tuple:
+    """The dotted fields of the elasticities, checked: ``None`` for the varied ones, ``"all"`` for the varied
+    ones and every other numeric device and soil field of the scenario with a positive value, or a sequence
+    of fields (each a numeric device or soil field; one that is not varied must be positive)."""
+    fields = _varied_fields(st.scenario)
+
+    def value(name):
+        sec, _, key = name.partition(".")
+        return float(getattr(st.scenario.device if sec == "device" else st.scenario.soil, key))
+
+    if wrt is None:
+        return st.names
+    if isinstance(wrt, str):
+        if wrt != "all":
+            raise ParameterError(field, f"must be 'all' or a list of fields such as soil.K_p, got {wrt!r}")
+        others = tuple(f"{sec}.{k}" for sec, keys in fields.items() for k in keys)
+        return st.names + tuple(n for n in others if n not in st.names and value(n) > 0)
+    wrt = tuple(wrt)
+    if not wrt:
+        raise ParameterError(field, "names no field")
+    for n in wrt:
+        sec, _, key = str(n).partition(".")
+        if sec not in fields or key not in fields[sec]:
+            raise ParameterError(field, f"{n!r} is not a numeric field of this scenario's device or soil "
+                                        f"(device.<key> or soil.<key>; soil: {', '.join(fields['soil'])})")
+        if n not in st.names and not value(n) > 0:
+            raise ParameterError(field, f"{n!r} is {value(n):g}: an elasticity needs a positive value")
+    return wrt
+
+
 def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> dict:
-    """d ln Evd / d ln theta per sample (forward mode, vmapped) for the first ``samples`` samples.
+    """d ln Evd / d ln theta per sample (forward mode, vmapped) for the first ``samples`` samples, with
+    respect to the fields ``wrt`` (:func:`check_wrt`: default the varied ones, ``"all"`` every positive one).
 
     Two programs: the first finds each sample's s_max step (a forward run of the whole record, no
     derivatives), the second runs one jvp per (sample, parameter) pair over the record up to the latest of
@@ -927,16 +961,7 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     record.
     Only fields with positive values can be differentiated logarithmically (a zero precompression cannot).
     """
-    fields = _varied_fields(st.scenario)
-    wrt = st.names if wrt is None else tuple(wrt)
-    for n in wrt:
-        sec, _, key = n.partition(".")
-        if sec not in fields or key not in fields[sec]:
-            raise ParameterError("wrt", f"{n!r} is not a numeric field of this scenario's device or soil")
-        if n not in st.names:
-            v = float(getattr(st.scenario.device if sec == "device" else st.scenario.soil, key))
-            if not v > 0:
-                raise ParameterError("wrt", f"{n!r} is {v:g}: an elasticity needs a positive value")
+    wrt = check_wrt(st, wrt)
     n = st.samples if samples is None else min(int(samples), st.samples)
     if n < 1:
         raise ParameterError("samples", f"must be >= 1, got {samples!r}")

@@ -148,13 +148,20 @@ def test_a_small_study_compiles_quick_and_agrees_to_round_off(st, table, monkeyp
 
 
 def test_elasticities_against_finite_differences(st, table):
+    """wrt="all": the varied fields and every other positive numeric field of the device and the soil."""
     from lfwd_jax.api import run_reduced
+    from lfwd_jax.montecarlo import check_wrt
 
-    e = elasticities(st, samples=2, wrt=st.names + ("soil.E_dyn_u",), chunk_size=2)
+    e = elasticities(st, samples=2, wrt="all", chunk_size=2)
     d = len(st.names)
-    names = st.names + ("soil.E_dyn_u",)
+    names = check_wrt(st, "all")
+    assert names[:d] == st.names and "device.buffer_stiffness" in names and "soil.E_dyn_u" in names
+    assert "device.buffer_precompression" not in names  # 0 for this device: no logarithmic derivative
+    assert len(e) == len(names)
     for i in range(2):
-        theta = [float(v) for v in table[i, :d]] + [1.6e8]
+        theta = [float(v) for v in table[i, :d]] + [float(getattr(st.scenario.device if n.startswith("device.")
+                                                                   else st.scenario.soil, n.split(".", 1)[1]))
+                                                    for n in names[d:]]
 
         def log_evd(j, factor):
             x = list(theta)
@@ -295,6 +302,9 @@ CLI_BAD = {
     "field_missing": ([], TOML.replace("K_p = { dist", "E_dyn = { dist"), "montecarlo.vary.soil.E_dyn"),
     "not_pd": ([], TOML + '[montecarlo.correlation]\nnames = ["soil.E_dyn_l", "soil.K_p"]\nmatrix = [[1, 2], [2, 1]]\n',
                "montecarlo.correlation.matrix"),
+    "wrt_unknown_field": (["--elasticities", "3", "--wrt", "soil.K_p,soil.nope"], TOML, "--wrt"),
+    "wrt_zero_field": (["--tornado", "t.png", "--wrt", "device.buffer_precompression"], TOML, "--wrt"),
+    "wrt_without_elasticities": (["--wrt", "all"], TOML, "--wrt"),
 }
 
 
