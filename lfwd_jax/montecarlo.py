@@ -940,6 +940,9 @@ def check_wrt(st: Study, wrt=None, field: str = "wrt") -> tuple:
     wrt = tuple(wrt)
     if not wrt:
         raise ParameterError(field, "names no field")
+    twice = sorted({n for n in wrt if wrt.count(n) > 1})
+    if twice:
+        raise ParameterError(field, f"names {', '.join(map(str, twice))} more than once")
     for n in wrt:
         sec, _, key = str(n).partition(".")
         if sec not in fields or key not in fields[sec]:
@@ -972,14 +975,15 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     per_call = min(chunk_size, n)
     width_s = _padded(per_call, quick)  # samples per call of the peak-step program
     width = _padded(per_call * d, quick)  # pairs (sample, parameter) per call of the elasticity program
-    base = ("elast", wrt, width, devices, quick) + _key(st)
     index = _put(np.zeros(width_s, dtype=np.int64), quick)
-    peaks = _programs.cached("peak_step", _peak_step_program(st, quick), repr(base + (width_s,)), (index,), options)
+    peaks = _programs.cached("peak_step", _peak_step_program(st, quick),
+                             repr(("peak step", width_s, devices, quick) + _key(st)), (index,), options)
     peaks = peaks or _peak_step_program(st, quick)
     pair = _put(np.zeros(width, dtype=np.int64), quick)
     stop0 = _put(np.zeros(width, dtype=np.int32), quick)
     prog = _elasticity_program(st, wrt, quick)
-    kept = _programs.cached("elasticities", prog, repr(base), (pair, pair, stop0), options)  # a rerun: no trace
+    key = ("elast", wrt, width, devices, quick) + _key(st)
+    kept = _programs.cached("elasticities", prog, repr(key), (pair, pair, stop0), options)  # a rerun: no trace
     prog = kept or prog
     out = []
     for first in range(0, n, per_call):

@@ -305,6 +305,7 @@ CLI_BAD = {
     "wrt_unknown_field": (["--elasticities", "3", "--wrt", "soil.K_p,soil.nope"], TOML, "--wrt"),
     "wrt_zero_field": (["--tornado", "t.png", "--wrt", "device.buffer_precompression"], TOML, "--wrt"),
     "wrt_without_elasticities": (["--wrt", "all"], TOML, "--wrt"),
+    "wrt_twice": (["--elasticities", "3", "--wrt", "soil.K_p,soil.K_p"], TOML, "--wrt"),
 }
 
 
