@@ -149,6 +149,28 @@ def test_records_ended_at_the_s_max_step_keep_s_max_and_its_derivative():
     np.testing.assert_array_equal(np.asarray(early[1])[others], np.asarray(whole[1])[others])
 
 
+def test_dense_records_ended_at_the_s_max_step_keep_its_derivative():
+    """The same on the dense path (``sparse=False``, what a GPU runs): the steps equal the sparse path's, and
+    the ended record's s_max and its tangent are the whole record's bit for bit."""
+    device = lf.Device()
+    _, stacked = _batch(lf.SawToothNearField, 14, seed=8)
+    steps = {sparse: np.asarray(jax.jit(lambda s: run_reduced_many(device, s, OPT, sparse=sparse, s_max_only=True))(
+        stacked)["s_max_step"])[0] for sparse in (True, False)}
+    np.testing.assert_array_equal(steps[False], steps[True])
+    assert np.unique(steps[False]).size > 1
+
+    @jax.jit
+    def s_max(n):
+        def f(scale):
+            soil = dataclasses.replace(stacked, K_p=stacked.K_p * jnp.exp(scale))
+            return run_reduced_many(device, soil, OPT, sparse=False, steps=n, s_max_only=True)["s_max_mm"][0]
+
+        return jax.jvp(f, (jnp.zeros(14),), (jnp.ones(14),))
+
+    for a, b in zip(s_max(OPT.n_steps), s_max(steps[False].max())):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_leaves_of_different_batch_shapes_are_an_error():
     soil = lf.SawToothNearField(E_dyn_l=jnp.ones((2, 3)) * 8e7, E_dyn_u=1.6e8, K_p=8e7)
     with pytest.raises(lf.ParameterError, match="device/soil"):
