@@ -38,7 +38,7 @@ import math
 import os
 import shutil
 import sys
-from functools import lru_cache
+from functools import lru_cache, partial
 from pathlib import Path
 
 import jax
@@ -292,6 +292,12 @@ def _models(st: Study, theta, names=None):
     device = dataclasses.replace(st.scenario.device, **dev) if dev else st.scenario.device
     soil_m = dataclasses.replace(st.scenario.soil, **soil) if soil else st.scenario.soil
     return device, soil_m
+
+
+def _scenario_value(st: Study, name: str) -> float:
+    """The scenario's value of the dotted field ``name`` (``soil.K_p``, ``device.drop_height``)."""
+    section, _, key = name.partition(".")
+    return float(getattr(st.scenario.device if section == "device" else st.scenario.soil, key))
 
 
 def _figures_many(st: Study, thetas, names=None, steps=None, s_max_only=False):
@@ -887,8 +893,7 @@ def _elasticity_program(st: Study, wrt, quick=False):
     key = ("elast", wrt, quick) + _key(st)
     if key not in _PROGRAMS:
         extra = tuple(n for n in wrt if n not in st.names)
-        base = {n: float(getattr(st.scenario.device if n.startswith("device.") else st.scenario.soil,
-                                 n.split(".", 1)[1])) for n in extra}
+        base = {n: _scenario_value(st, n) for n in extra}
 
         names = st.names + extra
         cols = jnp.asarray([names.index(n) for n in wrt])
@@ -925,11 +930,7 @@ def check_wrt(st: Study, wrt=None, field: str = "wrt") -> tuple:
     ones and every other numeric device and soil field of the scenario with a positive value, or a sequence
     of fields (each a numeric device or soil field; one that is not varied must be positive)."""
     fields = _varied_fields(st.scenario)
-
-    def value(name):
-        sec, _, key = name.partition(".")
-        return float(getattr(st.scenario.device if sec == "device" else st.scenario.soil, key))
-
+    value = partial(_scenario_value, st)
     if wrt is None:
         return st.names
     if isinstance(wrt, str):
@@ -976,9 +977,9 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     width_s = _padded(per_call, quick)  # samples per call of the peak-step program
     width = _padded(per_call * d, quick)  # pairs (sample, parameter) per call of the elasticity program
     index = _put(np.zeros(width_s, dtype=np.int64), quick)
-    peaks = _programs.cached("peak_step", _peak_step_program(st, quick),
-                             repr(("peak step", width_s, devices, quick) + _key(st)), (index,), options)
-    peaks = peaks or _peak_step_program(st, quick)
+    peaks = _peak_step_program(st, quick)
+    peaks = _programs.cached("peak_step", peaks, repr(("peak step", width_s, devices, quick) + _key(st)), (index,),
+                             options) or peaks
     pair = _put(np.zeros(width, dtype=np.int64), quick)
     stop0 = _put(np.zeros(width, dtype=np.int32), quick)
     prog = _elasticity_program(st, wrt, quick)
