@@ -622,13 +622,16 @@ def _detect(s: System, options: Options, y, y1, contact, branch, delta, nsep):
     return d0, d1, delta1, sw0, sw1, tuple(hits)
 
 
-def _quiet_step(s: System, options: Options, split, r):
+def _quiet_step(s: System, options: Options, split, r, coef=None):
     """The step of :func:`_step` for the case that no switch falls in it (masked switching only):
     ``(record, quiet)``. Where ``quiet`` is true the record is the one :func:`_step` returns, value for value
-    (the same expressions); where it is false a switch crossed and :func:`_step` must be taken instead."""
+    (the same expressions); where it is false a switch crossed and :func:`_step` must be taken instead.
+    ``coef``: the entries of Phi for the record's mode (:func:`_coefficients`) where the caller keeps them;
+    ``split`` is then not used."""
     y, contact, branch, delta, nsep, t_sep, t_switch = _unpack(r)
     one = jax.lax.stop_gradient(y[5])
-    y1 = _keep(_propagate(_coefficients(split, contact, branch), y), one)
+    coef = _coefficients(split, contact, branch) if coef is None else coef
+    y1 = _keep(_propagate(coef, y)[:N_STATE], one) + tuple(y[N_STATE:])  # the constant and offset ride along
     _, _, delta1, _, _, hits = _detect(s, options, y, y1, contact, branch, delta, nsep)
     quiet = jnp.logical_not(hits[0] | hits[1] | hits[2] | hits[3])
     zero = 0.0 * contact
@@ -914,11 +917,14 @@ def reduce_system(system: System, options: Options, init, update, quiet=None, st
                 r, acc = c
                 return full(r, acc, n), None
             # the carry is the packed (record, accumulator) of all samples, (leaves, B): the quiet step's
-            # results are written into it by one concatenation, and the groups select into it
-            old = c
+            # results are written into it by one concatenation, and the groups select into it. With it, each
+            # sample's propagator entries for its current mode, (entries, B): the mode changes only in a full
+            # step, so a group picks its samples' new entries there, and the quiet step reads them as they are
+            # instead of selecting them from the four modes' tables at every step
+            old, phi = c
             r, acc = lanes.unpack(old)
             is_quiet, quiet_update = quiet
-            rq, ok = _quiet_step(system, options, split, r)
+            rq, ok = _quiet_step(system, options, split, r, dict(zip(entries, phi)))
             rq_shifted = shifted(rq, zp0)
             ok = ok & is_quiet(acc, shifted(r, zp0), rq_shifted)
             new = _Lanes.pack((rq, quiet_update(acc, rq_shifted)))
@@ -931,15 +937,25 @@ def reduce_system(system: System, options: Options, init, update, quiet=None, st
             rank = jnp.cumsum(loud.astype(jnp.int32)) - 1  # the loud samples numbered 0, 1, ... in lane order
 
             def one_group(c):  # out: the packed (records, accumulators) of all samples; g: the group
-                g, out = c
+                g, out, phi_out = c
                 first = g * group
                 idx = jnp.sum(rank[None, :] < first + jnp.arange(group)[:, None], axis=1)  # lanes of the group
                 s_k, zp0_k = constants.take(idx)
                 r_k, acc_k = lanes.take(idx, old)
                 # the full step starts from the quiet step's propagated state (the same expression, the
-                # record's first rows), so the groups need no propagator tables
-                y1_k = tuple(jnp.take(new[:N_AUG], idx, axis=1, mode="clip"))
-                step = _Lanes.pack(step_and_fold(s_k, None, r_k, acc_k, zp0_k, n, y1_k))
+                # record's first rows), so the groups need no propagator tables. Read from ``out``: a loud
+                # sample is in one group only, so its lane still holds the quiet step's record here (and the
+                # slots past the last loud sample are discarded); ``new`` itself is then not kept alive, which
+                # spares a copy of the whole block per step
+                y1_k = tuple(jnp.take(out[:N_AUG], idx, axis=1, mode="clip"))
+                r_new, acc_new = step_and_fold(s_k, None, r_k, acc_k, zp0_k, n, y1_k)
+                step = _Lanes.pack((r_new, acc_new))
+                # the entries of the mode each sample ends the step in: per entry and lane the table row of that
+                # mode (entry-major, modes in the order of _coefficients), one gather of the values it selects
+                rec = dict(zip(RECORD, r_new))
+                mode = 2 * (rec["contact"] > 0.5).astype(jnp.int32) + (rec["branch"] > 0.5).astype(jnp.int32)
+                rows = 4 * jnp.arange(len(entries))[:, None] + mode[None, :]  # (entries, group): the row of each entry's mode
+                phi_k = tables_packed.reshape(-1)[rows * width + jnp.minimum(idx, width - 1)[None, :]]
                 # put back column by column, in place (no scatter, and no gather over all lanes, which cost
                 # more than the step itself); the slots past the last loud sample rewrite their lane as it is
                 lane = jnp.minimum(idx, width - 1)
@@ -947,11 +963,14 @@ def reduce_system(system: System, options: Options, init, update, quiet=None, st
                 for j in range(group):
                     now = jax.lax.dynamic_slice_in_dim(out, lane[j], 1, axis=1)
                     out = jax.lax.dynamic_update_slice_in_dim(out, jnp.where(valid[j], step[:, j:j + 1], now), lane[j], axis=1)
-                return g + 1, out
+                    now = jax.lax.dynamic_slice_in_dim(phi_out, lane[j], 1, axis=1)
+                    phi_out = jax.lax.dynamic_update_slice_in_dim(
+                        phi_out, jnp.where(valid[j], phi_k[:, j:j + 1], now), lane[j], axis=1)
+                return g + 1, out, phi_out
 
             # as many groups as there are loud samples (most steps of a drop have none)
-            _, out = jax.lax.while_loop(lambda c: c[0] * group < count, one_group, (jnp.int32(0), new))
-            return out, None
+            _, out, phi = jax.lax.while_loop(lambda c: c[0] * group < count, one_group, (jnp.int32(0), new, phi))
+            return (out, phi), None
 
         r0 = _initial(system, zp0, zpl0, branch0)
         c0 = (r0, init(shifted(r0, zp0)))
@@ -959,8 +978,11 @@ def reduce_system(system: System, options: Options, init, update, quiet=None, st
             last, acc = time_loop(body, c0)
             return dict(zip(RECORD, last)), acc
         constants = _Lanes((system, zp0))  # packed once per drop, outside the time loop
+        entries = tuple(split)
+        tables_packed = jnp.stack([t for k in entries for t in split[k]])  # (entries x 4 modes, B)
+        coef0 = _coefficients(split, r0[RECORD.index("contact")], r0[RECORD.index("branch")])
         lanes = _Lanes(c0)
-        packed = time_loop(body, lanes.packed)
+        packed, _ = time_loop(body, (lanes.packed, jnp.stack([coef0[k] for k in entries])))
         last, acc = lanes.unpack(packed)
         return dict(zip(RECORD, last)), acc
 
