@@ -323,6 +323,15 @@ def _relax_rate(s: System, delta):
     return jnp.where(delta > s.z0pre, -s.k / c_safe * delta, 0.0)
 
 
+def _kept_rates(d, one):
+    """:func:`_keep` for the rates of :func:`_rates`: only the buffer force and its rate, the cheap sums that
+    many expressions share. The others need no division: the accelerations and the node's velocity end in a
+    division already (which XLA does not duplicate either), the rest are the state's own entries (dz0 = v0,
+    dzp = vp) or a product or two (the near field's force). Each division costs about as much as 16
+    multiply-adds; keeping all ten entries made the Monte Carlo time loop about 7 % slower (docs/performance.md)."""
+    return {k: (v / one if k in ("Fb", "dFb") else v) for k, v in d.items()}
+
+
 def _rates(s: System, y, contact, branch, force=None):
     """Vector field at y plus the quantities the switching functions need (``force``: load-driven mode)."""
     z0, v0, zp, vp, zn, _, zpl = y[:N_AUG]
@@ -378,7 +387,7 @@ def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, 
     (:func:`_event_peaks`); default, and where there is none: the value at this grid point. ``d``: the rates
     at y when the caller has them.
     """
-    d = _keep(_rates(s, y, weight, branch), jax.lax.stop_gradient(y[5])) if d is None else d
+    d = _kept_rates(_rates(s, y, weight, branch), jax.lax.stop_gradient(y[5])) if d is None else d
     here = _observed(s, y, d, weight)
     peaks = tuple(v for v, _ in here) if peaks is None else peaks
     obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=here[2][1], Fs=d["Fs"], dFs=here[3][1],
@@ -602,8 +611,8 @@ def _detect(s: System, options: Options, y, y1, contact, branch, delta, nsep):
     crossed in it: ``(d0, d1, delta1, sw0, sw1, hits)``, with the rates d0, d1 at both ends, the buffer
     compression delta1 at the end and ``hits`` the (force, stop, gap, reversal) flags."""
     one = jax.lax.stop_gradient(y[5])
-    d0 = _keep(_rates(s, y, contact, branch), one)
-    d1 = _keep(_rates(s, y1, contact, branch), one)
+    d0 = _kept_rates(_rates(s, y, contact, branch), one)
+    d1 = _kept_rates(_rates(s, y1, contact, branch), one)
     in_contact = contact > 0.5
     delta0 = jnp.where(in_contact, y[0] - y[2], delta)
     delta1 = jnp.where(in_contact, y1[0] - y1[2], _relax(s, delta, options.dt))
@@ -677,14 +686,14 @@ def _step(s: System, options: Options, split, r, n, y1=None):
         # its moments int u (tau - s)^k ds, k = 0, 1, 2
         (f0, fr0), (f1, fr1) = sw0[0], sw1[0]
         m_c = hermite_tail_moments(theta, f0, fr0 * dt, f1, fr1 * dt, order=3)
-        dt_c = _keep(_rates(s, yt, 1.0, branch), one)
+        dt_c = _kept_rates(_rates(s, yt, 1.0, branch), one)
         Fg, dFg = dt_c["Fb"], dt_c["dFb"]  # re-contact: the contact force from theta on, linear in time
         m_g = (Fg * tail + 0.5 * dFg * tail**2, 0.5 * Fg * tail**2 + dFg * tail**3 / 6.0,
                Fg * tail**3 / 3.0 + dFg * tail**4 / 12.0)
         u = _keep(tuple(jnp.where(is_uplift, -mc * dt ** (k + 1), jnp.where(is_gap, mg, 0.0))
                         for k, (mc, mg) in enumerate(zip(m_c, m_g))), one)
         y_ev = _impulse_response(s, y1, *u, jnp.where(is_gap, 1.0, 0.0), branch, tail)
-    d_t = _keep(_rates(s, yt, contact, branch), one)
+    d_t = _kept_rates(_rates(s, yt, contact, branch), one)
     y_rev = _reversal(s, y_ev, yt, d_t, contact, branch, y[6], tail)
     y_ev = tuple(jnp.where(is_rev, a, b) for a, b in zip(y_rev, y_ev[:7]))
 
@@ -713,9 +722,9 @@ def _step(s: System, options: Options, split, r, n, y1=None):
         weight = _smooth_weight(s, options, y_new, contact_new, delta_new, nsep_new, (n + 1) * dt - t_switch_new)
     else:
         weight = contact_new
-    d_end = _keep(_rates(s, y_new, weight, branch_new), one)
+    d_end = _kept_rates(_rates(s, y_new, weight, branch_new), one)
     yt_new = tuple(yt[:6]) + (y_new[6],)  # the state at the switch with the new branch's offset
-    d_tn = _keep(_rates(s, yt_new, contact_new, branch_new), one)
+    d_tn = _kept_rates(_rates(s, yt_new, contact_new, branch_new), one)
     end = _observed(s, y_new, d_end, weight)
     inside = _keep(_event_peaks(_observed(s, y, d0, contact), _observed(s, yt, d_t, contact),
                           _observed(s, yt_new, d_tn, contact_new), end, theta, dt, contact, contact_new), one)
