@@ -208,6 +208,12 @@ def _modes():
     return ((0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0))  # (contact, branch), index 2 contact + branch
 
 
+def _mode_index(contact, branch):
+    """Index into :func:`_modes` (and into each tuple of :func:`split_tables`) of the mode (contact, branch),
+    with the thresholds of :func:`_coefficients`."""
+    return 2 * (contact > 0.5).astype(jnp.int32) + (branch > 0.5).astype(jnp.int32)
+
+
 def propagators(system: System, options: Options):
     """Phi for the four modes, as a (4, 5, 7) array (the rows of the constant and zpl are trivial)."""
     return jnp.stack(
@@ -631,15 +637,13 @@ def _detect(s: System, options: Options, y, y1, contact, branch, delta, nsep):
     return d0, d1, delta1, sw0, sw1, tuple(hits)
 
 
-def _quiet_step(s: System, options: Options, split, r, coef=None):
+def _quiet_step(s: System, options: Options, coef, r):
     """The step of :func:`_step` for the case that no switch falls in it (masked switching only):
     ``(record, quiet)``. Where ``quiet`` is true the record is the one :func:`_step` returns, value for value
     (the same expressions); where it is false a switch crossed and :func:`_step` must be taken instead.
-    ``coef``: the entries of Phi for the record's mode (:func:`_coefficients`) where the caller keeps them;
-    ``split`` is then not used."""
+    ``coef``: the entries of Phi for the record's mode (what :func:`_coefficients` selects), kept by the caller."""
     y, contact, branch, delta, nsep, t_sep, t_switch = _unpack(r)
     one = jax.lax.stop_gradient(y[5])
-    coef = _coefficients(split, contact, branch) if coef is None else coef
     y1 = _keep(_propagate(coef, y)[:N_STATE], one) + tuple(y[N_STATE:])  # the constant and offset ride along
     _, _, delta1, _, _, hits = _detect(s, options, y, y1, contact, branch, delta, nsep)
     quiet = jnp.logical_not(hits[0] | hits[1] | hits[2] | hits[3])
@@ -933,7 +937,7 @@ def reduce_system(system: System, options: Options, init, update, quiet=None, st
             old, phi = c
             r, acc = lanes.unpack(old)
             is_quiet, quiet_update = quiet
-            rq, ok = _quiet_step(system, options, split, r, dict(zip(entries, phi)))
+            rq, ok = _quiet_step(system, options, dict(zip(entries, phi)), r)
             rq_shifted = shifted(rq, zp0)
             ok = ok & is_quiet(acc, shifted(r, zp0), rq_shifted)
             new = _Lanes.pack((rq, quiet_update(acc, rq_shifted)))
@@ -959,22 +963,23 @@ def reduce_system(system: System, options: Options, init, update, quiet=None, st
                 y1_k = tuple(jnp.take(out[:N_AUG], idx, axis=1, mode="clip"))
                 r_new, acc_new = step_and_fold(s_k, None, r_k, acc_k, zp0_k, n, y1_k)
                 step = _Lanes.pack((r_new, acc_new))
+                lane = jnp.minimum(idx, width - 1)
                 # the entries of the mode each sample ends the step in: per entry and lane the table row of that
-                # mode (entry-major, modes in the order of _coefficients), one gather of the values it selects
+                # mode (entry-major, modes in the order of split_tables), one gather of the values
+                # _coefficients would select
                 rec = dict(zip(RECORD, r_new))
-                mode = 2 * (rec["contact"] > 0.5).astype(jnp.int32) + (rec["branch"] > 0.5).astype(jnp.int32)
-                rows = 4 * jnp.arange(len(entries))[:, None] + mode[None, :]  # (entries, group): the row of each entry's mode
-                phi_k = tables_packed.reshape(-1)[rows * width + jnp.minimum(idx, width - 1)[None, :]]
+                rows = 4 * jnp.arange(len(entries))[:, None] + _mode_index(rec["contact"], rec["branch"])[None, :]
+                phi_k = tables_packed.reshape(-1)[rows * width + lane[None, :]]
                 # put back column by column, in place (no scatter, and no gather over all lanes, which cost
                 # more than the step itself); the slots past the last loud sample rewrite their lane as it is
-                lane = jnp.minimum(idx, width - 1)
                 valid = first + jnp.arange(group) < count
+
+                def put_back(dst, src, j):
+                    now = jax.lax.dynamic_slice_in_dim(dst, lane[j], 1, axis=1)
+                    return jax.lax.dynamic_update_slice_in_dim(dst, jnp.where(valid[j], src[:, j:j + 1], now), lane[j], axis=1)
+
                 for j in range(group):
-                    now = jax.lax.dynamic_slice_in_dim(out, lane[j], 1, axis=1)
-                    out = jax.lax.dynamic_update_slice_in_dim(out, jnp.where(valid[j], step[:, j:j + 1], now), lane[j], axis=1)
-                    now = jax.lax.dynamic_slice_in_dim(phi_out, lane[j], 1, axis=1)
-                    phi_out = jax.lax.dynamic_update_slice_in_dim(
-                        phi_out, jnp.where(valid[j], phi_k[:, j:j + 1], now), lane[j], axis=1)
+                    out, phi_out = put_back(out, step, j), put_back(phi_out, phi_k, j)
                 return g + 1, out, phi_out
 
             # as many groups as there are loud samples (most steps of a drop have none)
