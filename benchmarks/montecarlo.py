@@ -6,7 +6,8 @@ reference solver (tests/reference.py) on s_max.
 
 - ours: ``lfwd_jax.montecarlo`` chunk program (run_reduced_many: the solver's step for a block of 128
   samples in one scan, the event code only for the samples with a switch or a peak in the step, figures as
-  running maxima, no series), dt = 1e-4 s (and 2e-4 s);
+  running maxima, no series), dt = 1e-4 s (the default of lf.montecarlo), and 2e-4, 5e-4, 1e-3 s (``--dt``): the
+  propagators are exact between switches, so a coarser step loses little accuracy (the tables below);
 - scipy: ``solve_ivp`` with located terminal events, phase by phase, sample by sample
   (benchmarks/scipy_baseline.py), at the loosest rtol in 1e-3 ... 1e-10 that gets s_max within 1e-3;
 - diffrax (optional; skipped if not installed): Tsit5 + PID step control with diffrax Events (uplift,
@@ -24,7 +25,7 @@ per step, from the chunk program run over two record lengths.
 Ours shards over jax.devices(); this script asks XLA for one host device per core (as the lfwd command
 does), and times diffrax both on one device and sharded the same way, reporting its faster layout.
 
-Run:  python benchmarks/montecarlo.py [--samples 65536] [--scipy 20] [--diffrax 256]
+Run:  python benchmarks/montecarlo.py [--samples 65536] [--scipy 20] [--diffrax 256] [--dt 1e-4,2e-4,5e-4,1e-3]
 """
 from __future__ import annotations
 
@@ -105,17 +106,20 @@ def reference_outputs(st, thetas):
 
 def ours(args, st_base):
     rows = []
-    for dt in (1e-4, 2e-4):
+    for dt in args.dt:
         st = study(st_base.scenario, samples=args.samples, chunk_size=args.samples, dt=dt, duration=DURATION)
         t0 = time.perf_counter()
         compiled_chunk(st)
         t_compile = time.perf_counter() - t0
         run_chunks(st)  # warm
-        t0 = time.perf_counter()
-        table, _ = run_chunks(st)
-        rate = args.samples / (time.perf_counter() - t0)
+        rates = []
+        for _ in range(3):  # the host's speed drifts within seconds: the median of three
+            t0 = time.perf_counter()
+            table, _ = run_chunks(st)
+            rates.append(args.samples / (time.perf_counter() - t0))
         cols = dict(zip(st.columns + OUTPUT_KEYS, table.T))
-        rows.append(dict(dt=dt, rate=rate, compile=t_compile, smax=cols["s_max_mm"] * 1e-3, cols=cols, st=st))
+        rows.append(dict(dt=dt, rate=float(np.median(rates)), rates=rates, compile=t_compile,
+                         smax=cols["s_max_mm"] * 1e-3, cols=cols, st=st))
     return rows
 
 
@@ -414,13 +418,17 @@ def main():
     ap.add_argument("--scipy", type=int, default=20)
     ap.add_argument("--diffrax", type=int, default=256)
     ap.add_argument("--reference", type=int, default=8, help="samples scored against the reference solver")
+    ap.add_argument("--dt", default="1e-4,2e-4,5e-4,1e-3",
+                    help="our time steps, comma-separated; the first is the default of lf.montecarlo (1e-4 s)")
     args = ap.parse_args()
+    args.dt = [float(x) for x in args.dt.split(",")]
     print(f"devices: {jax.devices()}; load: {os.getloadavg()}")
     st = study(lf.from_dict(SCENARIO), samples=args.samples)
     n_ref = args.reference
     ours_rows = ours(args, st)
     for r in ours_rows:
-        print(f"ours dt = {r['dt']:g}: {r['rate']:,.0f} sims/s (compile {r['compile']:.2f} s)", flush=True)
+        print(f"ours dt = {r['dt']:g}: {r['rate']:,.0f} sims/s (median of {', '.join(f'{x:,.0f}' for x in r['rates'])}; "
+              f"compile {r['compile']:.2f} s)", flush=True)
     thetas = np.asarray(run_chunks(study(st.scenario, samples=max(n_ref, args.scipy, args.diffrax)))[0][:, :3])
     ref = reference_outputs(st, thetas[:n_ref])
     s_ref = ref["s_max_mm"] * 1e-3
@@ -484,7 +492,7 @@ def main():
     print(f"| scipy solve_ivp LSODA + events (one by one, {args.scipy}) | rtol = {sc_tol} | {sc_rate:,.1f} | 1x | "
           f"{acc(sc_smax):.1e} |")
     if dx is not None and dx.get("tol") is not None:
-        print(f"\nours / diffrax: {ours_rows[0]['rate'] / dx['rate']:.1f}x at dt = 1e-4 s "
+        print(f"\nours / diffrax: {ours_rows[0]['rate'] / dx['rate']:.1f}x at dt = {ours_rows[0]['dt']:g} s "
               f"(diffrax first call incl. compile {dx['first']:.1f} s)")
     print(f"first call of lf.montecarlo (fresh process: import + trace + compile + 1000 samples): {first_call:.2f} s "
           f"(median of {', '.join(f'{c:.2f}' for c in colds)}) "
@@ -495,7 +503,15 @@ def main():
     for r in ours_rows:
         errs = [np.max(np.abs(r["cols"][k][:n_ref] / ref[k] - 1)) for k in REFERENCE_OUTPUTS]
         print(f"| {r['dt']:g} s | " + " | ".join(f"{e:.1e}" for e in errs) + " |")
-    print(f"compile of the chunk program: {ours_rows[0]['compile']:.2f} s (dt = 1e-4 s)")
+    # the criterion scipy and diffrax are held to (s_max within 1e-3), and a stricter one for every figure above
+    for label, ok in (("s_max within 1e-3 (the baselines' criterion)", lambda r: acc(r["smax"]) <= 1e-3),
+                      ("every figure above within 1e-3", lambda r: max(
+                          np.max(np.abs(r["cols"][k][:n_ref] / ref[k] - 1)) for k in REFERENCE_OUTPUTS) <= 1e-3)):
+        met = [r for r in ours_rows if ok(r)]
+        if met:
+            best = max(met, key=lambda r: r["dt"])
+            print(f"coarsest of our dt with {label}: {best['dt']:g} s, {best['rate']:,.0f} sims/s")
+    print(f"compile of the chunk program: {ours_rows[0]['compile']:.2f} s (dt = {ours_rows[0]['dt']:g} s)")
     grad = float(np.median(ratios))
     print(f"elasticities of 3 parameters (s_max steps + one jvp per parameter up to them) / forward, per sample: "
           f"{grad:.2f} ({grad / 3:.2f} per parameter; median of 5 alternated runs)")

@@ -125,6 +125,29 @@ def test_reduced_path_equals_full_run_and_reference(st, table):
         assert abs(got["contact_duration_s"] / ref["t_first_uplift"] - 1) < 1e-6
 
 
+def test_a_coarse_step_keeps_the_figures(st):
+    """The propagators are exact between switches and the switches are located inside the step, so a coarse
+    step loses little (benchmarks/montecarlo.py times dt = 5e-4 s too): samples of the study at dt = 5e-4 s,
+    80 steps per 40 ms record, against the event-located reference solver. s_max (and so Evd) within 1e-5,
+    the other figures the reference gives within 2e-4 (these samples: at most 1.2e-5 at 5e-4 s, and 9e-4,
+    the permanent set, at 1e-3 s; 512 samples of the benchmark's study gave at most 2e-6 and 1.1e-4 against
+    dt = 1e-5 s, docs/montecarlo.md)."""
+    coarse = dataclasses.replace(st, options=st.options.replace(dt=5e-4))
+    rows, _ = run_chunks(coarse)
+    d = len(st.names)
+    for i in range(4):
+        device, soil = _models(coarse, [float(v) for v in rows[i, :d]])
+        device, soil = dataclasses.replace(device), dataclasses.replace(soil)
+        ref = reference(soil, device, coarse.options)
+        got = dict(zip(OUTPUT_KEYS, rows[i, d:]))
+        assert abs(got["s_max_mm"] * 1e-3 / ref["s_max"] - 1) < 1e-5
+        pairs = {"s_over_v_ms": ref["s_max"] / ref["vp_max"] * 1e3, "plate_velocity_max_m_s": ref["vp_max"],
+                 "buffer_force_max_N": ref["Fb_max"], "contact_duration_s": ref["t_first_uplift"],
+                 "permanent_set_mm": ref["zpl_end"] * 1e3}
+        for k, want in pairs.items():
+            assert abs(got[k] / want - 1) < 2e-4, (i, k, got[k], want)
+
+
 def test_chunk_size_does_not_change_results(st, table):
     other, _ = run_chunks(dataclasses.replace(st, chunk_size=7))
     np.testing.assert_array_equal(other, table)
