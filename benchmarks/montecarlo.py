@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import lfwd_jax as lf
-from lfwd_jax.montecarlo import CPU_BATCH, OUTPUT_KEYS, _models, compiled_chunk, elasticities, run_chunks, study
+from lfwd_jax.montecarlo import CPU_BATCH, OUTPUT_KEYS, _models, check_samples, compiled_chunk, elasticities, run_chunks, study
 from scipy_baseline import simulate_scipy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -118,8 +118,13 @@ def ours(args, st_base):
             table, _ = run_chunks(st)
             rates.append(args.samples / (time.perf_counter() - t0))
         cols = dict(zip(st.columns + OUTPUT_KEYS, table.T))
+        try:  # lf.montecarlo checks dt against the stiffest mode at the corners of the box; this timing does not
+            check_samples(st)
+            accepted = True
+        except lf.ParameterError:
+            accepted = False
         rows.append(dict(dt=dt, rate=float(np.median(rates)), rates=rates, compile=t_compile,
-                         smax=cols["s_max_mm"] * 1e-3, cols=cols, st=st))
+                         smax=cols["s_max_mm"] * 1e-3, cols=cols, st=st, accepted=accepted))
     return rows
 
 
@@ -480,7 +485,8 @@ def main():
     print("| method | setting | sims/s | vs scipy | max rel. error of s_max |")
     print("|---|---|---|---|---|")
     for r in ours_rows:
-        print(f"| lfwd_jax (blocks of {CPU_BATCH}, sparse events, {len(jax.devices())} device(s)) | dt = {r['dt']:g} s | {r['rate']:,.0f} | "
+        beyond = "" if r["accepted"] else " (beyond lf.montecarlo's dt check)"
+        print(f"| lfwd_jax (blocks of {CPU_BATCH}, sparse events, {len(jax.devices())} device(s)) | dt = {r['dt']:g} s{beyond} | {r['rate']:,.0f} | "
               f"{r['rate'] / sc_rate:,.0f}x | {acc(r['smax']):.1e} |")
     if dx is None:
         print("| diffrax | not installed | - | - | - |")

@@ -132,6 +132,8 @@ def test_a_coarse_step_keeps_the_figures(st):
     the other figures the reference gives within 2e-4 (these samples: at most 1.2e-5 at 5e-4 s, and 9e-4,
     the permanent set, at 1e-3 s; 512 samples of the benchmark's study gave at most 2e-6 and 1.1e-4 against
     dt = 1e-5 s, docs/montecarlo.md)."""
+    # past check_samples' limit for this box (1/20 of the shortest period), which also guards the grid peaks;
+    # the chunk program itself runs any dt
     coarse = dataclasses.replace(st, options=st.options.replace(dt=5e-4))
     rows, _ = run_chunks(coarse)
     d = len(st.names)
