@@ -363,6 +363,8 @@ def diffrax_program(st, rtol, max_phases=10):
 
 
 def diffrax_run(st, thetas, s_ref, n):
+    if n < 1:  # --diffrax 0: not run
+        return None
     try:
         import diffrax  # noqa: F401
     except ImportError:
@@ -489,7 +491,7 @@ def main():
         print(f"| lfwd_jax (blocks of {CPU_BATCH}, sparse events, {len(jax.devices())} device(s)) | dt = {r['dt']:g} s{beyond} | {r['rate']:,.0f} | "
               f"{r['rate'] / sc_rate:,.0f}x | {acc(r['smax']):.1e} |")
     if dx is None:
-        print("| diffrax | not installed | - | - | - |")
+        print("| diffrax | not installed, or --diffrax 0 | - | - | - |")
     elif dx["tol"] is None:
         print("| diffrax | no tolerance reached 1e-3 | - | - | - |")
     else:
