@@ -10,18 +10,28 @@ import numpy as np
 from numpy.polynomial import polynomial as P
 
 
+def _monomial(s0, d0, s1, d1):
+    """The coefficients of theta^2 and theta^3 of the cubic Hermite interpolant p = s0 + d0 theta + c2 theta^2
+    + c3 theta^3 (the expansion of the basis h00 ... h11 of :data:`_BASIS`)."""
+    return 3.0 * (s1 - s0) - 2.0 * d0 - d1, 2.0 * (s0 - s1) + d0 + d1
+
+
 def hermite_poly(th, s0, d0, s1, d1):
-    """Cubic Hermite interpolant p(theta) on [0, 1] and its first derivative (slopes d0, d1 per unit theta)."""
-    t2 = th * th
-    t3 = t2 * th
-    p = (2 * t3 - 3 * t2 + 1) * s0 + (t3 - 2 * t2 + th) * d0 + (3 * t2 - 2 * t3) * s1 + (t3 - t2) * d1
-    dp = (6 * t2 - 6 * th) * (s0 - s1) + (3 * t2 - 4 * th + 1) * d0 + (3 * t2 - 2 * th) * d1
+    """Cubic Hermite interpolant p(theta) on [0, 1] and its first derivative (slopes d0, d1 per unit theta).
+
+    Evaluated by Horner's rule in theta: a root or a maximum is sought with several evaluations at the same
+    end values, which then share c2 and c3 (XLA computes them once). A third of the operations of the sums
+    over the Hermite basis, which were about a fifth of the full step of a Monte Carlo event group."""
+    c2, c3 = _monomial(s0, d0, s1, d1)
+    p = s0 + th * (d0 + th * (c2 + th * c3))
+    dp = d0 + th * (2.0 * c2 + th * (3.0 * c3))
     return p, dp
 
 
 def hermite_curvature(th, s0, d0, s1, d1):
     """Second derivative of the cubic Hermite interpolant with respect to theta."""
-    return (12 * th - 6) * (s0 - s1) + (6 * th - 4) * d0 + (6 * th - 2) * d1
+    c2, c3 = _monomial(s0, d0, s1, d1)
+    return 2.0 * c2 + th * (6.0 * c3)
 
 
 def hermite_root(s0, d0, s1, d1, iterations: int = 2):
