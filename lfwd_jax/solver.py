@@ -459,9 +459,10 @@ def _phis(x, kmax: int):
     first-order lag (the massless node) to a polynomial input."""
     small = jnp.abs(x) < 1.0
     xl = jnp.where(small, -1.0, x)  # the closed form only where |x| >= 1 ("double where")
+    inv = 1.0 / xl  # one division for the kmax steps (a vector division costs about 16 multiply-adds)
     up = [jnp.exp(xl)]
     for k in range(kmax):
-        up.append((up[-1] - 1.0 / math.factorial(k)) / xl)
+        up.append((up[-1] - 1.0 / math.factorial(k)) * inv)
     down = 0.0 * x + 1.0 / math.factorial(15 + kmax)
     for j in range(14, -1, -1):
         down = down * x + 1.0 / math.factorial(j + kmax)
@@ -483,7 +484,8 @@ def _node_tail(rate, tau, u0, u1, u2):
     node's rate: rate tau may be large, since a stiff near field is resolved by the propagators, not by dt.
     """
     t_safe = jnp.where(tau > 0, tau, 1.0)
-    mu = (u0 / t_safe, u1 / t_safe**2, u2 / t_safe**3)
+    inv = 1.0 / t_safe
+    mu = (u0 * inv, u1 * inv**2, u2 * inv**3)
     c = [sum(h * m for h, m in zip(row, mu)) for row in _MOMENTS_INV]  # c0, c1 tau, c2 tau^2
     phi = _phis(-rate * t_safe, 6)
     e_n = t_safe**3 * (c[0] * phi[3] + c[1] * phi[4] + c[2] * phi[5])
@@ -548,9 +550,9 @@ def _reversal_tail(s: System, y_end, yt, d_t, contact, branch, zpl_new, T):
         # the node in either branch from the reversal on, the plate moving as zp_t + vp_t t + ap_t t^2 / 2: its
         # position, integral and double integral at T (powers of T times phi_k, see _phis)
         def node(b, zpl_b):
-            K, C = s.K(b), s.C(b)
-            phi = _phis(-(s.K_p + K) / C * T, 5)
-            beta = ((s.K_p * yt[2] + K * zpl_b) / C, s.K_p * yt[3] / C, s.K_p * d_t["dvp"] / C)
+            K, inv_C = s.K(b), 1.0 / s.C(b)
+            phi = _phis(-(s.K_p + K) * inv_C * T, 5)
+            beta = ((s.K_p * yt[2] + K * zpl_b) * inv_C, s.K_p * yt[3] * inv_C, s.K_p * d_t["dvp"] * inv_C)
             return [yt[4] * T**q * phi[q] + sum(bj * T ** (j + 1 + q) * phi[j + 1 + q] for j, bj in enumerate(beta))
                     for q in range(3)]  # position, integral and double integral at T
 
