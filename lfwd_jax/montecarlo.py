@@ -564,7 +564,19 @@ def _validate_values(st, lo, hi):
                 dataclasses.replace(soil)
             except ParameterError as e:
                 raise ScenarioError(f"montecarlo.vary.{n}", f"samples reach {v:g}, outside the model's range: {e.message}") from None
-    for corner in _corners(lo, hi):
+    # the corner with the smallest dt limit first: an error then names the dt that every corner accepts (in
+    # the corners' order, the first that failed named its own, larger limit, and a rerun at it failed again)
+    from .solver import dt_limit
+    from .system import assemble
+
+    def limit(corner):
+        device, soil = _models(st, [float(x) for x in corner])
+        try:
+            return dt_limit(assemble(device, soil.coefficients(device.plate_radius)), st.options)
+        except Exception:  # noqa: BLE001 - a corner the checks below reject for another reason
+            return 0.0
+
+    for corner in sorted(_corners(lo, hi), key=limit):
         device, soil = _models(st, [float(x) for x in corner])
         try:
             check_inputs(device, soil, st.options)

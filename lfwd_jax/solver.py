@@ -1038,6 +1038,16 @@ def mode_rates(system: System) -> tuple[float, float, float]:
     return omega, real, fastest
 
 
+def dt_limit(system: System, options: Options, samples_per_period: float = 20.0, steps_per_decay: float = 1.0) -> float:
+    """The largest dt [s] that :func:`check_resolution` accepts for ``system`` (concrete values): the smallest
+    of its three limits (oscillation, decay, node)."""
+    omega, real, rate = mode_rates(system)
+    limits = [2 * np.pi / omega / samples_per_period if omega > 0 else np.inf,
+              steps_per_decay / real if real > 0 else np.inf,
+              0.5 * 2.0**options.squarings / rate if rate > 0 else np.inf]
+    return float(min(limits))
+
+
 def check_resolution(system: System, options: Options, samples_per_period: float = 20.0, steps_per_decay: float = 1.0) -> None:
     """Raise ParameterError if dt is too coarse for the stiffest oscillation or the fastest decay, or the
     node too stiff for the propagators.

@@ -437,3 +437,28 @@ def test_dt_is_checked_at_the_mixed_corners():
     with pytest.raises(lf.ScenarioError) as exc:
         check_samples(st)
     assert exc.value.field == "montecarlo.dt" and "decaying" in str(exc.value), str(exc.value)
+
+
+def test_the_dt_error_names_the_limit_of_every_corner():
+    """The corners fail at different dt; the error names the smallest limit, so that dt just below it passes
+    and just above it fails. (The corners were checked in order, and the first that failed named its own
+    limit: for this box, benchmarks/montecarlo.py's, 3.19e-4 s at dt = 5e-4 s and 2.81e-4 s at 3e-4 s,
+    where every corner accepts only 1.82e-4 s.)"""
+    vary = {"soil": {"E_dyn_l": {"dist": "lognormal", "median": 8e7, "cov": 0.25},
+                     "E_dyn_u": {"dist": "lognormal", "median": 1.6e8, "cov": 0.25},
+                     "K_p": {"dist": "uniform", "low": 4e7, "high": 2e8}}}
+    base = study(scenario({"vary": vary, "samples": 4096, "seed": 1}))
+
+    def check(dt):
+        check_samples(dataclasses.replace(base, options=base.options.replace(dt=dt)))
+
+    limits = set()
+    for dt in (5e-4, 3e-4):
+        with pytest.raises(lf.ScenarioError) as exc:
+            check(dt)
+        limits.add(float(re.search(r"dt must be <= ([0-9.e+-]+) s", str(exc.value)).group(1)))
+    assert len(limits) == 1, limits
+    limit = limits.pop()
+    check(0.99 * limit)
+    with pytest.raises(lf.ScenarioError):
+        check(1.01 * limit)
