@@ -552,7 +552,8 @@ def _corners(lo, hi):
 
 
 def _validate_values(st, lo, hi):
-    from .api import check_inputs
+    from .solver import resolution_check
+    from .system import assemble
 
     for j, n in enumerate(st.names):
         for v in (lo[j], hi[j]):
@@ -564,25 +565,19 @@ def _validate_values(st, lo, hi):
                 dataclasses.replace(soil)
             except ParameterError as e:
                 raise ScenarioError(f"montecarlo.vary.{n}", f"samples reach {v:g}, outside the model's range: {e.message}") from None
-    # the corner with the smallest dt limit first: an error then names the dt that every corner accepts (in
-    # the corners' order, the first that failed named its own, larger limit, and a rerun at it failed again)
-    from .solver import dt_limit
-    from .system import assemble
-
-    def limit(corner):
+    # every corner is checked, and a failure reports the corner with the smallest dt limit: its error names
+    # the dt that every corner accepts (reporting the first corner that failed named its own, larger limit,
+    # and a rerun at it failed again)
+    failed = []
+    for corner in _corners(lo, hi):
         device, soil = _models(st, [float(x) for x in corner])
-        try:
-            return dt_limit(assemble(device, soil.coefficients(device.plate_radius)), st.options)
-        except Exception:  # noqa: BLE001 - a corner the checks below reject for another reason
-            return 0.0
-
-    for corner in sorted(_corners(lo, hi), key=limit):
-        device, soil = _models(st, [float(x) for x in corner])
-        try:
-            check_inputs(device, soil, st.options)
-        except ParameterError as e:
-            field = "montecarlo.dt" if e.field == "simulation.dt" else e.field
-            raise ScenarioError(field, f"{e.message} (at the extreme samples)") from None
+        limit, error = resolution_check(assemble(device, soil.coefficients(device.plate_radius)), st.options)
+        if error is not None:
+            failed.append((limit, error))
+    if failed:
+        e = min(failed, key=lambda f: f[0])[1]
+        field = "montecarlo.dt" if e.field == "simulation.dt" else e.field
+        raise ScenarioError(field, f"{e.message} (at the extreme samples)") from None
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -1038,14 +1038,36 @@ def mode_rates(system: System) -> tuple[float, float, float]:
     return omega, real, fastest
 
 
-def dt_limit(system: System, options: Options, samples_per_period: float = 20.0, steps_per_decay: float = 1.0) -> float:
-    """The largest dt [s] that :func:`check_resolution` accepts for ``system`` (concrete values): the smallest
-    of its three limits (oscillation, decay, node)."""
+def resolution_check(system: System, options: Options, samples_per_period: float = 20.0,
+                     steps_per_decay: float = 1.0) -> tuple[float, ParameterError | None]:
+    """The checks of :func:`check_resolution` for a system with concrete values, from one eigenvalue
+    computation: ``(limit, error)``, the largest dt [s] that all three accept and the ParameterError that
+    ``options.dt`` gets (None where it passes). A Monte Carlo study checks the corners of its sampled box
+    with it and reports the error of the corner with the smallest limit."""
     omega, real, rate = mode_rates(system)
-    limits = [2 * np.pi / omega / samples_per_period if omega > 0 else np.inf,
-              steps_per_decay / real if real > 0 else np.inf,
-              0.5 * 2.0**options.squarings / rate if rate > 0 else np.inf]
-    return float(min(limits))
+    period = 2 * np.pi / omega if omega > 0 else np.inf
+    limits = (period / samples_per_period, steps_per_decay / real if real > 0 else np.inf,
+              0.5 * 2.0**options.squarings / rate if rate > 0 else np.inf)  # oscillation, decay, node
+    error = None
+    if omega > 0 and options.dt > limits[0] * (1 + 1e-12):
+        error = ParameterError(
+            "simulation.dt",
+            f"{options.dt:g} s is too coarse for the stiffest mode (period {period * 1e3:.3g} ms): "
+            f"dt must be <= {limits[0]:.3g} s",
+        )
+    elif real * options.dt > steps_per_decay * (1 + 1e-12):
+        error = ParameterError(
+            "simulation.dt",
+            f"{options.dt:g} s is too coarse for the fastest decaying mode (rate {real:.3g} 1/s, an overdamped "
+            f"plate): dt must be <= {limits[1]:.3g} s",
+        )
+    elif rate * options.dt / 2.0**options.squarings > 0.5:
+        error = ParameterError(
+            "soil.K_p",
+            f"the near-field node is too stiff for dt = {options.dt:g} s (rate {rate:.3g} 1/s); "
+            f"use dt <= {limits[2]:.3g} s or a smaller K_p",
+        )
+    return float(min(limits)), error
 
 
 def check_resolution(system: System, options: Options, samples_per_period: float = 20.0, steps_per_decay: float = 1.0) -> None:
@@ -1063,28 +1085,8 @@ def check_resolution(system: System, options: Options, samples_per_period: float
     - node: rate * dt / 2^squarings <= 1/2 for the fastest eigenvalue of any kind.
     """
     try:
-        omega, real, rate = mode_rates(system)
+        _, error = resolution_check(system, options, samples_per_period, steps_per_decay)
     except Exception:  # noqa: BLE001 - abstract (traced) values: nothing to check
         return
-    if omega > 0:
-        period = 2 * np.pi / omega
-        dt_max = period / samples_per_period
-        if options.dt > dt_max * (1 + 1e-12):
-            raise ParameterError(
-                "simulation.dt",
-                f"{options.dt:g} s is too coarse for the stiffest mode (period {period * 1e3:.3g} ms): "
-                f"dt must be <= {dt_max:.3g} s",
-            )
-    if real * options.dt > steps_per_decay * (1 + 1e-12):
-        raise ParameterError(
-            "simulation.dt",
-            f"{options.dt:g} s is too coarse for the fastest decaying mode (rate {real:.3g} 1/s, an overdamped "
-            f"plate): dt must be <= {steps_per_decay / real:.3g} s",
-        )
-    if rate * options.dt / 2.0**options.squarings > 0.5:
-        limit = 0.5 * 2.0**options.squarings / rate
-        raise ParameterError(
-            "soil.K_p",
-            f"the near-field node is too stiff for dt = {options.dt:g} s (rate {rate:.3g} 1/s); "
-            f"use dt <= {limit:.3g} s or a smaller K_p",
-        )
+    if error is not None:
+        raise error
