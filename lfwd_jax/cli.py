@@ -244,6 +244,9 @@ def cmd_montecarlo(args) -> int:
                        keep_series=keep, series_dir=args.series_dir, elasticity_wrt=wrt)
     if not args.quiet:
         print(res.summary())
+    else:
+        for w in res.warnings:
+            sys.stderr.write(f"lfwd: warning: {w}\n")
     return 0
 
 

@@ -50,6 +50,7 @@ from . import _programs, _xla
 from ._io import CsvOutput, JsonOutput, commit_outputs, write_atomic
 from .errors import ParameterError, ScenarioError
 from .evaluate import EVALUATION_KEYS
+from .result import S_MAX_PLAUSIBLE_MM
 from .solver import Options
 
 #: Distributions and their parameters (all required).
@@ -710,6 +711,7 @@ class MonteCarloResult(JsonOutput, CsvOutput):
             out["outputs"][k] = entry
         n_up = np.asarray(self.table["n_uplifts"])
         out["no_uplift_within_duration"] = int(np.sum(n_up < 0.5))
+        out["warnings"] = self.warnings
         if self._elasticities is not None:
             out["elasticities"] = elasticity_summary(self._elasticities)
         return out
@@ -725,12 +727,45 @@ class MonteCarloResult(JsonOutput, CsvOutput):
             e = d["outputs"][k]
             vals = [e[x] for x in ("mean", "std", "p5", "p50", "p95")]
             lines.append(f"{k:<28} " + " ".join(f"{v:>12.5g}" if v is not None else f"{'nan':>12}" for v in vals))
-        if d["no_uplift_within_duration"]:
-            lines.append(f"warning: {d['no_uplift_within_duration']} samples did not lift off within "
-                         f"{d['duration_s']:g} s (contact_duration_s is nan): increase montecarlo.duration")
+        lines += [f"warning: {w}" for w in d["warnings"]]
         if self._elasticities is not None:
             lines.append(format_elasticities(d["elasticities"]))
         return "\n".join(lines)
+
+    def _values(self, name: str):
+        """The (N,) values of the dotted field ``name`` over the samples: its column where it is varied, else
+        the scenario's value; None where the scenario has no such field."""
+        if name in self.study.names:
+            return np.asarray(self.table[self.study.columns[self.study.names.index(name)]], float)
+        section, _, key = name.partition(".")
+        if not hasattr(self.study.scenario.device if section == "device" else self.study.scenario.soil, key):
+            return None
+        return np.full(self.count, _scenario_value(self.study, name))
+
+    @property
+    def warnings(self) -> list:
+        """Plausibility warnings, each with the count of samples it concerns (as :attr:`Result.warnings` for
+        one run): no uplift within the duration, an s_max far outside a load plate test's range (a unit slip),
+        and E_dyn_u < E_dyn_l (the plate heaves back). The samples themselves are valid runs."""
+        out, n = [], self.count
+        no_up = int(np.sum(np.asarray(self.table["n_uplifts"]) < 0.5))
+        if no_up:
+            out.append(f"{no_up} of {n} samples did not lift off within {self.study.options.duration:g} s "
+                       "(contact_duration_s is nan): increase montecarlo.duration")
+        s = np.asarray(self.table["s_max_mm"], float)
+        lo, hi = S_MAX_PLAUSIBLE_MM
+        far = int(np.sum(np.isfinite(s) & ((s < lo) | (s > hi))))
+        if far:
+            out.append(f"{far} of {n} samples have s_max outside the range of a load plate test ({lo:g}-{hi:g} mm): "
+                       "moduli are in Pa (8e7, not 80) and stiffnesses in N/m")
+        El, Eu = self._values("soil.E_dyn_l"), self._values("soil.E_dyn_u")
+        if El is not None and Eu is not None:
+            soft = int(np.sum(Eu < El))
+            if soft:
+                out.append(f"{soft} of {n} samples have E_dyn_u < E_dyn_l: their unloading branch is softer than "
+                           "the loading one, so the plate heaves back (negative permanent set); the paper's soils "
+                           "have E_dyn_u >= E_dyn_l (vary both, correlated, to keep them in order)")
+        return out
 
     def __repr__(self) -> str:
         return self.summary()

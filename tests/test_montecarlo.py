@@ -427,6 +427,27 @@ def test_cli_writes_the_series_of_the_samples_asked_for(cli_dir, tmp_path):
         assert not out.exists()
 
 
+def test_samples_with_a_softer_unloading_branch_heave_back_and_are_counted():
+    """E_dyn_u < E_dyn_l is a valid saw-tooth soil, but the unloading line is then flatter than the loading
+    one, so the plate ends above its start: the permanent set has the sign of E_dyn_u - E_dyn_l, sample by
+    sample. The summary counts those samples in a warning (as lf.run's Result warns for one run), and the
+    samples whose s_max lies outside a load plate test's range (moduli typed in MPa)."""
+    sc = lf.from_dict({**BASE, "montecarlo": {"vary": {"soil": {
+        "E_dyn_l": {"dist": "lognormal", "median": 1.6e8, "cov": 0.3}}}}})
+    res = lf.montecarlo(sc, samples=48, seed=3)
+    soft = res.table["E_dyn_l"] > BASE["soil"]["E_dyn_u"]
+    assert 0 < soft.sum() < soft.size
+    assert np.all(res.table["permanent_set_mm"][soft] < 0) and np.all(res.table["permanent_set_mm"][~soft] > 0)
+    assert res.warnings == res.summary_dict()["warnings"] and len(res.warnings) == 1
+    assert res.warnings[0].startswith(f"{soft.sum()} of 48 samples have E_dyn_u < E_dyn_l")
+    assert f"warning: {res.warnings[0]}" in res.summary()
+
+    mpa = lf.from_dict({"soil": {"model": "sawtooth+nearfield", "E_dyn_l": 80, "E_dyn_u": 160, "K_p": 80},
+                        "montecarlo": {"vary": {"soil": {"K_p": {"dist": "uniform", "low": 60, "high": 100}}}}})
+    res = lf.montecarlo(mpa, samples=8)
+    assert [w.split(" samples")[0] for w in res.warnings] == ["8 of 8"] and "Pa (8e7, not 80)" in res.warnings[0]
+
+
 def test_dt_is_checked_at_the_mixed_corners():
     """The fastest decay of a plate on a lumped soil, about C/M, is largest at a large C with a small plate:
     a corner that neither the all-low nor the all-high samples reach (there dt * rate is 0.2 and 0.6)."""
