@@ -38,6 +38,8 @@ def _signature(obj) -> str:
 
 def _entry(name: str) -> str:
     obj = getattr(lf, name)
+    if inspect.ismodule(obj):  # a callable module (lf.montecarlo): document what calling it runs
+        obj = type(obj).__call__
     lines = []
     if inspect.isclass(obj):
         lines.append(f"### `lfwd_jax.{name}{_signature(obj)}`\n")

@@ -37,7 +37,8 @@ from .errors import LFWDError, ParameterError, ScenarioError  # noqa: E402
 from .evaluate import EVALUATION_KEYS, evaluate_drops, evd  # noqa: E402
 from .inverse import BatchResult, FitResult, fit, fit_many  # noqa: E402
 from .records import Record, RecordError, read_record, write_record  # noqa: E402
-from .montecarlo import MonteCarloResult, montecarlo  # noqa: E402
+from . import montecarlo  # noqa: E402  (the module, callable: lf.montecarlo(...) runs montecarlo.montecarlo)
+from .montecarlo import MonteCarloResult  # noqa: E402
 from .result import Result  # noqa: E402
 from .scenario import Scenario, from_dict, load  # noqa: E402
 from .sensor import BandLimit, band_limit, displayed_s_max, displayed_settlement, integrate  # noqa: E402

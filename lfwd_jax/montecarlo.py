@@ -33,11 +33,13 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import json
 import math
 import os
 import shutil
 import sys
+import types
 from functools import lru_cache, partial
 from pathlib import Path
 
@@ -1082,3 +1084,20 @@ def tornado_plot(e: dict, path=None):
     if path is not None:
         save(fig, path)
     return fig
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the module is callable
+
+
+class _CallableModule(types.ModuleType):
+    """``lfwd_jax.montecarlo`` is this module, and calling it runs :func:`montecarlo`: ``lf.montecarlo(scen,
+    samples=...)`` as before, while ``import lfwd_jax.montecarlo as mc`` and ``lf.montecarlo.study`` give the
+    module (the function of the same name used to shadow it: ``import lfwd_jax.montecarlo as mc`` bound the
+    function, and ``mc.CPU_BATCH`` failed)."""
+
+    __call__ = staticmethod(montecarlo)
+
+
+__signature__ = inspect.signature(montecarlo)  # inspect.signature(lf.montecarlo) is the function's
+sys.modules[__name__].__class__ = _CallableModule

@@ -448,6 +448,21 @@ def test_samples_with_a_softer_unloading_branch_heave_back_and_are_counted():
     assert [w.split(" samples")[0] for w in res.warnings] == ["8 of 8"] and "Pa (8e7, not 80)" in res.warnings[0]
 
 
+def test_lf_montecarlo_is_the_module_and_runs_the_study():
+    """``lf.montecarlo(...)`` runs a study, and ``lfwd_jax.montecarlo`` is still the module with its names
+    (the function of the same name used to shadow it, so ``import lfwd_jax.montecarlo as mc`` bound the
+    function and ``mc.study`` failed)."""
+    import inspect
+
+    import lfwd_jax.montecarlo as mc
+
+    assert mc is lf.montecarlo is sys.modules["lfwd_jax.montecarlo"]
+    assert mc.study is study and mc.CPU_BATCH > 0 and callable(mc)
+    assert list(inspect.signature(lf.montecarlo).parameters)[:2] == ["scenario", "samples"]
+    res = lf.montecarlo(scenario({"vary": VARY, "seed": 5}), samples=3)
+    assert isinstance(res, lf.MonteCarloResult) and res.count == 3
+
+
 def test_dt_is_checked_at_the_mixed_corners():
     """The fastest decay of a plate on a lumped soil, about C/M, is largest at a large C with a small plate:
     a corner that neither the all-low nor the all-high samples reach (there dt * rate is 0.2 and 0.6)."""
