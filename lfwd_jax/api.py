@@ -52,8 +52,9 @@ def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True
     """:func:`run_reduced` for B samples at once: Device and soil leaves of shape (B,) (or scalars), no vmap.
 
     The B drops advance together in one scan. At each step every sample takes a short step, and only the
-    samples with a switch or a peak in it run the event code (switch location, peak refinement), 8 at a
-    time: :func:`lfwd_jax.solver.reduce_system`'s sparse mode. Each sample's figures are those of
+    samples with a switch or a peak in it run the event code (switch location, peak refinement),
+    ``lfwd_jax.solver.EVENT_GROUP`` at a time (one vector: 8 with AVX-512, else 4):
+    :func:`lfwd_jax.solver.reduce_system`'s sparse mode. Each sample's figures are those of
     :func:`run_reduced` (to round-off) and do not depend on the other samples of the batch. This is what
     ``lf.montecarlo`` runs, in batches of 128. Returns a dict of (drops, B) arrays.
 

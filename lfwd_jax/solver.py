@@ -883,8 +883,25 @@ class _Lanes:
         return self.unpack(jnp.take(self.packed if packed is None else packed, idx, axis=1, mode="clip"))
 
 
-#: Samples that take the full step together in :func:`reduce_system`'s sparse mode (one AVX-512 vector).
-EVENT_GROUP = 8
+def _vector_doubles(cpuinfo: str = "/proc/cpuinfo") -> int:
+    """float64 lanes of one vector register of the host CPU that XLA compiles for: 8 with AVX-512 (the
+    Monte Carlo programs ask XLA for 512-bit vectors, ``montecarlo.CPU_COMPILER_OPTIONS``), else 4 (AVX2, and
+    wherever the CPU's flags cannot be read)."""
+    try:
+        with open(cpuinfo) as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return 8 if " avx512f" in f" {line.split(':', 1)[-1].strip()} " else 4
+    except OSError:
+        pass
+    return 4
+
+
+#: Samples that take the full step together in :func:`reduce_system`'s sparse mode: one vector of float64
+#: (8 with AVX-512, else 4). Measured with one block of 128 samples on each kind of CPU (docs/performance.md):
+#: on the AVX2 host groups of 4 ran 12-15 % faster than groups of 8 at dt = 1e-4 s and 4-8 % at 2e-4 to 1e-3 s
+#: (fewer wasted lanes); on the AVX-512 host groups of 4 ran faster too but gave some lanes a different last bit.
+EVENT_GROUP = _vector_doubles()
 
 
 def reduce_system(system: System, options: Options, init, update, quiet=None, steps=None):

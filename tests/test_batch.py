@@ -207,7 +207,10 @@ def test_propagators_of_a_batch_against_scipy_expm():
 def test_expm_lanes_top_rows_equal_the_full_computation():
     """expm_lanes(rows=N_STATE) computes only the rows with nonzero rates (the constant's and the plastic
     offset's rows of the augmented matrix are zero); the terms it leaves out are exact zeros, so its result
-    must equal the top rows of the full computation bit for bit, and the full one's bottom rows are [0 | I]."""
+    must equal the top rows of the full computation, and the full one's bottom rows are [0 | I]. Bit for bit
+    at LLVM level 0 (the suite's) and on the AVX-512 host at level 2; on the AVX2 host at level 2 one entry
+    of 315 came out one ulp off (the two are separate programs, which XLA vectorises differently), so the
+    comparison allows 2 ulp."""
     from lfwd_jax.api import batched_system
     from lfwd_jax.solver import N_STATE, _modes, expm_lanes
     from lfwd_jax.system import mode_matrix
@@ -221,6 +224,20 @@ def test_expm_lanes_top_rows_equal_the_full_computation():
         full = np.asarray(expm_lanes(lanes, 2e-4, OPT.squarings))
         top = np.asarray(expm_lanes(lanes, 2e-4, OPT.squarings, rows=N_STATE))
         assert top.shape == (N_STATE, n, lanes.shape[-1])
-        np.testing.assert_array_equal(top, full[:N_STATE])
+        np.testing.assert_array_max_ulp(top, full[:N_STATE], maxulp=2)
         eye = np.broadcast_to(np.eye(n)[N_STATE:, :, None], full[N_STATE:].shape)
         np.testing.assert_array_equal(full[N_STATE:], eye)
+
+
+def test_the_event_group_is_one_vector_of_the_host(tmp_path):
+    """EVENT_GROUP: 8 float64 lanes where the CPU has AVX-512 (avx512f in /proc/cpuinfo's flags), else 4;
+    4 where the flags cannot be read."""
+    from lfwd_jax.solver import _vector_doubles
+
+    for flags, lanes in (("fpu sse2 avx avx2 fma", 4), ("fpu avx2 avx512f avx512dq avx512vl", 8),
+                         ("fpu avx2 avx512_bf16x", 4)):
+        f = tmp_path / "cpuinfo"
+        f.write_text(f"processor\t: 0\nmodel name\t: x\nflags\t\t: {flags}\n\nprocessor\t: 1\nflags\t\t: {flags}\n")
+        assert _vector_doubles(str(f)) == lanes, flags
+    assert _vector_doubles(str(tmp_path / "missing")) == 4
+    assert EVENT_GROUP in (4, 8)
