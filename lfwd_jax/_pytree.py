@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .errors import ParameterError
@@ -45,6 +46,17 @@ def pytree_dataclass(cls):
     cls._data_fields = data
     cls._meta_fields = meta
     return cls
+
+
+def array_module(*values):
+    """``jax.numpy`` where any of ``values`` is a JAX array or tracer, else ``numpy``.
+
+    The formulas of the models (the cone's coefficients, the impact velocity, the assembled System) are
+    written once and run on both: traced inside ``jit``/``grad``/``vmap``, and on plain numbers when a model is
+    built and checked. On plain numbers every JAX operation would be dispatched on its own, and XLA compiles
+    each kind on its first use in a process (0.01-0.05 s apiece: about 0.3 s of a cold ``lf.montecarlo`` or
+    ``lf.simulate`` went to seven of them); numpy gives the same IEEE results without any of that."""
+    return jnp if any(isinstance(v, jax.Array) for v in values) else np
 
 
 def concrete(value):

@@ -10,9 +10,9 @@ from __future__ import annotations
 import json
 from importlib import resources
 
-import jax.numpy as jnp
+import numpy as np
 
-from ._pytree import check, pytree_dataclass
+from ._pytree import array_module, check, pytree_dataclass
 from .constants import GRAVITY
 
 _DEFAULTS_FILE = "standard_device.json"
@@ -64,12 +64,13 @@ class Device:
     @property
     def impact_velocity(self):
         """v1 = sqrt(2 g h0) [m/s], the weight's velocity at first impact (eqs 11, 13)."""
-        return jnp.sqrt(2.0 * GRAVITY * jnp.asarray(self.drop_height))
+        xp = array_module(self.drop_height)  # numpy on plain numbers: no JAX op to compile
+        return xp.sqrt(2.0 * GRAVITY * xp.asarray(self.drop_height))[()]
 
     @property
     def plate_area(self):
         """pi r^2 [m^2]."""
-        return jnp.pi * jnp.asarray(self.plate_radius) ** 2
+        return np.pi * array_module(self.plate_radius).asarray(self.plate_radius) ** 2
 
 
 #: The standard 10 kg / 300 mm device with the calibrated buffer.

@@ -10,9 +10,9 @@ follow J. P. Wolf (the paper's refs [5, 6]); where the printed equations differ,
 """
 from __future__ import annotations
 
-import jax.numpy as jnp
+import numpy as np
 
-from ._pytree import check, pytree_dataclass, static_field
+from ._pytree import array_module, check, pytree_dataclass, static_field
 from .errors import ParameterError
 
 #: Damping formulas accepted for the branch nu <= 1/3.
@@ -40,16 +40,18 @@ def cone_damping(E_dyn, nu, rho, r, formula: str = "wolf"):
     """
     if formula not in DAMPING_FORMULAS:
         raise ParameterError("soil.damping", f"must be one of {', '.join(DAMPING_FORMULAS)}, got {formula!r}")
-    area = jnp.pi * r**2
+    xp = array_module(E_dyn, nu, rho, r)  # numpy on plain numbers: no JAX op to compile
+    area = np.pi * r**2
     factor_low = 2.0 if formula == "printed" else 1.0
-    c_low = jnp.sqrt(factor_low * rho * E_dyn) * area  # eq (2), Wolf's value unless "printed"
-    c_high = jnp.sqrt(2.0 * rho * E_dyn * (1.0 - 2.0 * nu) / (1.0 - nu)) * area  # eq (3)
-    return jnp.where(nu <= 1.0 / 3.0, c_low, c_high)
+    c_low = xp.sqrt(factor_low * rho * E_dyn) * area  # eq (2), Wolf's value unless "printed"
+    c_high = xp.sqrt(2.0 * rho * E_dyn * (1.0 - 2.0 * nu) / (1.0 - nu)) * area  # eq (3)
+    return xp.where(nu <= 1.0 / 3.0, c_low, c_high)[()]
 
 
 def trapped_mass(nu, rho, r):
     """Trapped soil mass dM [kg], eq (4): 2.4 pi (nu - 1/3) rho r^3 for 1/3 < nu < 1/2, else 0 (eq 4b)."""
-    return jnp.where(nu > 1.0 / 3.0, 2.4 * jnp.pi * (nu - 1.0 / 3.0) * rho * r**3, 0.0)
+    xp = array_module(nu, rho, r)
+    return xp.where(nu > 1.0 / 3.0, 2.4 * np.pi * (nu - 1.0 / 3.0) * rho * r**3, 0.0)[()]
 
 
 @pytree_dataclass

@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass, static_field
+from ._pytree import array_module, pytree_dataclass, static_field
 from .constants import GRAVITY
 from .device import Device
 from .soil import SoilCoefficients
@@ -71,7 +71,8 @@ class System:
 
 def assemble(device: Device, soil: SoilCoefficients) -> System:
     """Combine a Device and SoilCoefficients into a System (differentiable in both)."""
-    f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+    xp = array_module(*jax.tree.leaves((device, soil)))  # numpy on plain numbers: no JAX op to compile
+    f = lambda x: xp.asarray(x, dtype=xp.float64)[()]  # noqa: E731
     return System(
         m=f(device.drop_mass),
         M=f(device.guide_rod_mass) + f(device.plate_mass) + f(soil.dM),  # eq (9)
