@@ -109,3 +109,33 @@ def test_same_numbers_as_with_xla_default_threshold():
     assert OPTION in os.environ["XLA_FLAGS"]
     assert "--xla_backend_optimization_level" in os.environ["XLA_FLAGS"]  # the suite's level (conftest.py)
     np.testing.assert_allclose(here["figures"], default, rtol=1e-12)
+
+
+def test_building_models_compiles_nothing():
+    """Building and checking a scenario runs its scalar formulas in numpy (``_pytree.array_module``): on plain
+    numbers each JAX operation would be compiled by XLA on its first use, about 0.04 s apiece in every fresh
+    process (seven of them cost a cold lf.montecarlo 0.25 s). The same values as the traced formulas."""
+    code = (
+        "import jax, lfwd_jax as lf\n"
+        "sc = lf.from_dict({'soil': {'model': 'sawtooth+nearfield', 'E_dyn_l': 8e7, 'E_dyn_u': 1.6e8, 'K_p': 8e7, "
+        "'poisson': 0.4}, 'device': {'drop_height': 0.5}})\n"
+        "for soil in (sc.soil, lf.Cone(E_dyn=5e7, poisson=0.2), lf.Lumped(K=3e7, C=1e5)):\n"
+        "    s = lf.assemble(sc.device, soil.coefficients(sc.device.plate_radius))\n"
+        "    lf.check_inputs(sc.device, soil, lf.Options())\n"
+        "print('BUILT')\n"
+    )
+    env = {**os.environ, "JAX_LOG_COMPILES": "1"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert proc.returncode == 0 and "BUILT" in proc.stdout, proc.stderr
+    assert "Compiling" not in proc.stderr, proc.stderr
+
+    import jax.numpy as jnp
+
+    import lfwd_jax as lf
+
+    device, soil = lf.Device(drop_height=0.5), lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=8e7, poisson=0.4)
+    plain = lf.assemble(device, soil.coefficients(device.plate_radius))
+    traced = jax.jit(lambda d, s: lf.assemble(d, s.coefficients(0.15)))(
+        jax.tree.map(jnp.asarray, device), jax.tree.map(jnp.asarray, soil))
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(traced)):
+        assert float(a) == float(b)
