@@ -891,7 +891,7 @@ def _vector_doubles(cpuinfo: str = "/proc/cpuinfo") -> int:
         with open(cpuinfo) as fh:
             for line in fh:
                 if line.startswith("flags"):
-                    return 8 if " avx512f" in f" {line.split(':', 1)[-1].strip()} " else 4
+                    return 8 if "avx512f" in line.split(":", 1)[-1].split() else 4
     except OSError:
         pass
     return 4

@@ -235,7 +235,7 @@ def test_the_event_group_is_one_vector_of_the_host(tmp_path):
     from lfwd_jax.solver import _vector_doubles
 
     for flags, lanes in (("fpu sse2 avx avx2 fma", 4), ("fpu avx2 avx512f avx512dq avx512vl", 8),
-                         ("fpu avx2 avx512_bf16x", 4)):
+                         ("fpu avx2 avx512_bf16x", 4), ("fpu avx2 avx512fp16x", 4)):
         f = tmp_path / "cpuinfo"
         f.write_text(f"processor\t: 0\nmodel name\t: x\nflags\t\t: {flags}\n\nprocessor\t: 1\nflags\t\t: {flags}\n")
         assert _vector_doubles(str(f)) == lanes, flags
