@@ -167,24 +167,34 @@ def driven_mode_field(s: System, branch):
     return field
 
 
+def _linear_matrix(field, n: int):
+    """The n x n matrix of a field that is linear in y (a tuple of n entries): column j is field(e_j).
+
+    All columns at once: each entry of y is the vector of its values over the n unit vectors (a row of the
+    identity), so one evaluation of the field gives each row of the matrix. The same numbers as its
+    Jacobian (the terms a Jacobian-vector product adds are exact zeros and ones), at a fraction of the
+    tracing: ``jax.jacfwd`` traced the field as a JVP under a vmap, 0.35 s of a Monte Carlo program's trace
+    for the four modes."""
+    eye = jnp.eye(n)
+    return jnp.stack([jnp.broadcast_to(row, (n,)) for row in field(tuple(eye))])
+
+
 def mode_matrix(s: System, contact, branch):
     """The 7 x 7 matrix Abar of dy/dt = Abar y, y = [z0, v0, zp, vp, zn, 1, zpl], for one mode.
 
-    Read off as the Jacobian of :func:`vector_field` (exact: the field is linear in y).
+    Read off from :func:`vector_field` (exact: the field is linear in y), column by column.
     """
-    field = mode_field(s, contact, branch)
-    return jax.jacfwd(lambda y: jnp.stack(field(y)))(jnp.zeros(N_AUG))
+    return _linear_matrix(mode_field(s, contact, branch), N_AUG)
 
 
 def driven_mode_matrix(s: System, branch):
     """The 9 x 9 matrix of the load-driven mode, y = [z0, v0, zp, vp, zn, 1, zpl, F, dF/dt].
 
     The prescribed plate force F [N] rides along with its constant slope dF/dt (F piecewise linear), so the
-    exact propagator of a step covers the forcing too. Read off as the Jacobian of :func:`vector_field`
-    with ``force=F``; the weight's rows are zero.
+    exact propagator of a step covers the forcing too. Read off from :func:`vector_field` with ``force=F``
+    (:func:`_linear_matrix`); the weight's rows are zero.
     """
-    field = driven_mode_field(s, branch)
-    return jax.jacfwd(lambda y: jnp.stack(field(y)))(jnp.zeros(N_DRIVEN))
+    return _linear_matrix(driven_mode_field(s, branch), N_DRIVEN)
 
 
 def reversal_offset(s: System, branch, z_y, zpl):

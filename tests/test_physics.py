@@ -300,3 +300,29 @@ def test_drop_sequence_cone_has_no_permanent_set():
     assert np.all(np.abs(seq.evaluation["permanent_set_mm"]) < 1e-12)
     assert np.all(np.abs(seq.series["zpl"]) < 1e-15)
     np.testing.assert_allclose(seq.evaluation["s_max_mm"], seq.evaluation["s_max_mm"][0], rtol=1e-9)
+
+
+@pytest.mark.parametrize("soil", [lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=8e7),
+                                  lf.SawTooth(E_dyn_l=5e7, E_dyn_u=1.2e8, poisson=0.4), lf.Cone(E_dyn=1e8),
+                                  lf.Lumped(K=3e7, C=1e5), lf.Rigid()], ids=lambda s: type(s).__name__)
+def test_mode_matrices_are_the_jacobians_of_the_vector_field(soil):
+    """The mode matrices are read off column by column (system._linear_matrix): inside jit, where the
+    simulations build them, they equal the Jacobian of the same field bit for bit (the field is linear), for
+    every mode and for the load-driven mode; and gradients pass through them."""
+    import jax
+    import jax.numpy as jnp
+
+    from lfwd_jax.solver import _modes
+    from lfwd_jax.system import N_AUG, N_DRIVEN, driven_mode_field, driven_mode_matrix, mode_field, mode_matrix
+
+    device = lf.Device(buffer_precompression=0.002)
+    s = lf.assemble(device, soil.coefficients(device.plate_radius))
+    for c, b in _modes():
+        jac = jax.jit(lambda s: jax.jacfwd(lambda y: jnp.stack(mode_field(s, c, b)(y)))(jnp.zeros(N_AUG)))(s)
+        np.testing.assert_array_equal(np.asarray(jax.jit(lambda s: mode_matrix(s, c, b))(s)), np.asarray(jac))
+    for b in (0.0, 1.0):
+        jac = jax.jit(lambda s: jax.jacfwd(lambda y: jnp.stack(driven_mode_field(s, b)(y)))(jnp.zeros(N_DRIVEN)))(s)
+        np.testing.assert_array_equal(np.asarray(jax.jit(lambda s: driven_mode_matrix(s, b))(s)), np.asarray(jac))
+    k = float(s.k)
+    grad = jax.grad(lambda m: mode_matrix(lf.assemble(lf.Device(drop_mass=m), soil.coefficients(0.15)), 1.0, 0.0)[1, 0])
+    assert float(grad(10.0)) == pytest.approx(k / 100.0, rel=1e-12)  # d(-k/m)/dm = k/m^2
