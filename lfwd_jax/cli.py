@@ -47,6 +47,15 @@ def _check_folder(option: str, path: str | None) -> None:
         raise ParameterError(option, f"exists and is not a directory: {path}")
 
 
+def _report(result, quiet: bool) -> None:
+    """The summary on stdout (its warning lines included), or with ``-q`` only the warnings, on stderr."""
+    if not quiet:
+        print(result.summary())
+    else:
+        for w in result.warnings:
+            sys.stderr.write(f"lfwd: warning: {w}\n")
+
+
 def cmd_simulate(args) -> int:
     from . import scenario as sc
     from ._io import commit_outputs
@@ -64,11 +73,7 @@ def cmd_simulate(args) -> int:
 
         writers.append((args.plot, figure_writer(plot_result(result), args.plot)))
     commit_outputs(writers)
-    if not args.quiet:
-        print(result.summary())
-    else:
-        for w in result.warnings:
-            sys.stderr.write(f"lfwd: warning: {w}\n")
+    _report(result, args.quiet)
     return 0
 
 
@@ -242,11 +247,7 @@ def cmd_montecarlo(args) -> int:
     res = run_to_files(st, args.output, json_path=args.json, plot_path=args.plot, resume=args.resume,
                        progress=progress, elasticity_samples=elast, tornado_path=args.tornado,
                        keep_series=keep, series_dir=args.series_dir, elasticity_wrt=wrt)
-    if not args.quiet:
-        print(res.summary())
-    else:
-        for w in res.warnings:
-            sys.stderr.write(f"lfwd: warning: {w}\n")
+    _report(res, args.quiet)
     return 0
 
 
