@@ -53,6 +53,7 @@ from .system import (
     N_STATE,
     System,
     driven_mode_field,
+    linear_matrix,
     mode_field,
     mode_matrix,
     node_acceleration,
@@ -269,7 +270,7 @@ def numeric_mode_matrices(system: System, driven: bool = False) -> np.ndarray:
     s = jax.tree.map(lambda x: float(np.asarray(x)), system)
     n = N_DRIVEN if driven else N_AUG
     fields = [driven_mode_field(s, b) for _, b in _modes()] if driven else [mode_field(s, c, b) for c, b in _modes()]
-    return np.asarray([np.column_stack([np.asarray(f(np.eye(n)[j]), dtype=float) for j in range(n)]) for f in fields])
+    return np.asarray([linear_matrix(f, n, np) for f in fields], dtype=float)
 
 
 def split_tables(tables, pattern):

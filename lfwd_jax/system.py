@@ -167,16 +167,17 @@ def driven_mode_field(s: System, branch):
     return field
 
 
-def _linear_matrix(field, n: int):
+def linear_matrix(field, n: int, xp=jnp):
     """The n x n matrix of a field that is linear in y (a tuple of n entries): column j is field(e_j).
 
     All columns at once: each entry of y is the vector of its values over the n unit vectors (a row of the
     identity), so one evaluation of the field gives each row of the matrix. The same numbers as its
     Jacobian (the terms a Jacobian-vector product adds are exact zeros and ones), at a fraction of the
     tracing: ``jax.jacfwd`` traced the field as a JVP under a vmap, 0.35 s of a Monte Carlo program's trace
-    for the four modes."""
-    eye = jnp.eye(n)
-    return jnp.stack([jnp.broadcast_to(row, (n,)) for row in field(tuple(eye))])
+    for the four modes. ``xp=numpy`` for a system with plain float leaves: no JAX operation at all (what the
+    checks before compiling use, :func:`lfwd_jax.solver.numeric_mode_matrices`)."""
+    eye = xp.eye(n)
+    return xp.stack([xp.broadcast_to(row, (n,)) for row in field(tuple(eye))])
 
 
 def mode_matrix(s: System, contact, branch):
@@ -184,7 +185,7 @@ def mode_matrix(s: System, contact, branch):
 
     Read off from :func:`vector_field` (exact: the field is linear in y), column by column.
     """
-    return _linear_matrix(mode_field(s, contact, branch), N_AUG)
+    return linear_matrix(mode_field(s, contact, branch), N_AUG)
 
 
 def driven_mode_matrix(s: System, branch):
@@ -192,9 +193,9 @@ def driven_mode_matrix(s: System, branch):
 
     The prescribed plate force F [N] rides along with its constant slope dF/dt (F piecewise linear), so the
     exact propagator of a step covers the forcing too. Read off from :func:`vector_field` with ``force=F``
-    (:func:`_linear_matrix`); the weight's rows are zero.
+    (:func:`linear_matrix`); the weight's rows are zero.
     """
-    return _linear_matrix(driven_mode_field(s, branch), N_DRIVEN)
+    return linear_matrix(driven_mode_field(s, branch), N_DRIVEN)
 
 
 def reversal_offset(s: System, branch, z_y, zpl):

@@ -306,7 +306,7 @@ def test_drop_sequence_cone_has_no_permanent_set():
                                   lf.SawTooth(E_dyn_l=5e7, E_dyn_u=1.2e8, poisson=0.4), lf.Cone(E_dyn=1e8),
                                   lf.Lumped(K=3e7, C=1e5), lf.Rigid()], ids=lambda s: type(s).__name__)
 def test_mode_matrices_are_the_jacobians_of_the_vector_field(soil):
-    """The mode matrices are read off column by column (system._linear_matrix): inside jit, where the
+    """The mode matrices are read off column by column (system.linear_matrix): inside jit, where the
     simulations build them, they equal the Jacobian of the same field bit for bit (the field is linear), for
     every mode and for the load-driven mode; and gradients pass through them."""
     import jax
