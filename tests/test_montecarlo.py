@@ -359,18 +359,34 @@ rows, _ = run_chunks(study(scen, samples=37, chunk_size=10))
 (key,) = [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]
 assert key[2] == 4, key  # the chunk program ran on four devices
 np.save(sys.argv[2], rows)
+# the accelerator path (GPUs): the whole chunk in one jit over the sharded samples, the dense event path
+montecarlo._on_cpu = lambda: False
+montecarlo._PROGRAMS.clear()
+st = study(scen, samples=37, chunk_size=10)
+rows, _ = run_chunks(st)
+(key,) = [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]
+assert key[2] == 4, key
+np.savez(sys.argv[3], rows=rows, e=montecarlo.elasticities(st, samples=5)["E_dyn_l"])
 """
 
 
 def test_sharding_over_four_devices_equals_single_device(cli_dir, tmp_path):
+    """Four XLA host devices give the single-device table bit for bit. The same subprocess then takes the
+    branch of the programs for accelerators (``montecarlo._on_cpu`` patched to False): no CPU blocks, one jit
+    over the samples sharded by XLA, and the dense event path (every sample the full step), which is what a
+    GPU runs; its table and elasticities equal the CPU path's to round-off."""
     env = _env(tmp_path)
     env["XLA_FLAGS"] += " --xla_force_host_platform_device_count=4"
-    out = tmp_path / "sharded.npy"
-    proc = subprocess.run([sys.executable, "-c", SHARDED, str(cli_dir / "mc.toml"), str(out)], env=env,
+    out, accel = tmp_path / "sharded.npy", tmp_path / "accelerator.npz"
+    proc = subprocess.run([sys.executable, "-c", SHARDED, str(cli_dir / "mc.toml"), str(out), str(accel)], env=env,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    single, _ = run_chunks(study(lf.load(cli_dir / "mc.toml"), samples=37, chunk_size=10))
+    st = study(lf.load(cli_dir / "mc.toml"), samples=37, chunk_size=10)
+    single, _ = run_chunks(st)
     np.testing.assert_array_equal(np.load(out), single)
+    got = np.load(accel)  # the samples themselves to round-off too: XLA compiles their draw with other options
+    np.testing.assert_allclose(got["rows"], single, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(got["e"], elasticities(st, samples=5)["E_dyn_l"], rtol=1e-10, atol=1e-14)
 
 
 def test_kept_series_is_the_full_simulation_of_the_sample(st, table):
