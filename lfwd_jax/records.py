@@ -1,7 +1,7 @@
 """Field records: reading, validating and writing plate-acceleration (and other channel) CSV files.
 
 Format (docs/records.md): a CSV file with ``#`` comment lines anywhere before the data, one header row,
-then one row per sample. Required: ``time_s`` (uniform, increasing, any rate from 2 kHz up, t = 0 at the
+then one row per sample. Required: ``time_s`` (uniform, increasing, any rate from 1 kHz up, t = 0 at the
 device's trigger) and at least one channel column (SI units, positive downward):
 
 ================================  ==========  ======================================
@@ -37,8 +37,15 @@ CHANNELS = {
     "buffer_force_N": "Fb",
 }
 
-#: Lowest sampling rate accepted [Hz].
-MIN_RATE_HZ = 2000.0
+#: Lowest sampling rate accepted [Hz]: the contact pulse (15-20 ms) then spans at least 15 samples. Fits of
+#: reference-solver records at 1 kHz (1 % noise) recover the soil with honest intervals: over 33 records
+#: the estimates' z-scores had mean -0.004 to 0.14 and sd 1.02-1.06 (docs/fit.md). The load-driven mode
+#: needs :data:`DRIVEN_MIN_RATE_HZ`.
+MIN_RATE_HZ = 1000.0
+
+#: Lowest sampling rate of a load-driven fit's record [Hz]: its measured force is taken piecewise linear
+#: between samples, and that error grows with the interval (docs/driven.md).
+DRIVEN_MIN_RATE_HZ = 2000.0
 
 #: Shortest record accepted [s]: the contact pulse alone lasts ~15-20 ms.
 MIN_DURATION_S = 0.02
@@ -61,7 +68,7 @@ class Record:
     metadata: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
-        # a record built in Python obeys the rules of a record file (finite, uniform, >= 2 kHz, >= 20 ms)
+        # a record built in Python obeys the rules of a record file (finite, uniform, >= 1 kHz, >= 20 ms)
         where = f"record {self.name}"
         unknown = [c for c in self.channels if c not in CHANNELS]
         if unknown:
@@ -128,7 +135,7 @@ def read_record(path, require: str | None = "plate_acceleration_m_s2") -> Record
 
     Raises RecordError (one line, naming the file and the problem) for: a missing or empty file, no
     header, a missing ``time_s`` or channel column, non-numeric, NaN or inf values, a time column that
-    is not increasing or not uniform, a rate below 2 kHz, or a record shorter than 20 ms.
+    is not increasing or not uniform, a rate below 1 kHz, or a record shorter than 20 ms.
     """
     path = Path(path)
     name = path.name

@@ -14,7 +14,7 @@ import numpy as np
 
 from .device import Device
 from .errors import ParameterError
-from .records import CHANNELS, Record
+from .records import CHANNELS, MIN_RATE_HZ, Record
 from .solver import Options, simulate_shifted
 from .system import assemble
 
@@ -30,8 +30,8 @@ def synthetic_record(soil, device: Device | None = None, *, fs: float = 10_000.0
     channels with :func:`lfwd_jax.sensor.band_limit` (recorded in the metadata).
     """
     device = Device() if device is None else device
-    if not fs >= 2000:
-        raise ParameterError("fs", f"must be >= 2000 Hz, got {fs!r}")
+    if not fs >= MIN_RATE_HZ:
+        raise ParameterError("fs", f"must be >= {MIN_RATE_HZ:g} Hz (the lowest rate of a record), got {fs!r}")
     if not 0 <= impact_time < duration:
         raise ParameterError("impact_time", f"must be in [0, duration), got {impact_time!r}")
     for c in channels:

@@ -82,7 +82,7 @@ BAD_RECORDS = {
     "too_short": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-4},{k}\n" for k in range(100)), "too short"),
     "empty": ("", "empty"),
     "comments_only": ("# just a comment\n", "empty"),
-    "rate_too_low": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-3},0\n" for k in range(100)), "below the 2000 Hz"),
+    "rate_too_low": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 2e-3},0\n" for k in range(100)), "below the 1000 Hz"),
     "not_a_number": ("time_s,plate_acceleration_m_s2\n0,1\n1e-4,abc\n", "not a number"),
     "flat": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-4},0\n" for k in range(400)), "no impact"),
     "duplicate_column": ("time_s,plate_acceleration_m_s2,plate_acceleration_m_s2\n"
@@ -147,7 +147,7 @@ def test_a_record_built_in_python_obeys_the_file_rules():
         lf.Record(time=t, channels={"plate_acceleration_m_s2": x[:10]})
     with pytest.raises(lf.RecordError, match="unknown channel columns"):
         lf.Record(time=t, channels={"acceleration": np.zeros(1000)})
-    with pytest.raises(lf.RecordError, match="below the 2000 Hz minimum"):
+    with pytest.raises(lf.RecordError, match="below the 1000 Hz minimum"):
         lf.Record(time=10 * t, channels={"plate_acceleration_m_s2": np.zeros(1000)})
     with pytest.raises(lf.RecordError, match="time_s: must be 1-D"):
         lf.Record(time=t[None, :], channels={"plate_acceleration_m_s2": np.zeros(1000)})

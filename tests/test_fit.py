@@ -31,6 +31,8 @@ SOILS = {
 START = lf.SawToothNearField(E_dyn_l=1.0e8, E_dyn_u=2.0e8, K_p=1.0e8)
 TOL = {"E_dyn_l": 0.01, "E_dyn_u": 0.02, "K_p": 0.03}
 N_COVERAGE = 45
+#: Records of the medium soil beside the three soils at the lowest accepted rate, 1 kHz.
+N_LOWEST_RATE = 21
 
 
 def _impact(seed):
@@ -41,13 +43,14 @@ _BATCHES: dict = {}
 
 
 def _batch(fs):
-    """Fits of the reference records at one rate: the three soils, plus the coverage seeds at 10 kHz."""
+    """Fits of the reference records at one rate: the three soils, plus seeds of the medium soil at 10 kHz
+    (N_COVERAGE) and 1 kHz (N_LOWEST_RATE)."""
     if fs not in _BATCHES:
         recs = [reference_record(s, fs=fs, impact_time=_impact(i), seed=100 + i, offset=0.3 * (i - 1), name=k)
                 for i, (k, s) in enumerate(SOILS.items())]
-        if fs == 10_000:
-            recs += [reference_record(SOILS["medium"], fs=fs, impact_time=_impact(i % 5), seed=i, offset=0.4,
-                                      name=f"cov{i}") for i in range(N_COVERAGE)]
+        extra = {10_000: N_COVERAGE, 1_000: N_LOWEST_RATE}.get(fs, 0)
+        recs += [reference_record(SOILS["medium"], fs=fs, impact_time=_impact(i % 5), seed=i, offset=0.4,
+                                  name=f"cov{i}") for i in range(extra)]
         _BATCHES[fs] = (recs, lf.fit_many(recs, soil=START, progress=False, chunk=len(recs)))
     return _BATCHES[fs]
 
@@ -86,6 +89,27 @@ def test_95_percent_intervals_cover_the_truth_at_the_nominal_rate():
         vals = np.array([r.parameters[k] for r in fits])
         sd = np.median([r.std[k] for r in fits])
         assert 0.6 < np.std(vals) / sd < 1.5, k
+
+
+def test_lowest_rate_recovers_the_soil_with_honest_intervals():
+    """At 1 kHz (records.MIN_RATE_HZ) the contact pulse holds 15-20 samples: the moduli are less sharply
+    determined than at 10 kHz (E_dyn_l to about 1 % instead of 0.3 %), but the estimates are unbiased and the
+    reported sd are their scatter. 24 records (the three soils and 21 seeds of the medium one): every
+    estimate within 4 sd of the truth, the z-scores' mean near 0 and their RMS near 1 for each parameter."""
+    recs, batch = _batch(1_000)
+    truths = list(SOILS.values()) + [SOILS["medium"]] * N_LOWEST_RATE
+    assert all(r is not None and r.converged for r in batch.results)
+    z = np.array([[(r.parameters[k] - getattr(t, k)) / r.std[k] for k in TOL] for r, t in zip(batch.results, truths)])
+    assert np.all(np.abs(z) < 4.0), z
+    # the mean of 24 standard normals has sd 0.2; the RMS of 24 lies in [0.7, 1.3] with ~99 % probability
+    assert np.all(np.abs(z.mean(axis=0)) < 0.6), z.mean(axis=0)
+    assert np.all((0.65 < np.sqrt(np.mean(z**2, axis=0))) & (np.sqrt(np.mean(z**2, axis=0)) < 1.4)), z
+    sd = np.median([[r.std[k] / r.parameters[k] for k in TOL] for r in batch.results], axis=0)
+    assert np.all(sd < [0.02, 0.04, 0.05]), sd  # still informative: E_dyn_l to ~1 %, K_p to ~2 %
+    for i in range(len(SOILS)):
+        assert abs(batch.results[i].impact_time_s[0] - _impact(i)) < 0.1 / 1_000
+    with pytest.raises(lf.RecordError, match="below the 1000 Hz minimum"):
+        lf.Record(time=np.arange(400) / 990.0, channels={"plate_acceleration_m_s2": np.zeros(400)})
 
 
 def _gradient_point(p):

@@ -281,6 +281,11 @@ def test_load_driven_mode_recovers_the_soil():
         assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
     with pytest.raises(lf.ParameterError, match="--channel"):
         lf.fit(rec, soil=START, driven=True, channel="buffer_force_N")
+    # the force is taken piecewise linear between samples: below 2 kHz the mode refuses the record (a drop
+    # fit of the same record takes it: records.MIN_RATE_HZ is 1 kHz)
+    slow = reference_record(truth, fs=1_500, impact_time=_impact(6), seed=13, channels=("buffer_force_N", "plate_acceleration_m_s2"))
+    with pytest.raises(lf.RecordError, match=r"time_s: sampling rate 1500 Hz is below the 2000 Hz minimum of the load-driven mode"):
+        lf.fit(slow, soil=START, driven=True)
 
 
 def _through_the_filter(truth, impact, offset_frac, seed, duration=0.07, fs=5_000.0):
