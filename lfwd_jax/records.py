@@ -131,7 +131,8 @@ def _parse_band(value, field: str):
 
 
 def read_record(path, require: str | None = "plate_acceleration_m_s2") -> Record:
-    """Read and validate a record CSV; ``require`` names a channel column that must be present.
+    """Read and validate a record CSV; ``require`` names a channel column that must be present. Fields are
+    separated by commas, or by semicolons or tabs (then a decimal comma is read as a point).
 
     Raises RecordError (one line, naming the file and the problem) for: a missing or empty file, no
     header, a missing ``time_s`` or channel column, non-numeric, NaN or inf values, a time column that
@@ -149,6 +150,19 @@ def read_record(path, require: str | None = "plate_acceleration_m_s2") -> Record
     except (OSError, UnicodeDecodeError) as e:
         raise RecordError(where, f"cannot read {path}: {e}") from None
     return parse_record(text, name, require)
+
+
+#: Field separators a record may use; the header row decides which (a comma unless it holds none).
+DELIMITERS = (",", ";", "\t")
+
+
+def _delimiter(header: str) -> str:
+    """The field separator of a record: a comma, or where the header row has none, a semicolon or a tab
+    (what spreadsheets write in locales with a decimal comma)."""
+    for d in DELIMITERS:
+        if d in header:
+            return d
+    return ","
 
 
 def parse_record(text: str, name: str = "record", require: str | None = "plate_acceleration_m_s2") -> Record:
@@ -170,7 +184,8 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
         file_lines.append(number)
     if not rows:
         raise RecordError(where, "is empty (no header row and no samples)")
-    reader = csv.reader(io.StringIO("\n".join(rows)))
+    delimiter = _delimiter(rows[0])
+    reader = csv.reader(io.StringIO("\n".join(rows)), delimiter=delimiter)
     header = [h.strip() for h in next(reader)]
     twice = sorted({h for h in header if h and header.count(h) > 1})
     if twice:
@@ -191,7 +206,8 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
         for c in data:
             cell = row[cols[c]].strip()
             try:
-                data[c].append(float(cell))
+                # with a semicolon or a tab between the fields a comma is a decimal comma (1,5e-3)
+                data[c].append(float(cell if delimiter == "," else cell.replace(",", ".")))
             except ValueError:
                 raise RecordError(f"{where}: {c}", f"data row {lineno} is not a number: {cell!r}") from None
     arrays = {c: np.asarray(v, dtype=np.float64) for c, v in data.items()}

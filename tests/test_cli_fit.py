@@ -169,6 +169,21 @@ def test_record_round_trip(tmp_path):
     excel = lf.read_record(tmp_path / "excel.csv")
     np.testing.assert_array_equal(excel.channels["plate_acceleration_m_s2"], rec.channels["plate_acceleration_m_s2"])
     assert excel.band_limit == (8.0, 100.0)  # the metadata line right after the mark is read too
+    # spreadsheets of locales with a decimal comma separate the fields by semicolons (or tabs)
+    lines = text.splitlines()
+    body = [ln for ln in lines if not ln.startswith("#")]
+    for sep in (";", "\t"):
+        local = [ln for ln in lines if ln.startswith("#")] + [ln.replace(",", sep) for ln in body[:1]] + [
+            sep.join(cell.replace(".", ",") for cell in ln.split(",")) for ln in body[1:]]
+        (tmp_path / "local.csv").write_text("\n".join(local) + "\n")
+        other = lf.read_record(tmp_path / "local.csv")
+        np.testing.assert_array_equal(other.channels["plate_acceleration_m_s2"], rec.channels["plate_acceleration_m_s2"])
+        np.testing.assert_array_equal(other.time, back.time)
+        assert other.band_limit == (8.0, 100.0)
+    # a comma in a comma-separated file is no decimal comma: the row has a field too many
+    (tmp_path / "mixed.csv").write_text("time_s,plate_acceleration_m_s2\n0,1,5\n")
+    with pytest.raises(lf.RecordError, match="data row 1 .* has 3 fields, the header has 2"):
+        lf.read_record(tmp_path / "mixed.csv")
 
 
 @pytest.mark.parametrize("section, expect", [
