@@ -55,7 +55,9 @@ def _batch(fs):
     return _BATCHES[fs]
 
 
-@pytest.mark.parametrize("fs", [5_000, 10_000, 20_000])
+# (a 25 kHz record is fitted to the same tolerances in test_fit_modes.py::test_short_pre_trigger_at_a_high_rate,
+# and 1 kHz records below, to their reported sd; a 20 kHz case here took 43 s of CI for the code path of 10 kHz)
+@pytest.mark.parametrize("fs", [5_000, 10_000])
 def test_recovers_the_soil_from_reference_records(fs):
     recs, batch = _batch(fs)
     for i, (name, truth) in enumerate(SOILS.items()):
