@@ -343,7 +343,9 @@ def _mesh(quick: bool = False):
 #: size (bit for bit: XLA compiles the time loop whole, see lfwd_jax/_xla.py, and its code depends on the
 #: array shape). Measured on the 2-core AMD EPYC with AVX-512 (in-process A/B, 8192 samples, one device,
 #: median of 7): 38,347 / 41,206 / 42,723 sims/s at 64 / 96 / 128 and dt = 1e-4 s, 58,828 / 63,123 / 64,033 at
-#: 2e-4 s, 38,073 at 256; wider blocks fill the groups of the event code better (docs/montecarlo.md).
+#: 2e-4 s, 38,073 at 256; wider blocks fill the groups of the event code better (docs/montecarlo.md). On the
+#: AVX2 host with groups of 4 (2026-12-22; run_chunks of 16384 samples, 2 devices, both versions in one
+#: process, 6 alternated runs): 70,735 sims/s median at 128 against 64,585 at 256, the tables the same.
 CPU_BATCH = 128
 
 
