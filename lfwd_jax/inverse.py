@@ -65,7 +65,7 @@ from .api import check_inputs
 from .constants import EVD_STRESS
 from .device import Device
 from .errors import ParameterError
-from .records import CHANNELS, DRIVEN_MIN_RATE_HZ, Record, RecordError, detect_drops, read_record
+from .records import CHANNELS, DRIVEN_MIN_RATE_HZ, Record, RecordError, check_rate, detect_drops, read_record
 from .soil import SOIL_MODELS, cone_stiffness
 from .units import split_unit
 from .solver import Options, check_resolution, simulate_shifted
@@ -1233,9 +1233,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
         if channel == DRIVING_CHANNEL:
             raise ParameterError("--channel", f"the load-driven mode fits a motion channel; {DRIVING_CHANNEL} drives the plate")
         rec.channel(DRIVING_CHANNEL)  # RecordError when the record has no force
-        if rec.fs < DRIVEN_MIN_RATE_HZ * (1 - 1e-9):
-            raise RecordError(f"record {rec.name}: time_s", f"sampling rate {rec.fs:.0f} Hz is below the "
-                                                            f"{DRIVEN_MIN_RATE_HZ:.0f} Hz minimum of the load-driven mode")
+        check_rate(f"record {rec.name}", rec.fs, DRIVEN_MIN_RATE_HZ, " of the load-driven mode")
         if from_record:
             raise ParameterError("soil", "the load-driven mode needs starting values: give a scenario or a soil model object")
     x = rec.channel(channel)

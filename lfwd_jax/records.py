@@ -216,6 +216,13 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
     return Record(time=t, channels=arrays, name=name, metadata=metadata)  # validated by Record
 
 
+def check_rate(where: str, fs: float, minimum: float = MIN_RATE_HZ, of: str = "") -> None:
+    """A one-line RecordError naming ``where``'s time_s when the rate fs [Hz] is below ``minimum`` (``of``: what
+    the minimum is for, e.g. " of the load-driven mode")."""
+    if fs < minimum * (1 - 1e-9):
+        raise RecordError(f"{where}: time_s", f"sampling rate {fs:.0f} Hz is below the {minimum:.0f} Hz minimum{of}")
+
+
 def _validate(t, arrays: dict, where: str) -> None:
     """The rules of a record (docs/records.md): finite values, increasing and uniform time, a rate of at
     least MIN_RATE_HZ, a span of at least MIN_DURATION_S; one-line RecordErrors naming the column."""
@@ -242,8 +249,7 @@ def _validate(t, arrays: dict, where: str) -> None:
         if abs(t[0]) > 1e6 * dt:  # e.g. epoch time stamps: float64 keeps too few digits of the interval
             hint = f"; times of {t[0]:.6g} s keep too few digits for a {dt:.3g} s interval, give them from the record's start"
         raise RecordError(f"{where}: time_s", f"must be uniformly sampled (interval varies by {jitter:.2%}, allowed {UNIFORM_TOL:.2%}{hint})")
-    if 1.0 / dt < MIN_RATE_HZ * (1 - 1e-9):
-        raise RecordError(f"{where}: time_s", f"sampling rate {1 / dt:.0f} Hz is below the {MIN_RATE_HZ:.0f} Hz minimum")
+    check_rate(where, 1.0 / dt)
     if t[-1] - t[0] < MIN_DURATION_S:
         raise RecordError(where, f"is too short to hold an impact: {(t[-1] - t[0]) * 1e3:.1f} ms, needs >= {MIN_DURATION_S * 1e3:.0f} ms")
 

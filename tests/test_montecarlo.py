@@ -355,18 +355,21 @@ from lfwd_jax.montecarlo import run_chunks, study
 montecarlo.QUICK_SAMPLES = 0  # a small study would run on one device (montecarlo._devices)
 assert len(montecarlo._devices(quick=False)) == 4, jax.devices()
 scen = lf.load(sys.argv[1])
-rows, _ = run_chunks(study(scen, samples=37, chunk_size=10))
-(key,) = [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]
-assert key[2] == 4, key  # the chunk program ran on four devices
-np.save(sys.argv[2], rows)
+
+
+def table(st):
+    montecarlo._PROGRAMS.clear()
+    rows, _ = run_chunks(st)
+    (key,) = [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]
+    assert key[2] == 4, key  # the chunk program ran on four devices
+    return rows
+
+
+np.save(sys.argv[2], table(study(scen, samples=37, chunk_size=10)))
 # the accelerator path (GPUs): the whole chunk in one jit over the sharded samples, the dense event path
 montecarlo._on_cpu = lambda: False
-montecarlo._PROGRAMS.clear()
 st = study(scen, samples=37, chunk_size=10)
-rows, _ = run_chunks(st)
-(key,) = [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]
-assert key[2] == 4, key
-np.savez(sys.argv[3], rows=rows, e=montecarlo.elasticities(st, samples=5)["E_dyn_l"])
+np.savez(sys.argv[3], rows=table(st), e=montecarlo.elasticities(st, samples=5)["E_dyn_l"])
 """
 
 
