@@ -23,8 +23,13 @@ docs/driven.md) and keeps reversals at most one per step (they are half a soil p
 apart). The default h <= 2e-5 s (``MAX_STEP``) is within the range where the drop solver's reversals are
 accurate to ~1e-9 of s_max (docs/accuracy.md); docs/driven.md shows the error against the substeps.
 
+At the impact the recorded force jumps inside a sample interval. Given the impact time (``onset``), the
+plate rests until then and the partial interval up to the next sample is propagated exactly with the force
+just after the jump extrapolated from the following samples (:func:`onset_state`); the load-driven fit fits
+that onset as the drop fit fits its impact time.
+
 Everything is traceable: :func:`run_driven` works under ``jit``, ``vmap`` and ``jacfwd``/``grad`` with respect
-to the device and soil leaves and the force samples.
+to the device and soil leaves, the force samples and the onset.
 """
 from __future__ import annotations
 
@@ -107,15 +112,46 @@ def _observe(s: System, carry, F, keep):
     return tuple(obs[k] for k in keep)
 
 
+def onset_state(system: System, force, fs: float, onset, squarings: int = SQUARINGS):
+    """The state at the first force sample after an impact at ``onset`` [s after the first sample], and
+    that sample's index k0 (traced int): the plate at rest until the onset, then driven by the force.
+
+    At the impact the buffer force jumps (by k z0pre + c v, eq 17 and A11.1), at an instant inside the
+    sample interval ((k0 - 1) T, k0 T]; interpolating across it, as :func:`run_driven` does between samples,
+    spreads the jump over the whole interval. Here the force is 0 before the onset and linear on
+    (onset, k0 T], from the value F_on of the line through samples k0 and k0 + 1 extrapolated back to the
+    onset (the force just after the jump, to second order in T; at least 0) to the sample F_k0. Over that
+    partial interval tau = k0 T - onset in (0, T] the plate moves from rest on the loading branch, with the
+    exact propagator exp(A tau) (no reversal: the first comes at the peak settlement, milliseconds later).
+    Differentiable in ``onset`` (through tau and F_on) and the model's leaves.
+    """
+    T = 1.0 / float(fs)
+    force = jnp.asarray(force, jnp.float64)
+    n = force.shape[0]
+    t = jnp.asarray(onset, jnp.float64)
+    k0 = jnp.clip(jnp.floor(jax.lax.stop_gradient(t) / T) + 1.0, 1.0, n - 2.0)
+    tau = k0 * T - t
+    F1, F2 = force[k0.astype(jnp.int32)], force[k0.astype(jnp.int32) + 1]
+    F_on = jnp.maximum(F1 - (F2 - F1) * (tau / T), 0.0)
+    zero = 0.0 * system.M
+    rest = jnp.stack([zero, zero, zero, zero, zero, 1.0 + zero, zero, F_on, (F1 - F_on) / tau])
+    y = expm_fixed(driven_mode_matrix(system, 0.0), tau, squarings)[:N_STATE] @ rest
+    return (y[0], y[1], y[2], y[3], y[4], 1.0 + zero, zero), k0.astype(jnp.int32)
+
+
 @partial(jax.jit, static_argnames=("fs", "substeps", "keep"))
-def run_driven(device: Device, soil, force, fs: float, substeps: int, keep: tuple = DRIVEN_KEEP):
+def run_driven(device: Device, soil, force, fs: float, substeps: int, keep: tuple = DRIVEN_KEEP, onset=None):
     """Pure load-driven simulation: a dict of (n,) arrays for ``keep`` (see ``DRIVEN_SERIES``), sampled at
     t_k = k / fs, k = 0..n-1, for the force samples ``force`` [N] (shape (n,), positive pushing the plate
     down, piecewise linear between samples). The plate starts at rest on the loading branch.
 
+    ``onset`` [s after the first sample], if given, is the impact: the plate stays at rest until then, the
+    force samples before it are not used, and the jump of the force inside its sample interval is
+    resolved (:func:`onset_state`). It must lie in [0, (n - 2) / fs).
+
     ``fs`` [Hz] and ``substeps`` (steps per force interval) are static. No validation: use
     :func:`simulate_driven` for checked input. Works under ``jit``, ``vmap`` and ``jacfwd``/``grad`` with
-    respect to the device and soil leaves and the force.
+    respect to the device and soil leaves, the force and the onset.
     """
     keep = tuple(keep)
     s = assemble(device, soil.coefficients(device.plate_radius))
@@ -124,20 +160,26 @@ def run_driven(device: Device, soil, force, fs: float, substeps: int, keep: tupl
     force = jnp.asarray(force, jnp.float64)
     F_k, S_k = force[:-1], (force[1:] - force[:-1]) * float(fs)
     zero = 0.0 * s.M
-    carry0 = ((zero, zero, zero, zero, zero, 1.0 + zero, zero), zero, zero)
+    rest = ((zero, zero, zero, zero, zero, 1.0 + zero, zero), zero, zero)
     steps = jnp.arange(int(substeps), dtype=jnp.float64)
+    if onset is not None:  # the onset's interval is up to substeps steps long: as many more squarings cover it
+        y0, k0 = onset_state(s, force, fs, onset, SQUARINGS + math.ceil(math.log2(int(substeps))))
 
     def interval(carry, xs):
-        F, S = xs
+        k, F, S = xs
 
         def step(c, j):
             return _substep(s, split, h, c, j, F, S), None
 
-        out = _observe(s, carry, F, keep)  # emit the incoming carry (see solver._run_drop)
+        out = _observe(s, carry, F if onset is None else jnp.where(k < k0, 0.0, F), keep)  # the incoming carry (see solver._run_drop)
         carry, _ = jax.lax.scan(step, carry, steps)
+        if onset is not None:  # at rest until the onset's interval, which ends in the onset's state
+            carry = jax.tree_util.tree_map(lambda r, a, b: jnp.where(k + 1 < k0, r, jnp.where(k + 1 == k0, a, b)),
+                                           rest, (y0, zero, zero), carry)
         return carry, out
 
-    last, rec = jax.lax.scan(interval, carry0, (F_k, S_k))
+    index = jnp.arange(force.shape[0] - 1)
+    last, rec = jax.lax.scan(interval, rest, (index, F_k, S_k))
     final = _observe(s, last, force[-1], keep)
     return {k: jnp.concatenate([a, jnp.asarray(b)[None]]) for k, a, b in zip(keep, rec, final)}
 
@@ -205,8 +247,18 @@ def _check_step(system: System, h: float, fs: float, samples_per_period: float =
         raise ParameterError("soil.K_p", f"the near-field node is too stiff for the step {h:g} s (rate {rate:.3g} 1/s)")
 
 
+def check_onset(onset, n: int, fs: float) -> float | None:
+    """``onset`` [s] as a float (or None), else ParameterError ``driven.onset``: in [0, (n - 2) / fs)."""
+    if onset is None:
+        return None
+    end = (n - 2) / fs
+    if isinstance(onset, bool) or not isinstance(onset, (int, float, np.integer, np.floating)) or not 0 <= onset < end:
+        raise ParameterError("driven.onset", f"must be a time in [0, {end:.6g}) s (before the last two force samples), got {onset!r}")
+    return float(onset)
+
+
 def simulate_driven(soil, force, fs: float, device: Device | None = None, substeps: int | None = None,
-                    keep: tuple = DRIVEN_KEEP) -> dict:
+                    keep: tuple = DRIVEN_KEEP, onset: float | None = None) -> dict:
     """Load-driven simulation: the measured force ``force`` [N] (1-D, sampled at ``fs`` [Hz], positive
     pushing the plate down) drives the plate on ``soil``; returns a dict of numpy arrays for ``keep`` (see
     ``DRIVEN_SERIES``) plus ``t`` [s], all sampled at t_k = k / fs (same length as ``force``).
@@ -219,12 +271,15 @@ def simulate_driven(soil, force, fs: float, device: Device | None = None, subste
     True
 
     ``substeps`` per force interval defaults to the smallest with step <= 2e-5 s. ``device`` supplies the
-    plate and guide-rod masses and the plate radius (the buffer and drop weight are not used). Raises
-    ParameterError naming the field for invalid input (see :func:`check_driven_inputs`).
+    plate and guide-rod masses and the plate radius (the buffer and drop weight are not used). ``onset``
+    [s after the first sample]: the impact, if known (the plate rests until then and the force's jump there
+    is resolved inside its sample interval, :func:`onset_state`). Raises ParameterError naming the field for
+    invalid input (see :func:`check_driven_inputs`, ``driven.onset``).
     """
     device = Device() if device is None else device
     arr, fs, substeps, keep = check_driven_inputs(soil, force, fs, device, substeps, keep)
-    out = run_driven(device, soil, jnp.asarray(arr), fs, substeps, keep)
+    onset = check_onset(onset, arr.size, fs)
+    out = run_driven(device, soil, jnp.asarray(arr), fs, substeps, keep, onset)
     res = {k: np.asarray(v) for k, v in out.items()}
     res["t"] = np.arange(arr.size) / fs
     return res

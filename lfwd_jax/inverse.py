@@ -226,7 +226,7 @@ class Spec:
     refine: int
     first_order: object = None
     first_order_steps: int = 0
-    driven: bool = False  # load-driven mode: the record's buffer force drives the plate (no impact time)
+    driven: bool = False  # load-driven mode: the record's buffer force drives the plate from the fitted impact
     substeps: int = 1  # steps per sample in the load-driven mode
 
     @property
@@ -235,8 +235,8 @@ class Spec:
 
     @property
     def n_time(self) -> int:
-        """Number of fitted impact times (0 in the load-driven mode)."""
-        return 0 if self.driven else self.drops
+        """Number of fitted impact times: one per drop (in the load-driven mode the onset of the force)."""
+        return self.drops
 
     @property
     def n_free(self) -> int:
@@ -270,8 +270,10 @@ class Spec:
 
     def time_shifts(self) -> np.ndarray:
         """Whole sampling intervals by which the design shifts the impact times from the first guess
-        (:data:`DESIGN_SHIFT_S`, one interval more on the later side; none in the load-driven mode)."""
-        if not self.n_time:
+        (:data:`DESIGN_SHIFT_S`, one interval more on the later side). None in the load-driven mode: there
+        the force record fixes the time axis, so a shifted onset is not a shifted prediction, and its first
+        guess comes from the force itself."""
+        if self.driven:
             return np.zeros(1, int)
         early, late = DESIGN_SHIFT_S
         return np.arange(-math.ceil(early / self.T - 1e-9), math.ceil(late / self.T - 1e-9) + 2)
@@ -329,19 +331,19 @@ def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan, force=None):
     """Simulated channel ``SIM_SERIES[chan]`` at the record's samples, (drops, n), without offset, and the
     samples' square-root weights (drops, n) (:func:`_stop_weight`).
 
-    In the load-driven mode ``force`` (drops, n) drives the plate (:func:`lfwd_jax.driven.run_driven`) and
-    ``t_imp`` is not used (all weights 1).
+    In the load-driven mode ``force`` (drops, n) drives the plate from the onset ``t_imp``
+    (:func:`lfwd_jax.driven.run_driven`; all weights 1).
     """
     soil, device = _models(spec, theta, soil, device)
     if spec.driven:
         from .driven import run_driven
 
-        def driven_one(F):
-            out = run_driven(device, soil, F, 1.0 / spec.T, spec.substeps, ("ap", "vp", "zp"))
+        def driven_one(F, t):
+            out = run_driven(device, soil, F, 1.0 / spec.T, spec.substeps, ("ap", "vp", "zp"), onset=t)
             pred = jnp.stack([out["ap"], out["vp"], out["zp"], 0.0 * out["zp"]])[chan]
             return _band(spec, pred)
 
-        pred = jax.vmap(driven_one)(force)
+        pred = jax.vmap(driven_one)(force, t_imp)
         return pred, jnp.ones_like(pred)
     system = assemble(device, soil.coefficients(device.plate_radius))
     opts = spec.options()
@@ -1257,13 +1259,21 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     data = np.zeros((D, n))
     mask = np.zeros((D, n), bool)
     force = np.zeros((D, n))
-    t_imp0, t_start = [], []
+    t_imp0, t_start, t_box = [], [], []
     for d, (_, a, b, k1) in enumerate(segs):
         data[d, : b - a] = x[a:b]
         mask[d, : b - a] = True
         if driven:
             force[d, : b - a] = rec.channel(DRIVING_CHANNEL)[a:b]
-        if CHANNELS[channel] == "zp":  # a displacement rises like (t - t_imp)^2: extrapolate from two crossings
+            # the onset lies in the interval before the force's first sample beyond 1 % of its peak (the jump at
+            # the impact, c v for the standard device, is about 5 %) and 6 noise sd; the fit keeps it there:
+            # earlier the force record shows no load, and in an earlier interval whose end sample is ~0 the
+            # model does not depend on the onset at all (a flat cost, on which a chain stopped one interval
+            # early at 10 kHz with K_p 7 % off)
+            kf = max(_onset(force[d, : b - a], fs, level=0.01)[1], 1)
+            t_imp0.append((kf - 0.5) * T)
+            t_box.append(((kf - 1 + EDGE) * T, (kf - EDGE) * T))
+        elif CHANNELS[channel] == "zp":  # a displacement rises like (t - t_imp)^2: extrapolate from two crossings
             t_imp0.append(max(_quadratic_onset(x[a:b], fs), 0.0))
         else:
             # the 10 % crossing lies a few tenths of a ms after the impact (at once where the acceleration jumps
@@ -1281,8 +1291,9 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     design = _design(params, theta0, starts)
     Dt = spec.n_time
     L = D * (1 + spec.n_free)  # offsets and the filter's start states: unbounded
-    lo = np.concatenate([[p.encode(p.low) for p in params], np.zeros(Dt), np.full(L, -np.inf)])
-    hi = np.concatenate([[p.encode(p.high) for p in params], np.full(Dt, (n - 20) * T), np.full(L, np.inf)])
+    t_lo, t_hi = np.array(t_box).T if driven else (np.zeros(Dt), np.full(Dt, (n - 20) * T))
+    lo = np.concatenate([[p.encode(p.low) for p in params], t_lo, np.full(L, -np.inf)])
+    hi = np.concatenate([[p.encode(p.high) for p in params], t_hi, np.full(L, np.inf)])
     return Prepared(rec, channel, spec, data, mask, design, np.asarray(t_imp0), t_start, lo, hi, soil, device, band,
                     (float(ftol), float(xtol), float(gtol), float(max_iter)), force)
 
@@ -1338,7 +1349,7 @@ def _run_batch(items: list) -> list:
         out = (_programs.cached("fit_batch", batch, key, args) or batch)(*args)
         out = jax.tree.map(np.asarray, out)
         outs = [jax.tree.map(lambda x: x[i], out) for i in range(len(items))]
-    return [_report(p.record, p.channel, p.spec, o, p.data, p.mask, p.soil, p.device, p.t_start, p.band, p.t_imp0, p.force)
+    return [_report(p.record, p.channel, p.spec, o, p.data, p.mask, p.soil, p.device, p.t_start, p.band, p.force)
             for p, o in zip(items, outs)]
 
 
@@ -1371,7 +1382,8 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
     xtol, gtol: stopping criteria; bounds: {name: (low, high)}; first_order: an optax optimiser run for
     first_order_steps before Levenberg-Marquardt (pass the same object to every call: a new one compiles
     again). driven: load-driven mode - the record's buffer_force_N column drives the plate
-    (:func:`lfwd_jax.driven.run_driven`) and a motion channel is fitted; there is no impact time to fit.
+    (:func:`lfwd_jax.driven.run_driven`) from the fitted onset of the force (the impact time) and a motion
+    channel is fitted.
 
     Returns a :class:`FitResult`; raises RecordError/ParameterError (one line) for bad input.
 
@@ -1570,7 +1582,7 @@ def correlated_information(J, drops: int, rho):
     return 0.5 * (B + B.T)
 
 
-def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band, t_imp0=(), force=None) -> FitResult:
+def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band, force=None) -> FitResult:
     P, D = spec.n_theta, spec.drops
     code = int(out["code"])
     converged = code in _CONVERGED_CODES
@@ -1622,12 +1634,8 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         std[p.name] = float(abs(deriv) * sd[i])
     corr = {a: {b: float(corr_u[i, j]) for j, b in enumerate(names)} for i, a in enumerate(names)}
     Dt = spec.n_time
-    if Dt:
-        t_imp = [float(t_start[d] + u[P + d]) for d in range(D)]
-        t_ci = [(t_imp[d] - Z95 * sd[P + d], t_imp[d] + Z95 * sd[P + d]) for d in range(D)]
-    else:  # load-driven: the force record fixes the timing; report the onset of the force
-        t_imp = [float(t_start[d] + tt) for d, tt in enumerate(t_imp0)]
-        t_ci = [(t, t) for t in t_imp]
+    t_imp = [float(t_start[d] + u[P + d]) for d in range(D)]
+    t_ci = [(t_imp[d] - Z95 * sd[P + d], t_imp[d] + Z95 * sd[P + d]) for d in range(D)]
     offset = [float(u[P + Dt + d]) for d in range(D)]
     offset_std = [float(sd[P + Dt + d]) for d in range(D)]
     mean = np.sum(data * mask) / m

@@ -99,6 +99,56 @@ def test_driven_by_the_buffer_force_reproduces_the_drop(drop_record):
         assert errs[2][k] < errs[10][k] / 5, errs
 
 
+def _recorded(full, stride, shift):
+    """The drop's series as a record sampled every ``stride`` steps, the impact ``shift`` steps after its
+    first sample (zero before the impact)."""
+    idx = np.arange(7000 // stride) * stride - shift
+    return {k: np.where(idx >= 0, v[np.clip(idx, 0, None)], 0.0) for k, v in full.items()}, idx
+
+
+def test_onset_resolves_the_impact_inside_a_sample_interval(drop_record):
+    """With the impact time given, the buffer force's jump there (c v) is no longer spread over the sample
+    interval it falls in: before the uplift, the error against the drop no longer depends on where in its
+    interval the impact falls, and what is left is the piecewise-linear force's own, second order in the
+    sampling interval (2 against 5 kHz: 6.25x). Without the onset an impact just after a sample costs tens
+    of times more (16x at 2 kHz, 42x at 5 kHz). Force samples before the onset are not used; the onset is differentiable."""
+    soil, opts, full = drop_record
+    dt = opts.dt
+    t_up = np.flatnonzero(full["Fb"] > 0)[-1] * dt
+    err = {}
+    for stride in (40, 100):  # 5 and 2 kHz
+        fs = 1.0 / (dt * stride)
+        for j in (1, stride // 2, stride - 1):  # the impact just after a sample, midway, just before one
+            rec, idx = _recorded(full, stride, 5 * stride + j)
+            before = (idx >= 0) & (idx * dt < t_up - 1e-3)
+            for onset in (None, (5 * stride + j) * dt):
+                out = driven(soil, rec["Fb"], fs, keep=("zp", "ap")) if onset is None else \
+                    lf.simulate_driven(soil, rec["Fb"], fs, DEVICE, keep=("zp", "ap"), onset=onset)
+                err[stride, j, onset is None] = max(np.max(np.abs(out[k] - rec[k])[before]) / np.max(np.abs(full[k]))
+                                                    for k in ("zp", "ap"))
+    for stride in (40, 100):
+        with_onset = [err[stride, j, False] for j in (1, stride // 2, stride - 1)]
+        assert max(with_onset) < 1.05 * min(with_onset), with_onset
+        assert err[stride, 1, True] > 10 * err[stride, 1, False], err
+    assert 4.5 < err[100, 50, False] / err[40, 20, False] < 8.0, err
+    assert err[40, 20, False] < 2e-3, err
+    # samples before the onset are not used
+    rec, _ = _recorded(full, 40, 213)
+    noisy = rec["Fb"] + np.where(np.arange(rec["Fb"].size) < 5, 300.0, 0.0)
+    a = lf.simulate_driven(soil, rec["Fb"], 5e3, DEVICE, keep=("ap",), onset=213 * dt)["ap"]
+    b = lf.simulate_driven(soil, noisy, 5e3, DEVICE, keep=("ap",), onset=213 * dt)["ap"]
+    np.testing.assert_array_equal(a, b)
+    assert np.all(a[:6] == 0.0) and a[6] != 0.0
+    # d/d onset against central differences
+    F = jnp.asarray(rec["Fb"])
+    f = lambda t: run_driven(DEVICE, soil, F, 5e3, 10, ("zp", "ap"), onset=t)["ap"]  # noqa: E731
+    t0, h = 213 * dt, 1e-7
+    fd = (np.asarray(f(t0 + h)) - np.asarray(f(t0 - h))) / (2 * h)
+    assert np.max(np.abs(np.asarray(jax.jacfwd(f)(t0)) - fd)) < 1e-5 * np.max(np.abs(fd))
+    with pytest.raises(lf.ParameterError, match="driven.onset"):
+        lf.simulate_driven(soil, rec["Fb"], 5e3, DEVICE, onset=rec["Fb"].size / 5e3)
+
+
 @pytest.mark.parametrize("name,tol", [("nearfield", 1e-9), ("sawtooth", 1e-5), ("sawtooth+nearfield", 1e-5)])
 def test_static_limit(name, tol):
     """A slowly ramped, then constant force gives zp = F / K_l (in series with K_p with the near field).

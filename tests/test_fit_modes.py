@@ -267,23 +267,37 @@ def test_residual_noise_model_against_known_processes():
 
 
 def test_load_driven_mode_recovers_the_soil():
-    """A load-cell record (buffer force and plate acceleration from the reference solver) drives the plate."""
-    truth = SOILS["medium"]
-    rec = reference_record(truth, fs=10_000, impact_time=_impact(6), seed=13, noise=0.0, offset=0.0,
-                           channels=("buffer_force_N", "plate_acceleration_m_s2"), name="load_cell")
-    a = rec.channels["plate_acceleration_m_s2"]
-    noisy = a + 0.2 + 0.01 * np.max(np.abs(a)) * np.random.default_rng(3).standard_normal(len(a))
-    rec = lf.Record(rec.time, {"buffer_force_N": rec.channels["buffer_force_N"], "plate_acceleration_m_s2": noisy},
-                    name="load_cell")
-    res = lf.fit(rec, soil=START, driven=True)
-    assert res.converged, res.message
-    for k, tol in TOL.items():
-        assert abs(res.parameters[k] / getattr(truth, k) - 1) < tol, k
+    """Load-cell records (buffer force and plate acceleration from the reference solver, 0.1 % noise on both,
+    an acceleration offset) at 5 kHz drive the plate: the soils and the impact times come back within their
+    intervals. The impact falls inside a sample interval, where the buffer force jumps by c v: the fitted
+    onset resolves that (driven.onset_state); interpolating the force across it instead moved K_p by 4-5 sd
+    on these records (2.7-10 %)."""
+    recs, truths, imps = [], [], []
+    for seed, name in enumerate(("soft", "medium", "stiff")):
+        truth, imp = SOILS[name], 2.0e-3 + 0.37e-3 * seed + 1e-5 * seed
+        ref = reference_record(truth, fs=5_000, impact_time=imp, seed=seed, noise=0.0, offset=0.0,
+                               channels=("buffer_force_N", "plate_acceleration_m_s2"), name="load_cell")
+        a, F = ref.channels["plate_acceleration_m_s2"], ref.channels["buffer_force_N"]
+        rng = np.random.default_rng(seed)
+        noisy = {"buffer_force_N": F + 1e-3 * np.max(F) * rng.standard_normal(len(F)),
+                 "plate_acceleration_m_s2": a + 0.2 + 1e-3 * np.max(np.abs(a)) * rng.standard_normal(len(a))}
+        recs.append(lf.Record(ref.time, noisy, name=f"load_cell_{name}"))
+        truths.append(truth)
+        imps.append(imp)
+    batch = lf.fit_many(recs, soil=START, driven=True, progress=False)
+    for res, truth, imp in zip(batch.results, truths, imps):
+        assert res.converged, res.message
+        for k in TOL:
+            assert abs(res.parameters[k] - getattr(truth, k)) < 3 * res.std[k], (k, res.parameters, res.std)
+            assert abs(res.parameters[k] / getattr(truth, k) - 1) < 0.02, (k, res.parameters)
+        lo, hi = res.impact_time_ci95[0]
+        assert lo < imp < hi and hi - lo < 1e-4, (imp, lo, hi)
+    rec = recs[1]
     with pytest.raises(lf.ParameterError, match="--channel"):
         lf.fit(rec, soil=START, driven=True, channel="buffer_force_N")
     # the force is taken piecewise linear between samples: below 2 kHz the mode refuses the record (a drop
     # fit of the same record takes it: records.MIN_RATE_HZ is 1 kHz)
-    slow = reference_record(truth, fs=1_500, impact_time=_impact(6), seed=13, channels=("buffer_force_N", "plate_acceleration_m_s2"))
+    slow = reference_record(SOILS["medium"], fs=1_500, impact_time=_impact(6), seed=13, channels=("buffer_force_N", "plate_acceleration_m_s2"))
     with pytest.raises(lf.RecordError, match=r"time_s: sampling rate 1500 Hz is below the 2000 Hz minimum of the load-driven mode"):
         lf.fit(slow, soil=START, driven=True)
 
