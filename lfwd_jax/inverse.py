@@ -870,6 +870,28 @@ def _onset(x, fs: float, level: float = 0.1, noise_sd: float = 6.0):
     return base, int(np.flatnonzero(dev >= threshold)[0]), k_peak
 
 
+def _force_onset(F, fs: float, level: float = 0.01, noise_sd: float = 6.0, back_sd: float = 3.0) -> int:
+    """Index (>= 1) of the first loaded sample of a load-cell force segment (the impact lies in the interval
+    before it).
+
+    The first sample beyond ``level`` x the peak and ``noise_sd`` x the noise sd of the pre-trigger (the
+    median absolute deviation from the median of the samples up to 1 ms before the first crossing of 10 % of
+    the peak); then back over the samples before it that are still beyond ``back_sd`` sd, so that with a
+    noisy force (1 % of its peak: 6 sd are 6 %) the first sample after the impact, which holds the jump c v
+    (about 5 % of the peak for the standard device), is not skipped."""
+    F = np.asarray(F, float)
+    k10 = int(np.flatnonzero(F - np.median(F[:3]) >= 0.1 * np.ptp(F))[0]) if np.ptp(F) > 0 else len(F)
+    head = F[: max(3, k10 - int(0.001 * fs))]
+    base = np.median(head)
+    dev = F - base
+    sd = 1.4826 * np.median(np.abs(head - base))
+    above = np.flatnonzero(dev >= max(level * np.max(dev), noise_sd * sd))
+    k = int(above[0]) if above.size else 1
+    while k > 1 and dev[k - 1] > back_sd * sd:
+        k -= 1
+    return max(k, 1)
+
+
 def _quadratic_onset(x, fs: float, low: float = 0.1, high: float = 0.4) -> float:
     """Estimated impact time [s from the segment's first sample] of a displacement record: near the impact
     the settlement grows like (t - t_imp)^2, so sqrt(deviation) is linear in t; the line through the
@@ -1265,12 +1287,11 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
         mask[d, : b - a] = True
         if driven:
             force[d, : b - a] = rec.channel(DRIVING_CHANNEL)[a:b]
-            # the onset lies in the interval before the force's first sample beyond 1 % of its peak (the jump at
-            # the impact, c v for the standard device, is about 5 %) and 6 noise sd; the fit keeps it there:
+            # the onset lies in the interval before the force's first loaded sample; the fit keeps it there:
             # earlier the force record shows no load, and in an earlier interval whose end sample is ~0 the
             # model does not depend on the onset at all (a flat cost, on which a chain stopped one interval
             # early at 10 kHz with K_p 7 % off)
-            kf = max(_onset(force[d, : b - a], fs, level=0.01)[1], 1)
+            kf = _force_onset(force[d, : b - a], fs)
             t_imp0.append((kf - 0.5) * T)
             t_box.append(((kf - 1 + EDGE) * T, (kf - EDGE) * T))
         elif CHANNELS[channel] == "zp":  # a displacement rises like (t - t_imp)^2: extrapolate from two crossings

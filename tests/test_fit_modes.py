@@ -302,6 +302,24 @@ def test_load_driven_mode_recovers_the_soil():
         lf.fit(slow, soil=START, driven=True)
 
 
+def test_force_onset_finds_the_first_loaded_sample():
+    """The load-driven fit's first guess and interval of each onset: the first sample after the impact, in
+    a pre-triggered force with 0.5 or 1 % noise, the jump c v being 5 % of the peak (at 1 % noise 6 sd are
+    above it: the step back finds it) or 0 (a pure spring buffer: the force starts from 0 with a slope)."""
+    fs, k_imp = 5_000.0, 40
+    t = (np.arange(400) - k_imp + 0.3) / fs
+    for jump in (0.05, 0.0):
+        pulse = np.where(t > 0, jump + (1 - jump) * np.sin(np.pi * np.clip(t, 0, 0.016) / 0.016), 0.0)
+        for noise in (0.005, 0.01):
+            for seed in range(20):
+                F = 7000.0 * (pulse + noise * np.random.default_rng(seed).standard_normal(t.size))
+                k = inverse._force_onset(F, fs)
+                # without a jump the first samples after the impact are inside the noise (82 N at 1 %
+                # noise, 70 N sd): found up to two late there, where they carry 1-4 % of the peak
+                late = 0 if jump else round(noise / 0.005)
+                assert k_imp <= k <= k_imp + late, (jump, noise, seed, k)
+
+
 def _through_the_filter(truth, impact, offset_frac, seed, duration=0.07, fs=5_000.0):
     """A reference record that went through the device's 8-100 Hz chain (scipy's sections) from its first
     sample, with a sensor offset (a fraction of the peak) added before the filter and 1 % noise after it."""
