@@ -880,8 +880,8 @@ def _force_onset(F, fs: float, level: float = 0.01, noise_sd: float = 6.0, back_
     noisy force (1 % of its peak: 6 sd are 6 %) the first sample after the impact, which holds the jump c v
     (about 5 % of the peak for the standard device), is not skipped."""
     F = np.asarray(F, float)
-    k10 = int(np.flatnonzero(F - np.median(F[:3]) >= 0.1 * np.ptp(F))[0]) if np.ptp(F) > 0 else len(F)
-    head = F[: max(3, k10 - int(0.001 * fs))]
+    rise = np.flatnonzero(F - np.median(F[:3]) >= 0.1 * np.ptp(F))
+    head = F[: max(3, (int(rise[0]) if rise.size and np.ptp(F) > 0 else len(F)) - int(0.001 * fs))]
     base = np.median(head)
     dev = F - base
     sd = 1.4826 * np.median(np.abs(head - base))
