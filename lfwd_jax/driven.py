@@ -131,12 +131,13 @@ def onset_state(system: System, force, fs: float, onset, squarings: int = SQUARI
     t = jnp.asarray(onset, jnp.float64)
     k0 = jnp.clip(jnp.floor(jax.lax.stop_gradient(t) / T) + 1.0, 1.0, n - 2.0)
     tau = k0 * T - t
-    F1, F2 = force[k0.astype(jnp.int32)], force[k0.astype(jnp.int32) + 1]
+    k0 = k0.astype(jnp.int32)
+    F1, F2 = force[k0], force[k0 + 1]
     F_on = jnp.maximum(F1 - (F2 - F1) * (tau / T), 0.0)
     zero = 0.0 * system.M
     rest = jnp.stack([zero, zero, zero, zero, zero, 1.0 + zero, zero, F_on, (F1 - F_on) / tau])
     y = expm_fixed(driven_mode_matrix(system, 0.0), tau, squarings)[:N_STATE] @ rest
-    return (y[0], y[1], y[2], y[3], y[4], 1.0 + zero, zero), k0.astype(jnp.int32)
+    return (y[0], y[1], y[2], y[3], y[4], 1.0 + zero, zero), k0
 
 
 @partial(jax.jit, static_argnames=("fs", "substeps", "keep"))

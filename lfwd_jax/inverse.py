@@ -459,6 +459,8 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     Velocity and displacement records have no such jump (v has a kink at the impact, z not even that): their
     impact times are never confined, and not tried across edges. Confined, a chain started 3 samples early
     on a 2 kHz velocity record stopped in a wrong interval with the moduli 5-7 std off (docs/fit.md).
+    The load-driven mode's onsets are not tried across edges either: each is bounded to the one interval its
+    force record allows (:func:`prepare`).
     """
     m_valid = jnp.sum(obs["mask"])
     scale = spec.scale()
@@ -468,6 +470,9 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     # velocity and displacement have no jump at the impact (the acceleration's jump makes a kink in v and
     # nothing in z): their cost is continuous in the impact times, which stay free (no intervals, no trials)
     continuous = jnp.isin(obs["chan"], jnp.asarray([SIM_SERIES.index("vp"), SIM_SERIES.index("zp")]))
+    # the load-driven mode's onsets are bounded to their one possible interval (prepare): a trial across an
+    # edge would be clipped back into it
+    no_trials = continuous | spec.driven
     first_order = spec.first_order is not None and spec.first_order_steps > 0
     if first_order:
         import optax
@@ -599,7 +604,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         frac = u_base[t_sl] / T - jnp.floor(u_base[t_sl] / T)
         nearer_side = jnp.where(frac > 0.5, 1.0, -1.0)
         candidate = ((jnp.minimum(frac, 1.0 - frac) < TRIAL_ZONE) & (nearer_side != new["rejected_side"])
-                     & (jnp.arange(Dt) >= cursor) & ~continuous)
+                     & (jnp.arange(Dt) >= cursor) & ~no_trials)
         cursor = jnp.where(walk, d, jnp.where(jnp.any(candidate), jnp.argmax(candidate), Dt))
         next_d = jnp.minimum(cursor, Dt - 1)
         direction = jnp.where(walk, st["direction"], nearer_side[next_d])

@@ -44,8 +44,8 @@ CHANNELS = {
 MIN_RATE_HZ = 1000.0
 
 #: Lowest sampling rate of a load-driven fit's record [Hz]: its measured force is taken piecewise linear
-#: between samples, also across its jump at the impact, and that error grows with the interval
-#: (docs/driven.md).
+#: between samples (over the pulse's curvature and across the kink at the uplift; the jump at the impact is
+#: resolved by the fitted onset), and that error grows with the interval (docs/driven.md).
 DRIVEN_MIN_RATE_HZ = 2000.0
 
 #: Shortest record accepted [s]: the contact pulse alone lasts ~15-20 ms.
