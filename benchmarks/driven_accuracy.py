@@ -4,7 +4,8 @@
    errors of zp and vp (max over the samples / max of the reference) against the independent solve_ivp
    reference (tests/reference_driven.py), for several substeps per sample; wall time of both.
 2. The full drop simulation (lf.run, dt = 2 us, weight caught after the rebound) driven by its own buffer
-   force sampled at 10 - 250 kHz: errors of zp, vp and ap against the drop's plate motion.
+   force sampled at 2 - 250 kHz, the samples joined by lines and by the cubic: errors of zp, vp and ap
+   against the drop's plate motion.
 
 Run:  python benchmarks/driven_accuracy.py
 """
@@ -61,16 +62,20 @@ def drop_table():
     opts = lf.Options(dt=2e-6, duration=0.04, catch=True)
     series, _ = lf.run(DEVICE, soil, opts, keep=("zp", "vp", "ap", "Fb"))
     full = {k: np.asarray(v[0]) for k, v in series.items()}
-    print("## sawtooth+nearfield drop (lf.run, dt = 2 us) driven by its own buffer force\n")
-    print("| sampling [kHz] | substeps | zp err | vp err | ap err | where zp err is largest [ms] |")
+    print("## sawtooth+nearfield drop (lf.run, dt = 2 us) driven by its own buffer force, joined by lines / by "
+          "the cubic (interpolation='cubic')\n")
+    print("| sampling [kHz] | substeps | zp err | vp err | ap err | where ap err is largest [ms] |")
     print("|---|---|---|---|---|---|")
-    for stride in (50, 25, 10, 5, 2):
+    for stride in (250, 100, 50, 25, 10, 5, 2):
         fs = 1.0 / (opts.dt * stride)
-        out = lf.simulate_driven(soil, full["Fb"][::stride], fs, DEVICE, None, ("zp", "vp", "ap"))
-        e = {k: np.abs(out[k] - full[k][::stride]) / np.max(np.abs(full[k])) for k in ("zp", "vp", "ap")}
+        e = {}
+        for interp in lf.driven.INTERPOLATIONS:
+            out = lf.simulate_driven(soil, full["Fb"][::stride], fs, DEVICE, None, ("zp", "vp", "ap"), interpolation=interp)
+            e[interp] = {k: np.abs(out[k] - full[k][::stride]) / np.max(np.abs(full[k])) for k in ("zp", "vp", "ap")}
         sub = lf.driven.default_substeps(fs)
-        print(f"| {fs / 1e3:g} | {sub} | {e['zp'].max():.1e} | {e['vp'].max():.1e} | {e['ap'].max():.1e} "
-              f"| {np.argmax(e['zp']) / fs * 1e3:.2f} |")
+        cells = " | ".join(f"{e['linear'][k].max():.1e} / {e['cubic'][k].max():.1e}" for k in ("zp", "vp", "ap"))
+        where = " / ".join(f"{np.argmax(e[i]['ap']) / fs * 1e3:.2f}" for i in lf.driven.INTERPOLATIONS)
+        print(f"| {fs / 1e3:g} | {sub} | {cells} | {where} |")
     print()
 
 

@@ -327,23 +327,25 @@ def _stop_weight(t_sep, z0pre, n, k0, T):
     return jnp.where(ok & (j == j_stop.astype(jnp.int32)), w, 1.0)
 
 
-def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan, force=None):
+def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan, force=None, load=None):
     """Simulated channel ``SIM_SERIES[chan]`` at the record's samples, (drops, n), without offset, and the
     samples' square-root weights (drops, n) (:func:`_stop_weight`).
 
     In the load-driven mode ``force`` (drops, n) drives the plate from the onset ``t_imp``
-    (:func:`lfwd_jax.driven.run_driven`; all weights 1).
+    (:func:`lfwd_jax.driven.run_driven`, its cubic interpolation with the samples above ``load`` (drops,)
+    taken as loaded; all weights 1).
     """
     soil, device = _models(spec, theta, soil, device)
     if spec.driven:
         from .driven import run_driven
 
-        def driven_one(F, t):
-            out = run_driven(device, soil, F, 1.0 / spec.T, spec.substeps, ("ap", "vp", "zp"), onset=t)
+        def driven_one(F, t, level):
+            out = run_driven(device, soil, F, 1.0 / spec.T, spec.substeps, ("ap", "vp", "zp"), onset=t,
+                             interpolation="cubic", load_threshold=level)
             pred = jnp.stack([out["ap"], out["vp"], out["zp"], 0.0 * out["zp"]])[chan]
             return _band(spec, pred)
 
-        pred = jax.vmap(driven_one)(force, t_imp)
+        pred = jax.vmap(driven_one)(force, t_imp, load)
         return pred, jnp.ones_like(pred)
     system = assemble(device, soil.coefficients(device.plate_radius))
     opts = spec.options()
@@ -384,7 +386,7 @@ def _residual_parts(spec: Spec, u, obs, soil, device):
     The model is the simulated channel (through the filter, if modelled) plus the offset and, with a
     filter, the free response of its state at the segment's start (:meth:`Spec.free_basis`)."""
     theta, t_imp, _, _ = _split_u(spec, u)
-    pred, sw = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
+    pred, sw = _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"], obs["load"])
     return _residual_of(spec, u, pred, sw, obs)
 
 
@@ -722,7 +724,7 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
     basis = jnp.asarray(spec.linear_basis())  # the offset and the filter's start state
 
     def simulate(theta, t_imp):
-        return _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"])
+        return _predict_drops(spec, theta, t_imp, soil, device, obs["chan"], obs["force"], obs["load"])
 
     def drop_costs(pred, sw):
         """Cost per drop (D,) with the linear unknowns profiled out, and those unknowns (D, 1 + n_free)."""
@@ -875,26 +877,32 @@ def _onset(x, fs: float, level: float = 0.1, noise_sd: float = 6.0):
     return base, int(np.flatnonzero(dev >= threshold)[0]), k_peak
 
 
-def _force_onset(F, fs: float, level: float = 0.01, noise_sd: float = 6.0, back_sd: float = 3.0) -> int:
+def _force_onset(F, fs: float, level: float = 0.01, noise_sd: float = 6.0, back_sd: float = 3.0) -> tuple[int, float]:
     """Index (>= 1) of the first loaded sample of a load-cell force segment (the impact lies in the interval
-    before it).
+    before it), and the level [N] above which a sample counts as loaded: the pre-trigger's median plus
+    ``back_sd`` noise sd (what the force's cubic interpolation takes as loaded, :func:`lfwd_jax.driven.cubic_nodes`).
 
     The first sample beyond ``level`` x the peak and ``noise_sd`` x the noise sd of the pre-trigger (the
     median absolute deviation from the median of the samples up to 1 ms before the first crossing of 10 % of
-    the peak); then back over the samples before it that are still beyond ``back_sd`` sd, so that with a
+    the peak, and of those from 1 ms after the last); then back over the samples before it that are still beyond ``back_sd`` sd, so that with a
     noisy force (1 % of its peak: 6 sd are 6 %) the first sample after the impact, which holds the jump c v
     (about 5 % of the peak for the standard device), is not skipped."""
     F = np.asarray(F, float)
     rise = np.flatnonzero(F - np.median(F[:3]) >= 0.1 * np.ptp(F))
-    head = F[: max(3, (int(rise[0]) if rise.size and np.ptp(F) > 0 else len(F)) - int(0.001 * fs))]
+    rose = rise.size and np.ptp(F) > 0
+    head = F[: max(3, (int(rise[0]) if rose else len(F)) - int(0.001 * fs))]
+    # the noise from the pre-trigger and from the samples 1 ms after the last beyond 10 %: a short pre-trigger
+    # alone (5 samples at 2 kHz) gave sd a third of the noise's, and the step back then took noise samples
+    tail = F[int(rise[-1]) + int(0.001 * fs) + 1:] if rose else F[:0]
     base = np.median(head)
     dev = F - base
-    sd = 1.4826 * np.median(np.abs(head - base))
+    quiet = np.concatenate([head - base, tail - np.median(tail)]) if tail.size else head - base
+    sd = 1.4826 * np.median(np.abs(quiet))
     above = np.flatnonzero(dev >= max(level * np.max(dev), noise_sd * sd))
     k = int(above[0]) if above.size else 1
     while k > 1 and dev[k - 1] > back_sd * sd:
         k -= 1
-    return max(k, 1)
+    return max(k, 1), float(base + back_sd * sd)
 
 
 def _quadratic_onset(x, fs: float, low: float = 0.1, high: float = 0.4) -> float:
@@ -976,6 +984,7 @@ class FitResult(JsonOutput):
     chains: dict = None
     band: tuple | None = None
     force: np.ndarray = None  # the driving force (drops, n) of a load-driven fit, else None
+    load_threshold: np.ndarray = None  # (drops,) [N]: above it that force counts as loaded (driven.cubic_nodes)
     #: the residuals' noise model behind the intervals: AR order (0: independent), lag-1 autocorrelation, and
     #: the largest factor by which it widened a parameter's interval over the independent-noise one
     residual_noise: dict = None
@@ -1147,6 +1156,7 @@ class Prepared:
     band: tuple | None
     tol: tuple = (1e-6, 1e-5, 1e-6, 60)  # ftol, xtol, gtol, max_iter (traced: no recompilation)
     force: np.ndarray = None  # (drops, n) driving force of the load-driven mode (zeros otherwise)
+    load: np.ndarray = None  # (drops,) the level [N] above which that force counts as loaded (zeros otherwise)
 
 
 def _settings(starts, refine, max_iter, window, dt_max):
@@ -1286,6 +1296,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     data = np.zeros((D, n))
     mask = np.zeros((D, n), bool)
     force = np.zeros((D, n))
+    load = np.zeros(D)
     t_imp0, t_start, t_box = [], [], []
     for d, (_, a, b, k1) in enumerate(segs):
         data[d, : b - a] = x[a:b]
@@ -1296,7 +1307,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
             # earlier the force record shows no load, and in an earlier interval whose end sample is ~0 the
             # model does not depend on the onset at all (a flat cost, on which a chain stopped one interval
             # early at 10 kHz with K_p 7 % off)
-            kf = _force_onset(force[d, : b - a], fs)
+            kf, load[d] = _force_onset(force[d, : b - a], fs)
             t_imp0.append((kf - 0.5) * T)
             t_box.append(((kf - 1 + EDGE) * T, (kf - EDGE) * T))
         elif CHANNELS[channel] == "zp":  # a displacement rises like (t - t_imp)^2: extrapolate from two crossings
@@ -1321,7 +1332,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     lo = np.concatenate([[p.encode(p.low) for p in params], t_lo, np.full(L, -np.inf)])
     hi = np.concatenate([[p.encode(p.high) for p in params], t_hi, np.full(L, np.inf)])
     return Prepared(rec, channel, spec, data, mask, design, np.asarray(t_imp0), t_start, lo, hi, soil, device, band,
-                    (float(ftol), float(xtol), float(gtol), float(max_iter)), force)
+                    (float(ftol), float(xtol), float(gtol), float(max_iter)), force, load)
 
 
 #: The last optax optimiser object seen for each fit setting (the Spec without it): see _note_optimiser.
@@ -1375,7 +1386,7 @@ def _run_batch(items: list) -> list:
         out = (_programs.cached("fit_batch", batch, key, args) or batch)(*args)
         out = jax.tree.map(np.asarray, out)
         outs = [jax.tree.map(lambda x: x[i], out) for i in range(len(items))]
-    return [_report(p.record, p.channel, p.spec, o, p.data, p.mask, p.soil, p.device, p.t_start, p.band, p.force)
+    return [_report(p.record, p.channel, p.spec, o, p.data, p.mask, p.soil, p.device, p.t_start, p.band, p.force, p.load)
             for p, o in zip(items, outs)]
 
 
@@ -1387,7 +1398,7 @@ def _fit_batch(spec, obs, soil, device, design, t_imp0, lo, hi):
 def _obs(p: "Prepared") -> dict:
     """The traced part of a prepared fit: data, mask, channel index and stopping tolerances."""
     return dict(data=jnp.asarray(p.data), mask=jnp.asarray(p.mask), chan=jnp.asarray(SIM_SERIES.index(CHANNELS[p.channel])),
-                tol=jnp.asarray(p.tol, dtype=jnp.float64), force=jnp.asarray(p.force))
+                tol=jnp.asarray(p.tol, dtype=jnp.float64), force=jnp.asarray(p.force), load=jnp.asarray(p.load))
 
 
 def fit(record, scenario=None, **kwargs) -> FitResult:
@@ -1608,7 +1619,7 @@ def correlated_information(J, drops: int, rho):
     return 0.5 * (B + B.T)
 
 
-def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band, force=None) -> FitResult:
+def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band, force=None, load=None) -> FitResult:
     P, D = spec.n_theta, spec.drops
     code = int(out["code"])
     converged = code in _CONVERGED_CODES
@@ -1744,5 +1755,5 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         n_samples=m, noise_std=math.sqrt(sigma2), soil=est_soil, device=est_dev, time=times,
         measured=np.where(mask, data, np.nan), fitted=np.where(mask, fitted, np.nan), mask=mask,
         chains=dict(costs=ccost, codes=ccodes, start_costs=out["start_costs"]), band=band,
-        force=force if spec.driven else None, residual_noise=noise,
+        force=force if spec.driven else None, load_threshold=load if spec.driven else None, residual_noise=noise,
     )

@@ -85,7 +85,10 @@ def plot_fit(res, path=None, drop: int = 0):
     if res.force is not None:  # load-driven: the record's force drives the fitted soil
         from .driven import simulate_driven
 
-        out = simulate_driven(res.soil, res.force[drop][m], 1.0 / float(t[1] - t[0]), res.device)
+        F, fs = res.force[drop][m], 1.0 / float(t[1] - t[0])
+        onset = min(max(float(res.impact_time_s[drop] - t[m][0]), 0.0), (F.size - 2.5) / fs)  # as it was fitted
+        level = 0.0 if res.load_threshold is None else float(res.load_threshold[drop])
+        out = simulate_driven(res.soil, F, fs, res.device, onset=onset, interpolation="cubic", load_threshold=level)
         ts, zp, Fs = t[m], np.asarray(out["zp"]), np.asarray(out["Fs"])
     else:
         duration = max(float(t[m][-1] - res.impact_time_s[drop]), 0.01)

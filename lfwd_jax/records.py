@@ -43,9 +43,9 @@ CHANNELS = {
 #: needs :data:`DRIVEN_MIN_RATE_HZ`.
 MIN_RATE_HZ = 1000.0
 
-#: Lowest sampling rate of a load-driven fit's record [Hz]: its measured force is taken piecewise linear
-#: between samples (over the pulse's curvature and across the kink at the uplift; the jump at the impact is
-#: resolved by the fitted onset), and that error grows with the interval (docs/driven.md).
+#: Lowest sampling rate of a load-driven fit's record [Hz]: its measured force is interpolated between
+#: samples (driven.cubic_nodes; the jump at the impact is resolved by the fitted onset). At 2 kHz reference
+#: records came back within 1.6 sd; at 1 kHz two of six took an onset one interval early (docs/driven.md).
 DRIVEN_MIN_RATE_HZ = 2000.0
 
 #: Shortest record accepted [s]: the contact pulse alone lasts ~15-20 ms.

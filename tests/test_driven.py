@@ -149,6 +149,73 @@ def test_onset_resolves_the_impact_inside_a_sample_interval(drop_record):
         lf.simulate_driven(soil, rec["Fb"], 5e3, DEVICE, onset=rec["Fb"].size / 5e3)
 
 
+def test_cubic_force_follows_the_drop_through_the_uplift(drop_record):
+    """The drop's own buffer force sampled at 5 and 2 kHz drives the plate with the impact time given: joined
+    by the cubic (driven.cubic_nodes) instead of lines, the plate's motion over the whole record, the uplift
+    included, comes out 50 to 80 times closer to the drop's, and its error falls faster than second order
+    (2.5^2 = 6.25 between the rates). The line's error was largest just after the uplift, where
+    the force's kink falls inside an interval. The onset's derivative holds with the cubic too."""
+    soil, opts, full = drop_record
+    dt = opts.dt
+    worst = {}
+    for stride in (40, 100):  # 5 and 2 kHz
+        fs = 1.0 / (dt * stride)
+        for j in (1, stride // 2, stride - 1):
+            rec, _ = _recorded(full, stride, 5 * stride + j)
+            for interp in ("linear", "cubic"):
+                out = lf.simulate_driven(soil, rec["Fb"], fs, DEVICE, keep=("zp", "ap"), onset=(5 * stride + j) * dt,
+                                         interpolation=interp)
+                e = max(np.max(np.abs(out[k] - rec[k])) / np.max(np.abs(full[k])) for k in ("zp", "ap"))
+                worst[stride, interp] = max(worst.get((stride, interp), 0.0), e)
+    for stride in (40, 100):
+        assert worst[stride, "cubic"] < worst[stride, "linear"] / 20, worst
+    assert worst[100, "cubic"] < 3e-3 and worst[40, "cubic"] < 2e-4, worst
+    assert worst[100, "cubic"] / worst[40, "cubic"] > 8 > 2.5**2, worst  # 11.5; the lines' 7.3
+    rec, _ = _recorded(full, 100, 550)
+    F = jnp.asarray(rec["Fb"])
+    f = lambda t: run_driven(DEVICE, soil, F, 2e3, 25, ("ap",), onset=t, interpolation="cubic")["ap"]  # noqa: E731
+    t0, h = 550 * dt, 1e-7
+    fd = (np.asarray(f(t0 + h)) - np.asarray(f(t0 - h))) / (2 * h)
+    assert np.max(np.abs(np.asarray(jax.jacfwd(f)(t0)) - fd)) < 1e-5 * np.max(np.abs(fd))
+
+
+def test_cubic_nodes_closed_form():
+    """cubic_nodes against closed forms: a parabola is joined exactly (central and one-sided differences are
+    exact for it); a parabola that falls through zero inside an interval, zero after it, keeps the parabola up
+    to its root and is zero beyond; samples at or below the threshold are joined by lines."""
+    from lfwd_jax.driven import cubic_nodes
+
+    m, T = 8, 1e-3
+    t_nodes = (np.arange(9)[:, None] + np.arange(m + 1)[None, :] / m) * T  # the nodes of intervals 0..8
+    q = lambda t: 3000.0 + 4e5 * t - 7.5e7 * t**2  # noqa: E731 - its root, 9.531 ms, inside interval 9
+    F = q(np.arange(10) * T)
+    nodes = np.asarray(cubic_nodes(jnp.asarray(F), m, jnp.asarray(F > 0.0)))
+    np.testing.assert_allclose(nodes, q(t_nodes), rtol=1e-12, atol=1e-9)
+    root = (4e5 + np.sqrt(4e5**2 + 4 * 7.5e7 * 3000.0)) / (2 * 7.5e7)
+    t = np.arange(14) * T
+    F = np.maximum(q(t), 0.0)
+    F[10] = 50.0  # noise below the threshold: the force rises linearly to it from the root
+    nodes = np.asarray(cubic_nodes(jnp.asarray(F), m, jnp.asarray(F > 100.0)))
+    th = np.arange(m + 1) / m
+    th_u = root / T - 9
+    assert 0 < th_u < 1
+    np.testing.assert_allclose(nodes[9], np.where(th < th_u, q((9 + th) * T), 50.0 * (th - th_u) / (1 - th_u)),
+                               rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(nodes[10], 50.0 * (1 - th), rtol=1e-14)
+    assert np.all(nodes[11:] == 0.0)
+    # the force linear between samples where they are not loaded (a threshold above sample 4)
+    F = q(np.arange(10) * T)
+    loaded = jnp.asarray(np.arange(10) != 4)
+    nodes = np.asarray(cubic_nodes(jnp.asarray(F), m, loaded))
+    th = np.arange(m + 1) / m
+    for k in (3, 4):
+        np.testing.assert_allclose(nodes[k], F[k] + (F[k + 1] - F[k]) * th, rtol=1e-14)
+    with pytest.raises(lf.ParameterError, match="driven.interpolation"):
+        lf.simulate_driven(lf.Cone(E_dyn=E_L), F, 1e3, interpolation="spline")
+    with pytest.raises(lf.ParameterError, match="driven.load_threshold"):
+        lf.simulate_driven(lf.Cone(E_dyn=E_L), F, 1e3, interpolation="cubic", load_threshold=float("nan"))
+
+
 @pytest.mark.parametrize("name,tol", [("nearfield", 1e-9), ("sawtooth", 1e-5), ("sawtooth+nearfield", 1e-5)])
 def test_static_limit(name, tol):
     """A slowly ramped, then constant force gives zp = F / K_l (in series with K_p with the near field).

@@ -266,16 +266,19 @@ def test_residual_noise_model_against_known_processes():
     assert np.allclose(inverse.correlated_information(J, drops, rho), dense, rtol=1e-12, atol=1e-9)
 
 
-def test_load_driven_mode_recovers_the_soil():
+@pytest.mark.parametrize("fs", [2_000.0, 5_000.0])
+def test_load_driven_mode_recovers_the_soil(fs):
     """Load-cell records (buffer force and plate acceleration from the reference solver, 0.1 % noise on both,
-    an acceleration offset) at 5 kHz drive the plate: the soils and the impact times come back within their
-    intervals. The impact falls inside a sample interval, where the buffer force jumps by c v: the fitted
-    onset resolves that (driven.onset_state); interpolating the force across it instead moved K_p by 4-5 sd
-    on these records (2.7-10 %)."""
+    an acceleration offset) at 2 and 5 kHz drive the plate: the soils and the impact times come back within
+    their intervals. The impact falls inside a sample interval, where the buffer force jumps by c v: the
+    fitted onset resolves that (driven.onset_state); interpolating the force across it instead moved K_p by
+    4-5 sd at 5 kHz (2.7-10 %). At 2 kHz the force joined by lines put K_p of the soft and medium soils 3.2
+    and 3.5 sd low (3.5 and 5.3 %); the cubic with the uplift located (driven.cubic_nodes) keeps every
+    estimate of these records within 1.0 sd (the stiff soil's K_p, 3.8 % off, has an sd of 3.8 %)."""
     recs, truths, imps = [], [], []
     for seed, name in enumerate(("soft", "medium", "stiff")):
         truth, imp = SOILS[name], 2.0e-3 + 0.37e-3 * seed + 1e-5 * seed
-        ref = reference_record(truth, fs=5_000, impact_time=imp, seed=seed, noise=0.0, offset=0.0,
+        ref = reference_record(truth, fs=fs, impact_time=imp, seed=seed, noise=0.0, offset=0.0,
                                channels=("buffer_force_N", "plate_acceleration_m_s2"), name="load_cell")
         a, F = ref.channels["plate_acceleration_m_s2"], ref.channels["buffer_force_N"]
         rng = np.random.default_rng(seed)
@@ -289,9 +292,22 @@ def test_load_driven_mode_recovers_the_soil():
         assert res.converged, res.message
         for k in TOL:
             assert abs(res.parameters[k] - getattr(truth, k)) < 3 * res.std[k], (k, res.parameters, res.std)
-            assert abs(res.parameters[k] / getattr(truth, k) - 1) < 0.02, (k, res.parameters)
+            assert abs(res.parameters[k] / getattr(truth, k) - 1) < (0.02 if fs >= 5_000 else 0.05), (k, res.parameters)
         lo, hi = res.impact_time_ci95[0]
         assert lo < imp < hi and hi - lo < 1e-4, (imp, lo, hi)
+    if fs != 5_000.0:
+        return
+    # the fit's figure drives the fitted soil as the fit did: at rest until the fitted onset
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res = batch.results[1]
+    fig = res.plot()
+    t_ms, zp = fig.axes[2].lines[0].get_data()
+    plt.close(fig)
+    assert np.all(zp[t_ms < res.impact_time_s[0] * 1e3] == 0.0) and zp.max() > 0.1, zp
     rec = recs[1]
     with pytest.raises(lf.ParameterError, match="--channel"):
         lf.fit(rec, soil=START, driven=True, channel="buffer_force_N")
@@ -313,11 +329,13 @@ def test_force_onset_finds_the_first_loaded_sample():
         for noise in (0.005, 0.01):
             for seed in range(20):
                 F = 7000.0 * (pulse + noise * np.random.default_rng(seed).standard_normal(t.size))
-                k = inverse._force_onset(F, fs)
+                k, level = inverse._force_onset(F, fs)
                 # without a jump the first samples after the impact are inside the noise (82 N at 1 %
                 # noise, 70 N sd): found up to two late there, where they carry 1-4 % of the peak
                 late = 0 if jump else round(noise / 0.005)
                 assert k_imp <= k <= k_imp + late, (jump, noise, seed, k)
+                # the loaded level: 3 sd of the pre-trigger's noise (70 N at 1 %) above its median
+                assert 2.0 * noise * 7000.0 < level < 4.0 * noise * 7000.0, (noise, level)
 
 
 def _through_the_filter(truth, impact, offset_frac, seed, duration=0.07, fs=5_000.0):
