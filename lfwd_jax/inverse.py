@@ -877,10 +877,13 @@ def _onset(x, fs: float, level: float = 0.1, noise_sd: float = 6.0):
     return base, int(np.flatnonzero(dev >= threshold)[0]), k_peak
 
 
-def _force_onset(F, fs: float, level: float = 0.01, noise_sd: float = 6.0, back_sd: float = 3.0) -> tuple[int, float]:
+#: A load-driven fit's force counts as loaded beyond this many noise sd (driven.cubic_nodes' threshold).
+LOADED_SD = 3.0
+
+
+def _force_onset(F, fs: float, level: float = 0.01, noise_sd: float = 6.0, back_sd: float = 3.0) -> tuple[int, float, float]:
     """Index (>= 1) of the first loaded sample of a load-cell force segment (the impact lies in the interval
-    before it), and the level [N] above which a sample counts as loaded: the pre-trigger's median plus
-    ``back_sd`` noise sd (what the force's cubic interpolation takes as loaded, :func:`lfwd_jax.driven.cubic_nodes`).
+    before it), the force at rest (the pre-trigger's median) [N] and the noise sd [N].
 
     The first sample beyond ``level`` x the peak and ``noise_sd`` x the noise sd of the pre-trigger (the
     median absolute deviation from the median of the samples up to 1 ms before the first crossing of 10 % of
@@ -902,7 +905,7 @@ def _force_onset(F, fs: float, level: float = 0.01, noise_sd: float = 6.0, back_
     k = int(above[0]) if above.size else 1
     while k > 1 and dev[k - 1] > back_sd * sd:
         k -= 1
-    return max(k, 1), float(base + back_sd * sd)
+    return max(k, 1), float(base), float(sd)
 
 
 def _quadratic_onset(x, fs: float, low: float = 0.1, high: float = 0.4) -> float:
@@ -983,7 +986,7 @@ class FitResult(JsonOutput):
     mask: np.ndarray = None
     chains: dict = None
     band: tuple | None = None
-    force: np.ndarray = None  # the driving force (drops, n) of a load-driven fit, else None
+    force: np.ndarray = None  # the driving force (drops, n) of a load-driven fit (from rest), else None
     load_threshold: np.ndarray = None  # (drops,) [N]: above it that force counts as loaded (driven.cubic_nodes)
     #: the residuals' noise model behind the intervals: AR order (0: independent), lag-1 autocorrelation, and
     #: the largest factor by which it widened a parameter's interval over the independent-noise one
@@ -1307,7 +1310,12 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
             # earlier the force record shows no load, and in an earlier interval whose end sample is ~0 the
             # model does not depend on the onset at all (a flat cost, on which a chain stopped one interval
             # early at 10 kHz with K_p 7 % off)
-            kf, load[d] = _force_onset(force[d, : b - a], fs)
+            kf, rest, sd = _force_onset(force[d, : b - a], fs)
+            # the model's force is the change from rest (its zero is the static equilibrium): a load cell's
+            # reading at rest (an offset, or the weight of the parts above it) is removed; the cubic takes the
+            # samples beyond 3 noise sd as loaded (driven.cubic_nodes)
+            force[d, : b - a] -= rest
+            load[d] = LOADED_SD * sd
             t_imp0.append((kf - 0.5) * T)
             t_box.append(((kf - 1 + EDGE) * T, (kf - EDGE) * T))
         elif CHANNELS[channel] == "zp":  # a displacement rises like (t - t_imp)^2: extrapolate from two crossings

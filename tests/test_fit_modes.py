@@ -274,7 +274,9 @@ def test_load_driven_mode_recovers_the_soil(fs):
     fitted onset resolves that (driven.onset_state); interpolating the force across it instead moved K_p by
     4-5 sd at 5 kHz (2.7-10 %). At 2 kHz the force joined by lines put K_p of the soft and medium soils 3.2
     and 3.5 sd low (3.5 and 5.3 %); the cubic with the uplift located (driven.cubic_nodes) keeps every
-    estimate of these records within 1.0 sd (the stiff soil's K_p, 3.8 % off, has an sd of 3.8 %)."""
+    estimate of these records within 1.0 sd (the stiff soil's K_p, 3.8 % off, has an sd of 3.8 %). The load
+    cell reads -100, 0 and +100 N at rest: with that reading left in the force E_dyn_l came out 2.1 sd high and
+    up to 7.0 sd low at 5 kHz."""
     recs, truths, imps = [], [], []
     for seed, name in enumerate(("soft", "medium", "stiff")):
         truth, imp = SOILS[name], 2.0e-3 + 0.37e-3 * seed + 1e-5 * seed
@@ -282,7 +284,8 @@ def test_load_driven_mode_recovers_the_soil(fs):
                                channels=("buffer_force_N", "plate_acceleration_m_s2"), name="load_cell")
         a, F = ref.channels["plate_acceleration_m_s2"], ref.channels["buffer_force_N"]
         rng = np.random.default_rng(seed)
-        noisy = {"buffer_force_N": F + 1e-3 * np.max(F) * rng.standard_normal(len(F)),
+        # a load-cell reading at rest of -100, 0 and +100 N: the model's force is the change from rest
+        noisy = {"buffer_force_N": F + 100.0 * (seed - 1) + 1e-3 * np.max(F) * rng.standard_normal(len(F)),
                  "plate_acceleration_m_s2": a + 0.2 + 1e-3 * np.max(np.abs(a)) * rng.standard_normal(len(a))}
         recs.append(lf.Record(ref.time, noisy, name=f"load_cell_{name}"))
         truths.append(truth)
@@ -329,13 +332,13 @@ def test_force_onset_finds_the_first_loaded_sample():
         for noise in (0.005, 0.01):
             for seed in range(20):
                 F = 7000.0 * (pulse + noise * np.random.default_rng(seed).standard_normal(t.size))
-                k, level = inverse._force_onset(F, fs)
+                k, rest, sd = inverse._force_onset(F, fs)
                 # without a jump the first samples after the impact are inside the noise (82 N at 1 %
                 # noise, 70 N sd): found up to two late there, where they carry 1-4 % of the peak
                 late = 0 if jump else round(noise / 0.005)
                 assert k_imp <= k <= k_imp + late, (jump, noise, seed, k)
-                # the loaded level: 3 sd of the pre-trigger's noise (70 N at 1 %) above its median
-                assert 2.0 * noise * 7000.0 < level < 4.0 * noise * 7000.0, (noise, level)
+                # the force at rest and the noise sd (35 and 70 N)
+                assert abs(rest) < noise * 7000.0 and 0.7 < sd / (noise * 7000.0) < 1.3, (noise, rest, sd)
 
 
 def _through_the_filter(truth, impact, offset_frac, seed, duration=0.07, fs=5_000.0):
