@@ -95,10 +95,11 @@ def cached(name: str, fn, static_key, args: tuple, compiler_options=None):
     """``fn`` compiled for ``args`` (a tuple of pytrees of arrays) from a program kept on disk, or None.
 
     Returns a callable of the same arguments, or None where programs are not kept (no compilation cache, a
-    ``static_key`` of None, or a program that cannot be exported): the caller then calls ``fn`` directly.
+    ``static_key`` of None, a program that cannot be exported, or a run over several processes, whose
+    processes would each write the same file): the caller then calls ``fn`` directly.
     ``static_key``: a string that holds everything ``fn`` closes over that shapes its trace.
     """
-    if _DIR is None or static_key is None:
+    if _DIR is None or static_key is None or jax.process_count() > 1:
         return None
     leaves, treedef = jax.tree.flatten(args)
     key = _key(name, static_key, leaves, treedef)

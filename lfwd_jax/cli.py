@@ -1,7 +1,7 @@
 """Command line: ``lfwd simulate SCENARIO.toml -o OUT.csv [--json SUMMARY.json] [--plot FIG.png]`` and
 ``lfwd fit RECORD.csv [RECORD2.csv ...] --scenario SCENARIO.toml --fit E_dyn_l,E_dyn_u,K_p [--json OUT.json] [--plot FIG.png]``,
 ``lfwd demo [--out DIR]`` and ``lfwd montecarlo SCENARIO.toml --samples N [--seed S] -o SAMPLES.csv [--json SUMMARY.json] [--plot FIG.png]
-[--resume] [--chunk-size C] [--series I,J] [-q]``.
+[--resume] [--chunk-size C] [--series I,J] [--distributed] [-q]``.
 
 A thin shell over the Python API. Bad input prints one line ``lfwd: error: <field>: <problem>`` to stderr
 and exits with status 2, without a traceback and without writing any output file. Missing parent
@@ -211,10 +211,49 @@ def _sample_indices(option, text) -> tuple:
         raise ParameterError(option, f"must be comma-separated sample indices >= 0, e.g. 0,5,17; got {text!r}") from None
 
 
+def _join_processes(args) -> None:
+    """``--distributed`` (and ``--coordinator``/``--num-processes``/``--process-id``): join a run over several
+    processes with ``jax.distributed.initialize``, before JAX starts. What is not given is detected by JAX
+    from the cluster's environment (Slurm, Open MPI, ...; ``JAX_COORDINATOR_ADDRESS``)."""
+    explicit = {"coordinator_address": args.coordinator, "num_processes": args.num_processes,
+                "process_id": args.process_id}
+    if not args.distributed and all(v is None for v in explicit.values()):
+        return
+    if args.num_processes is not None and args.process_id is not None and not args.process_id < args.num_processes:
+        raise ParameterError("--process-id", f"must be in [0, {args.num_processes - 1}] (--num-processes "
+                                             f"{args.num_processes}), got {args.process_id}")
+    if args.coordinator is not None:
+        host, _, port = args.coordinator.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ParameterError("--coordinator", f"must be HOST:PORT (port 1-65535), got {args.coordinator!r}")
+    import jax
+
+    try:
+        jax.distributed.initialize(**{k: v for k, v in explicit.items() if v is not None})
+    except (ValueError, TypeError, RuntimeError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ParameterError("--distributed", "could not join the processes' run (give --coordinator HOST:PORT, "
+                                              f"--num-processes and --process-id where no cluster provides them): {first}") from None
+
+
+def _process_index(text, option):
+    try:
+        v = int(text)
+    except ValueError:
+        raise ParameterError(option, f"must be an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise ParameterError(option, f"must be an integer >= 0, got {v}")
+    return v
+
+
 def cmd_montecarlo(args) -> int:
     from . import scenario as sc
     from .montecarlo import run_to_files, study
 
+    if args.num_processes is not None:
+        args.num_processes = _positive_int("--num-processes")(args.num_processes)
+    if args.process_id is not None:
+        args.process_id = _process_index(args.process_id, "--process-id")
     _check_output("-o/--output", args.output, (".csv",))
     _check_output("--json", args.json, (".json",))
     _check_output("--plot", args.plot, (".png", ".pdf", ".svg"))
@@ -243,11 +282,14 @@ def cmd_montecarlo(args) -> int:
     _check_folder("--series-dir", args.series_dir)
     scen = sc.load(args.scenario)
     st = study(scen, samples=samples, seed=seed, chunk_size=chunk)
+    _join_processes(args)
     progress = not args.quiet and sys.stderr.isatty()
     res = run_to_files(st, args.output, json_path=args.json, plot_path=args.plot, resume=args.resume,
                        progress=progress, elasticity_samples=elast, tornado_path=args.tornado,
                        keep_series=keep, series_dir=args.series_dir, elasticity_wrt=wrt)
-    _report(res, args.quiet)
+    import jax
+
+    _report(res, args.quiet or jax.process_index() > 0)  # process 0 of a run over several reports
     return 0
 
 
@@ -309,6 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--series", help="also write the full time series of these samples (comma-separated rows of "
                    "OUTPUT from 0, at most 100), one CSV each as written by lfwd simulate")
     m.add_argument("--series-dir", help="folder for the --series CSVs (default: OUTPUT's name with _series, beside it)")
+    m.add_argument("--distributed", action="store_true", help="one of several processes (hosts) sharing the samples: "
+                   "jax.distributed.initialize, the cluster's settings detected (Slurm, Open MPI, ...); process 0 "
+                   "writes the outputs")
+    m.add_argument("--coordinator", help="HOST:PORT of process 0 for --distributed where no cluster provides it")
+    m.add_argument("--num-processes", help="number of processes for --distributed where no cluster provides it")
+    m.add_argument("--process-id", help="this process's index (0 .. N-1) for --distributed where no cluster provides it")
     m.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no summary")
     m.set_defaults(func=cmd_montecarlo)
     return p

@@ -324,11 +324,39 @@ _PROGRAMS: dict = {}
 
 def _devices(quick: bool = False) -> list:
     """The devices that a program's samples are sharded over: ``jax.devices()``, or for the programs of a
-    small study on CPU devices (``quick``, :data:`QUICK_SAMPLES`) the first one alone: they compile faster for
-    one device (0.1-0.4 s of a first call of about 3 s, docs/performance.md "Small studies also run on one
-    device"), and their run is short. The device count changes no number."""
-    devices = jax.devices()
-    return devices[:1] if quick and _on_cpu() else devices
+    small study on CPU devices (``quick``, :data:`QUICK_SAMPLES`) this process's first one alone: they
+    compile faster for one device (0.1-0.4 s of a first call of about 3 s, docs/performance.md "Small
+    studies also run on one device"), and their run is short. The device count changes no number. In a
+    run over several processes (``jax.distributed.initialize``) ``jax.devices()`` holds every process's
+    devices and each process computes its own shards; a small study is computed whole by every process."""
+    if quick and _on_cpu():
+        return jax.local_devices()[:1]
+    return jax.devices()
+
+
+def _lead() -> bool:
+    """True in the process that writes the outputs: the only one, or process 0 of a run over several."""
+    return jax.process_index() == 0
+
+
+def _fetch(x) -> np.ndarray:
+    """A (sharded) array's values in this process: gathered from every process's shards where it spans
+    devices of other processes (a run over several, ``jax.distributed.initialize``)."""
+    if getattr(x, "is_fully_addressable", True):
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
+def _from_lead(x):
+    """Process 0's value of the numpy array ``x`` in every process (itself where there is one process):
+    what process 0 read from disk, so that every process runs the same chunks."""
+    if jax.process_count() == 1:
+        return x
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.broadcast_one_to_all(x))
 
 
 def _mesh(quick: bool = False):
@@ -510,7 +538,7 @@ def simulate_chunk(st: Study, start: int, size: int) -> np.ndarray:
     """Rows (size, d + len(OUTPUT_KEYS)) of samples start .. start + size - 1 (chunk_size-padded program)."""
     idx = np.arange(start, start + _width(st), dtype=np.int64)
     theta, out = compiled_chunk(st)(_put(idx, _quick(st.samples)))
-    return np.concatenate([np.asarray(theta), np.asarray(out)], axis=1)[:size]
+    return np.concatenate([_fetch(theta), _fetch(out)], axis=1)[:size]
 
 
 def _parameter_program(st: Study):
@@ -610,27 +638,38 @@ def run_chunks(st: Study, parts: Path | None = None, resume: bool = False, progr
     manifest = dict(fingerprint=st.fingerprint(), seed=st.seed, samples=st.samples, chunk_size=st.chunk_size,
                     columns=list(st.columns) + list(OUTPUT_KEYS))
     done = {}
+    lead = _lead()  # in a run over several processes only process 0 reads and writes the parts
     if parts is not None:
         parts = Path(parts)
-        if parts.exists() and resume:
+        foreign = False
+        if lead and parts.exists() and resume:
             try:
                 old = json.loads((parts / MANIFEST).read_text())
             except (OSError, ValueError):
                 old = None
-            if old != manifest:
-                raise ScenarioError("--resume", f"the parts in {parts} belong to a different run "
-                                    "(scenario, seed, samples or chunk size differ); rerun without --resume")
-            for k in range(n_chunks):
-                f = parts / f"chunk_{k:06d}.npy"
-                if f.exists():
-                    done[k] = np.load(f)
-        elif parts.exists():
-            shutil.rmtree(parts)
-        parts.mkdir(parents=True, exist_ok=True)
-        write_atomic(parts / MANIFEST, lambda t: Path(t).write_text(json.dumps(manifest, indent=1)))
+            foreign = old != manifest
+            if not foreign:
+                for k in range(n_chunks):
+                    f = parts / f"chunk_{k:06d}.npy"
+                    if f.exists():
+                        done[k] = np.load(f)
+        if _from_lead(np.array([int(foreign)], np.int32))[0]:
+            raise ScenarioError("--resume", f"the parts in {parts} belong to a different run "
+                                "(scenario, seed, samples or chunk size differ); rerun without --resume")
+        if lead:
+            if parts.exists() and not resume:
+                shutil.rmtree(parts)
+            parts.mkdir(parents=True, exist_ok=True)
+            write_atomic(parts / MANIFEST, lambda t: Path(t).write_text(json.dumps(manifest, indent=1)))
+        if jax.process_count() > 1:  # every process runs the chunks process 0 has not found, in step
+            width = len(st.columns) + len(OUTPUT_KEYS)
+            found = _from_lead(np.array([int(k in done) for k in range(n_chunks)], np.int32))
+            done = {k: _from_lead(done[k] if lead else np.zeros((min(st.chunk_size, st.samples - k * st.chunk_size),
+                                                                 width)))
+                    for k in np.flatnonzero(found).tolist()}
     if len(done) < n_chunks:
         compiled_chunk(st)
-    bar = _progress(st.samples, progress)
+    bar = _progress(st.samples, progress and lead)
     bar.update(sum(len(v) for v in done.values()))
     blocks, t_sim, n_sim = [], 0.0, 0
     for k in range(n_chunks):
@@ -643,7 +682,7 @@ def run_chunks(st: Study, parts: Path | None = None, resume: bool = False, progr
         rows = simulate_chunk(st, start, size)
         t_sim += time.perf_counter() - t0
         n_sim += size
-        if parts is not None:
+        if parts is not None and lead:
             write_atomic(parts / f"chunk_{k:06d}.npy", lambda t, rows=rows: _save_npy(t, rows))
         blocks.append(rows)
         bar.update(size)
@@ -899,6 +938,8 @@ def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False
     res = _result(st, rows, rate, keep)
     if elasticity_samples or tornado_path:
         res.elasticities(samples=elasticity_samples or None, wrt=wrt)
+    if not _lead():  # a run over several processes: process 0 writes the outputs
+        return res
     writers = [(output, res.write_csv_to)]
     if json_path:
         writers.append((json_path, res.write_json_to))
@@ -1035,14 +1076,14 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     out = []
     for first in range(0, n, per_call):
         size = min(per_call, n - first)
-        steps = np.asarray(peaks(_put(np.arange(first, first + width_s, dtype=np.int64), quick)))[:size]
+        steps = _fetch(peaks(_put(np.arange(first, first + width_s, dtype=np.int64), quick)))[:size]
         k = np.arange(width, dtype=np.int64)
         i, j = first + k // d, k % d
         stop = np.zeros(width, dtype=np.int32)  # the padding pairs (dropped) stop at once
         stop[:size * d] = np.repeat(steps, d)
         order = _balanced_order(stop, devices)
         e = np.empty(width)
-        e[order] = np.asarray(prog(*(_put(x[order], quick) for x in (i, j, stop))))
+        e[order] = _fetch(prog(*(_put(x[order], quick) for x in (i, j, stop))))
         out.append(e[:size * d])
     e = np.concatenate(out).reshape(n, d)
     cols = [n_.split(".", 1)[1] if [w.split(".", 1)[1] for w in wrt].count(n_.split(".", 1)[1]) == 1 else n_ for n_ in wrt]

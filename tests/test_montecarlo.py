@@ -331,6 +331,10 @@ CLI_BAD = {
     "wrt_zero_field": (["--tornado", "t.png", "--wrt", "device.buffer_precompression"], TOML, "--wrt"),
     "wrt_without_elasticities": (["--wrt", "all"], TOML, "--wrt"),
     "wrt_twice": (["--elasticities", "3", "--wrt", "soil.K_p,soil.K_p"], TOML, "--wrt"),
+    "distributed_without_cluster": (["--distributed"], TOML, "--distributed"),
+    "process_id_out_of_range": (["--num-processes", "2", "--process-id", "2"], TOML, "--process-id"),
+    "coordinator_without_port": (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], TOML,
+                                 "--coordinator"),
 }
 
 
@@ -390,6 +394,58 @@ def test_sharding_over_four_devices_equals_single_device(cli_dir, tmp_path):
     got = np.load(accel)  # the samples themselves to round-off too: XLA compiles their draw with other options
     np.testing.assert_allclose(got["rows"], single, rtol=1e-12, atol=0)
     np.testing.assert_allclose(got["e"], elasticities(st, samples=5)["E_dyn_l"], rtol=1e-10, atol=1e-14)
+
+
+DISTRIBUTED = """
+import sys
+import lfwd_jax.cli as cli
+import lfwd_jax.montecarlo as montecarlo
+montecarlo.QUICK_SAMPLES = 0  # a small study would be computed whole by every process (montecarlo._devices)
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_share_the_samples_and_resume_as_one(cli_dir, tmp_path):
+    """``lfwd montecarlo --coordinator ... --num-processes 2 --process-id i``: two processes with two host
+    devices each (jax.distributed.initialize, the chunk program sharded over the four devices of both)
+    give the single-process table, and resume from the parts process 0 finds: of the parts of a run, chunk 1
+    is removed and chunk 0 marked (its s_max set to 123 mm). Both processes must then skip chunk 0 and
+    compute chunks 1-3 in step (a process that ran other chunks would hang in the sharded program, or
+    leave rows wrong), and process 0 alone writes the outputs, with the marked rows as it found them."""
+    st = study(lf.load(cli_dir / "mc.toml"), samples=37, chunk_size=10)
+    parts = tmp_path / "dist.csv.parts"
+    single, _ = run_chunks(st, parts=parts)
+    (parts / "chunk_000001.npy").unlink()
+    marked = np.load(parts / "chunk_000000.npy")
+    col = len(st.columns) + list(OUTPUT_KEYS).index("s_max_mm")
+    marked[:, col] = 123.0
+    np.save(parts / "chunk_000000.npy", marked)
+    env = _env(tmp_path)
+    coordinator = f"localhost:{_free_port()}"
+    args = [sys.executable, "-c", DISTRIBUTED, "montecarlo", str(cli_dir / "mc.toml"), "--samples", "37",
+            "--chunk-size", "10", "-o", "dist.csv", "--json", "dist.json", "--resume", "-q",
+            "--coordinator", coordinator, "--num-processes", "2"]
+    procs = [subprocess.Popen(args + ["--process-id", str(i)], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in (1, 0)]
+    try:
+        outs = [p.communicate(timeout=300) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert all(p.returncode == 0 for p in procs), outs
+    got = np.loadtxt(tmp_path / "dist.csv", delimiter=",", skiprows=1)
+    expected = single.copy()
+    expected[:10, col] = 123.0
+    np.testing.assert_array_equal(got, expected)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "cache") == ["dist.csv", "dist.json"]
 
 
 def test_kept_series_is_the_full_simulation_of_the_sample(st, table):
