@@ -27,7 +27,7 @@ def run(device: Device, soil, options: Options, keep: tuple = SERIES):
     Works under ``jax.vmap`` over batched Device/soil leaves and under ``jax.grad``/``jax.jacfwd``.
     """
     system = assemble(device, soil.coefficients(device.plate_radius))
-    need = tuple(dict.fromkeys(tuple(keep) + ("zp", "vp", "ap", "Fb", "dFb", "Fs", "dFs", "contact", "event")
+    need = tuple(dict.fromkeys(tuple(keep) + tuple(x for pair in PEAKS for x in pair) + ("contact", "event")
                                + tuple(f"{x}_event" for x, _ in PEAKS)))
     series, info = simulate_system(system, options, keep=need)
     evaluation = evaluate_drops(series, info, options.dt, device.plate_radius)

@@ -102,7 +102,7 @@ def evaluate_drops(series, info, dt, plate_radius):
     v_max = peak("vp", "ap", step_ok, "vp_event")  # vp kinks at a switch
     Fb_max = peak("Fb", "dFb", step_ok & in_contact, "Fb_event")
     Fs_max = peak("Fs", "dFs", step_ok, "Fs_event")
-    a_max = jnp.max(masked(series["ap"]), axis=-1)
+    a_max = peak("ap", "jerk", step_ok, "ap_event")  # ap jumps at a switch (the impact: c v1 / M)
     return _figures(s_max, v_max, Fb_max, Fs_max, a_max, info, plate_radius)
 
 
@@ -116,7 +116,7 @@ _GRID = dict(s="zp", v="vp", Fb="Fb", Fs="Fs", a="ap")
 
 #: The refined peaks of the running figures: (accumulator key, sampled value, its rate), in the order of
 #: the solver's PEAKS (whose record holds each value's peak inside a step with a switch as value + "_event").
-_REFINED = tuple((key, value, rate) for key, (value, rate) in zip(("s", "v", "Fb", "Fs"), PEAKS))
+_REFINED = tuple((key, value, rate) for key, (value, rate) in zip(("s", "v", "Fb", "Fs", "a"), PEAKS, strict=True))
 
 # ``peaks``: the running peaks kept (default all; ("s",) for s_max alone, see :func:`running_fold`).
 
@@ -144,13 +144,11 @@ def running_update(acc, r0, r1, dt, peaks=_PEAKS):
     both = lambda k: jnp.stack([r0[k], r1[k]], axis=-1)  # noqa: E731 - time last: batched records work too
     x = jnp.stack([both(a) for _, a, _ in refined])
     dx = jnp.stack([both(b) for _, _, b in refined])
-    valid_of = dict(s=step_ok, v=step_ok, Fb=step_ok & in_contact, Fs=step_ok)
+    valid_of = dict(s=step_ok, v=step_ok, Fb=step_ok & in_contact, Fs=step_ok, a=step_ok)
     valid = jnp.stack([valid_of[k] for k, _, _ in refined])[..., None]
     inside = refined_max(x, dx, dt, valid=valid, samples=jnp.broadcast_to(samples, x.shape))
     new = {key: jnp.maximum(p, jnp.where(first1, r1[value + "_event"], -jnp.inf))
            for (key, value, _), p in zip(refined, inside)}
-    if "a" in peaks:
-        new["a"] = jnp.where(first1, r1["ap"], -jnp.inf)
     out = {k: jnp.maximum(acc[k], new[k]) for k in peaks}
     out["first"] = first1
     return out
@@ -158,7 +156,7 @@ def running_update(acc, r0, r1, dt, peaks=_PEAKS):
 
 def running_quiet(acc, r0, r1, dt, peaks=_PEAKS):
     """True where :func:`running_update` of a step without a switch reduces to :func:`running_grid`: for each
-    refined peak (zp with vp, vp with ap, Fb with dFb, Fs with dFs) the rate does not turn inside the step,
+    refined peak (zp with vp, vp with ap, Fb with dFb, Fs with dFs, ap with jerk) the rate does not turn inside the step,
     or the step cannot raise the running maximum, or the first impact is over. The peaks are evaluated as
     one stacked array (as one expression per peak they cost the Monte Carlo a sixth of its throughput).
 

@@ -60,9 +60,9 @@ class Result(JsonOutput, CsvOutput):
     series: dict of (drops, n_steps + 1) numpy arrays (SI units; z positive downward; displacements from
     the plate's rest position at the start of each drop; time from each drop's first impact), keyed by the
     model's symbols (``lfwd_jax.SERIES``): zp, vp, ap plate displacement [m], velocity [m/s], acceleration
-    [m/s^2]; z0, v0 weight; zn, vn cone node; Fb buffer force [N]; dFb its rate [N/s]; Fs soil force [N];
-    dFs its rate [N/s]; contact, weight (contact flag or weight); branch (0 loading, 1 unloading); zpl plastic offset [m];
-    event (code of the switch in the step); zp_event, vp_event, Fb_event, Fs_event (the largest zp, vp, Fb, Fs
+    [m/s^2]; jerk its rate [m/s^3]; z0, v0 weight; zn, vn cone node; Fb buffer force [N]; dFb its rate [N/s]; Fs soil
+    force [N]; dFs its rate [N/s]; contact, weight (contact flag or weight); branch (0 loading, 1 unloading); zpl plastic
+    offset [m]; event (code of the switch in the step); zp_event, vp_event, Fb_event, Fs_event, ap_event (the largest zp, vp, Fb, Fs, ap
     inside the step when a switch falls in it, on either side of the switch; the value at the grid point where
     none).
     :meth:`column` gives them by their CSV names (``res.column("plate_acceleration_m_s2")``).

@@ -72,16 +72,17 @@ EVENTS = ("none", "uplift_force", "uplift_stop", "recontact", "reversal")
 
 #: Layout of the record packed at each grid point: the carried state, then what is observed there.
 CARRY_KEYS = ("z0", "v0", "zp", "vp", "zn", "one", "zpl", "contact", "branch", "delta", "nsep", "t_sep", "t_switch")
-OBS_KEYS = ("a0", "ap", "vn", "Fb", "dFb", "Fs", "dFs", "event", "weight", "zp_event", "vp_event", "Fb_event", "Fs_event")
+OBS_KEYS = ("a0", "ap", "jerk", "vn", "Fb", "dFb", "Fs", "dFs", "event", "weight", "zp_event", "vp_event", "Fb_event",
+            "Fs_event", "ap_event")
 RECORD = CARRY_KEYS + OBS_KEYS
 
 #: Everything a run can record at each grid point (see :func:`simulate_system`).
-SERIES = ("z0", "v0", "zp", "vp", "zn", "a0", "ap", "vn", "Fb", "dFb", "Fs", "dFs", "contact", "weight", "branch", "zpl", "event",
-          "zp_event", "vp_event", "Fb_event", "Fs_event")
+SERIES = ("z0", "v0", "zp", "vp", "zn", "a0", "ap", "jerk", "vn", "Fb", "dFb", "Fs", "dFs", "contact", "weight", "branch", "zpl",
+          "event", "zp_event", "vp_event", "Fb_event", "Fs_event", "ap_event")
 
 #: The refined peaks: (observed value, its rate) in the record; a step with a switch records the largest value
 #: inside it, on either side of the switch, as the value's name + "_event" (see :func:`_event_peaks`).
-PEAKS = (("zp", "vp"), ("vp", "ap"), ("Fb", "dFb"), ("Fs", "dFs"))
+PEAKS = (("zp", "vp"), ("vp", "ap"), ("Fb", "dFb"), ("Fs", "dFs"), ("ap", "jerk"))
 
 #: The positions in the record, which a drop's series give from the plate's rest position at its start.
 DISPLACEMENTS = ("z0", "zp", "zn", "zpl", "zp_event")
@@ -383,7 +384,9 @@ def _keep(tree, one):
 def _observed(s: System, y, d, weight):
     """(value, rate) of each of PEAKS at a state y with the rates d (of :func:`_rates`) and contact weight."""
     dFs = weight * d["dFs"] if s.rigid else d["dFs"]  # rigid ground: the soil force is the buffer force
-    return ((y[2], y[3]), (y[3], d["dvp"]), (d["Fb"], weight * d["dFb"]), (d["Fs"], dFs))
+    dFb = weight * d["dFb"]
+    jerk = 0.0 * dFb if s.rigid else (dFb - dFs) / s.M  # d/dt of ap = (Fb - Fs) / M (eq 14; near field eq 22)
+    return ((y[2], y[3]), (y[3], d["dvp"]), (d["Fb"], dFb), (d["Fs"], dFs), (d["dvp"], jerk))
 
 
 def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, weight, peaks=None, d=None):
@@ -397,8 +400,8 @@ def _record(s: System, y, contact, branch, delta, nsep, t_sep, t_switch, event, 
     d = _kept_rates(_rates(s, y, weight, branch), jax.lax.stop_gradient(y[5])) if d is None else d
     here = _observed(s, y, d, weight)
     peaks = tuple(v for v, _ in here) if peaks is None else peaks
-    obs = dict(a0=d["dv0"], ap=d["dvp"], vn=d["dzn"], Fb=d["Fb"], dFb=here[2][1], Fs=d["Fs"], dFs=here[3][1],
-               event=event, weight=weight)
+    obs = dict(a0=d["dv0"], ap=d["dvp"], jerk=here[4][1], vn=d["dzn"], Fb=d["Fb"], dFb=here[2][1], Fs=d["Fs"],
+               dFs=here[3][1], event=event, weight=weight)
     obs.update({f"{name}_event": p for (name, _), p in zip(PEAKS, peaks)})
     values = tuple(y) + (contact, branch, delta, nsep, t_sep, t_switch) + tuple(obs[k] for k in OBS_KEYS)
     return tuple(jnp.asarray(v, jnp.float64) for v in values)

@@ -56,6 +56,41 @@ def test_uplift_in_the_step_of_a_reversal_keeps_its_time():
     assert rel(ev["contact_duration_s"][0], ref["t_first_uplift"]) < 1e-5  # was 1.2e-3 (the grid time)
 
 
+AP_CASES = {  # devices and soils of a random sweep whose plate acceleration peaks between grid points
+    "interior_a": (dict(drop_mass=12.69, plate_mass=20.41, plate_radius=0.1615, drop_height=0.5686, buffer_stiffness=2.482e5,
+                        buffer_damping=252.3, buffer_precompression=0.001371),
+                   dict(E_dyn_l=9.13e7, E_dyn_u=2.227e8, K_p=8.459e7, poisson=0.1946)),
+    "interior_b": (dict(drop_mass=9.052, plate_mass=17.85, plate_radius=0.1796, drop_height=0.4614, buffer_stiffness=2.586e5,
+                        buffer_damping=321.6, buffer_precompression=0.000397),
+                   dict(E_dyn_l=2.272e8, E_dyn_u=5.099e8, K_p=1.301e8, poisson=0.3718)),
+    "first_step": (dict(drop_mass=13.05, plate_mass=18.83, plate_radius=0.131, drop_height=0.6401, buffer_stiffness=3.374e5,
+                        buffer_damping=592.0, buffer_precompression=0.0007156),
+                   dict(E_dyn_l=3.758e7, E_dyn_u=6.688e7, K_p=2.935e8, poisson=0.2615)),
+}
+
+
+@pytest.mark.parametrize("name", list(AP_CASES))
+def test_peak_plate_acceleration_is_refined_inside_the_step(name):
+    """The peak plate acceleration is the maximum of the cubic Hermite interpolant of ap and its rate, the
+    jerk (Fb' - Fs') / M, like the other peaks, against the reference solver sampled every microsecond. The
+    grid maximum it replaces was 2.1e-3 and 4.2e-3 low on the two cases whose peak falls between grid points
+    (now 1.4e-6 and 3.4e-7). Where the peak comes inside the first step after the impact (0.06 ms, a stiff
+    near field), no cubic over the 0.1 ms step follows it: 4.4e-4 high there (the grid maximum 2.5e-3 low)."""
+    d, s = AP_CASES[name]
+    device, soil = lf.Device(**d), lf.SawToothNearField(**s)
+    options = lf.Options(dt=1e-4, duration=0.04)
+    t = np.arange(0.0, 0.04, 1e-6)
+    ref = reference_solution(ref_params(device, soil), t, duration=0.04)
+    a_ref = float(np.max(ref["ap"]))
+    series, ev = lf.run(device, soil, options, keep=("ap",))
+    reduced = lf.run_reduced(device, soil, options)
+    grid = rel(float(np.max(np.asarray(series["ap"])[0])), a_ref)
+    tol = 1e-3 if name == "first_step" else 1e-5
+    for e in (ev, reduced):
+        err = rel(float(e["plate_acceleration_max_m_s2"][0]), a_ref)
+        assert err < tol and err < grid / 5, (err, grid)
+
+
 def test_plate_velocity_peaks_at_an_uplift_at_the_stop():
     device = lf.Device(drop_mass=9.494, guide_rod_mass=2.573, plate_mass=14.68, plate_radius=0.1083, drop_height=0.1928,
                        buffer_stiffness=2.5697e6, buffer_damping=69.14, buffer_precompression=0.0020724)
