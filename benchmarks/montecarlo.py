@@ -192,7 +192,7 @@ def sparse_work(st, full, blocks=8):
     """Operations per sample and step that the Monte Carlo program executes: its quiet step for all samples
     (counted in its own time loop) plus the full step (``full``, per sample) for the groups of EVENT_GROUP
     samples that run it. How many groups run is measured on ``blocks`` blocks of the study's samples: a
-    sample runs the full step where its series (``lf.run``) has a switch, or a peak of zp, vp or Fb that
+    sample runs the full step where its series (``lf.run``) has a switch, or a peak of zp, vp, Fb, Fs or ap that
     may raise its running maximum before the first re-contact (the tests of ``solver._quiet_step`` and
     ``evaluate.running_quiet``). Returns (flops, vector ops, groups per block and step). The accumulator
     (which holds refined peaks) is at least the grid's running maximum, so the count of groups is an upper
@@ -214,7 +214,7 @@ def sparse_work(st, full, blocks=8):
 
     def series(th):
         device, soil = _models(st, list(th))
-        return lf.run(device, soil, opt, keep=("event", "zp", "vp", "ap", "Fb", "dFb", "Fs", "dFs"))[0]
+        return lf.run(device, soil, opt, keep=("event", "zp", "vp", "ap", "jerk", "Fb", "dFb", "Fs", "dFs"))[0]
 
     s = {k: np.asarray(v)[:, 0] for k, v in jax.jit(jax.vmap(series))(jnp.asarray(theta)).items()}
     # evaluate.running_quiet itself, on all steps at once, with the grid's running maximum for the accumulator
@@ -222,7 +222,8 @@ def sparse_work(st, full, blocks=8):
 
     r0 = {k: v[:, :-1] for k, v in s.items()}
     r1 = {k: v[:, 1:] for k, v in s.items()}
-    acc = {k: np.maximum.accumulate(s[x], axis=1)[:, :-1] for k, x in (("s", "zp"), ("v", "vp"), ("Fb", "Fb"), ("Fs", "Fs"))}
+    acc = {k: np.maximum.accumulate(s[x], axis=1)[:, :-1]
+           for k, x in (("s", "zp"), ("v", "vp"), ("Fb", "Fb"), ("Fs", "Fs"), ("a", "ap"))}
     acc["first"] = np.cumsum(s["event"] == 3, axis=1)[:, :-1] == 0
     loud = (s["event"][:, 1:] != 0) | ~np.asarray(running_quiet(acc, r0, r1, opt.dt))
     count = loud.reshape(blocks, CPU_BATCH, -1).sum(axis=1)
