@@ -189,17 +189,22 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _positive_int(option):
+def _int_at_least(option, low: int):
+    """A parser of an integer >= ``low`` for ``option`` (one-line ParameterError otherwise)."""
     def parse(text):
         try:
             v = int(text)
         except ValueError:
-            raise ParameterError(option, f"must be an integer >= 1, got {text!r}") from None
-        if v < 1:
-            raise ParameterError(option, f"must be an integer >= 1, got {v}")
+            raise ParameterError(option, f"must be an integer >= {low}, got {text!r}") from None
+        if v < low:
+            raise ParameterError(option, f"must be an integer >= {low}, got {v}")
         return v
 
     return parse
+
+
+def _positive_int(option):
+    return _int_at_least(option, 1)
 
 
 def _sample_indices(option, text) -> tuple:
@@ -236,16 +241,6 @@ def _join_processes(args) -> None:
                                               f"--num-processes and --process-id where no cluster provides them): {first}") from None
 
 
-def _process_index(text, option):
-    try:
-        v = int(text)
-    except ValueError:
-        raise ParameterError(option, f"must be an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise ParameterError(option, f"must be an integer >= 0, got {v}")
-    return v
-
-
 def cmd_montecarlo(args) -> int:
     from . import scenario as sc
     from .montecarlo import run_to_files, study
@@ -253,21 +248,14 @@ def cmd_montecarlo(args) -> int:
     if args.num_processes is not None:
         args.num_processes = _positive_int("--num-processes")(args.num_processes)
     if args.process_id is not None:
-        args.process_id = _process_index(args.process_id, "--process-id")
+        args.process_id = _int_at_least("--process-id", 0)(args.process_id)
     _check_output("-o/--output", args.output, (".csv",))
     _check_output("--json", args.json, (".json",))
     _check_output("--plot", args.plot, (".png", ".pdf", ".svg"))
     _check_output("--tornado", args.tornado, (".png", ".pdf", ".svg"))
     samples = None if args.samples is None else _positive_int("--samples")(args.samples)
     chunk = None if args.chunk_size is None else _positive_int("--chunk-size")(args.chunk_size)
-    seed = None
-    if args.seed is not None:
-        try:
-            seed = int(args.seed)
-        except ValueError:
-            raise ParameterError("--seed", f"must be an integer >= 0, got {args.seed!r}") from None
-        if seed < 0:
-            raise ParameterError("--seed", f"must be an integer >= 0, got {seed}")
+    seed = None if args.seed is None else _int_at_least("--seed", 0)(args.seed)
     elast = 0
     if args.elasticities is not None:
         elast = _positive_int("--elasticities")(args.elasticities)

@@ -99,6 +99,12 @@ def _shifted(x, k: int, fill):
     return jnp.concatenate([x[k:], pad]) if k > 0 else jnp.concatenate([pad, x[:k]])
 
 
+def _parabola(f0, f1, f2):
+    """(a, b) of the parabola f0 + a x + b x^2 through f0, f1, f2 at x = 0, 1, 2 (a: the one-sided
+    second-order slope at x = 0, times the spacing)."""
+    return 0.5 * (-3.0 * f0 + 4.0 * f1 - f2), 0.5 * (f0 - 2.0 * f1 + f2)
+
+
 def cubic_nodes(force, m: int, loaded):
     """The ``"cubic"`` force at the m + 1 nodes t_k + j T / m, j = 0 .. m, of every sample interval k: shape
     (n - 1, m + 1), the last node of an interval the next sample; the steps between nodes take it linear.
@@ -120,15 +126,15 @@ def cubic_nodes(force, m: int, loaded):
     Lp, Lp2, Ln, Ln2 = (_shifted(L, k, False) for k in (-1, -2, 1, 2))
     # slopes per sample interval (dF/dt times T)
     d = jnp.where(Lp & Ln, 0.5 * (Fn - Fp),
-                  jnp.where(Ln, jnp.where(Ln2, 0.5 * (-3.0 * F + 4.0 * Fn - Fn2), Fn - F),
-                            jnp.where(Lp2, 0.5 * (3.0 * F - 4.0 * Fp + Fp2), F - Fp)))
+                  jnp.where(Ln, jnp.where(Ln2, _parabola(F, Fn, Fn2)[0], Fn - F),
+                            jnp.where(Lp2, -_parabola(F, Fp, Fp2)[0], F - Fp)))
     th = jnp.arange(m + 1, dtype=jnp.float64) / m
     F0, F1, d0, d1 = F[:-1, None], F[1:, None], d[:-1, None], d[1:, None]
     line = F0 + (F1 - F0) * th
     cubic = hermite_value(th, F0, d0, F1, d1)
     # the uplift: F(k + theta) = F_k + a theta + b theta^2 from the last three loaded samples; its first zero
     # theta_u = 2 F_k / (-a + sqrt(a^2 - 4 b F_k)) where the force falls (a < 0) and reaches zero
-    a, b = d0, 0.5 * (F0 - 2.0 * Fp[:-1, None] + Fp2[:-1, None])
+    a, b = d0, _parabola(F0, Fp[:-1, None], Fp2[:-1, None])[1]
     disc = a * a - 4.0 * b * F0
     falls = (L[:-1] & ~L[1:] & Lp[:-1] & Lp2[:-1])[:, None] & (a < 0) & (disc >= 0) & (F0 > 0)
     th_u = 2.0 * F0 / jnp.where(falls, -a + jnp.sqrt(jnp.where(falls, disc, 1.0)), 1.0)  # masked: no nan
@@ -194,7 +200,7 @@ def onset_state(system: System, force, fs: float, onset, squarings: int = SQUARI
         y = expm_fixed(driven_mode_matrix(system, 0.0), tau, squarings)[:N_STATE] @ rest
         return (y[0], y[1], y[2], y[3], y[4], 1.0 + zero, zero), k0
     F3 = force[jnp.minimum(k0 + 2, n - 1)]
-    a, b = 0.5 * (-3.0 * F1 + 4.0 * F2 - F3), 0.5 * (F1 - 2.0 * F2 + F3)  # F(k0 + x) = F1 + a x + b x^2
+    a, b = _parabola(F1, F2, F3)  # F(k0 + x) = F1 + a x + b x^2
     x = -(tau / T) * (1.0 - jnp.arange(pieces + 1, dtype=jnp.float64) / pieces)  # the nodes, onset to k0
     F_nodes = jnp.maximum(F1 + x * (a + x * b), 0.0)
     piece = tau / pieces

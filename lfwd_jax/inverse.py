@@ -881,7 +881,7 @@ def _onset(x, fs: float, level: float = 0.1, noise_sd: float = 6.0):
 LOADED_SD = 3.0
 
 
-def _force_onset(F, fs: float, level: float = 0.01, noise_sd: float = 6.0, back_sd: float = 3.0) -> tuple[int, float, float]:
+def _force_onset(F, fs: float, level: float = 0.01, noise_sd: float = 6.0, back_sd: float = LOADED_SD) -> tuple[int, float, float]:
     """Index (>= 1) of the first loaded sample of a load-cell force segment (the impact lies in the interval
     before it), the force at rest (the pre-trigger's median) [N] and the noise sd [N].
 

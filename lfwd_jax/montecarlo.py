@@ -661,12 +661,11 @@ def run_chunks(st: Study, parts: Path | None = None, resume: bool = False, progr
                 shutil.rmtree(parts)
             parts.mkdir(parents=True, exist_ok=True)
             write_atomic(parts / MANIFEST, lambda t: Path(t).write_text(json.dumps(manifest, indent=1)))
-        if jax.process_count() > 1:  # every process runs the chunks process 0 has not found, in step
-            width = len(st.columns) + len(OUTPUT_KEYS)
-            found = _from_lead(np.array([int(k in done) for k in range(n_chunks)], np.int32))
-            done = {k: _from_lead(done[k] if lead else np.zeros((min(st.chunk_size, st.samples - k * st.chunk_size),
-                                                                 width)))
-                    for k in np.flatnonzero(found).tolist()}
+        # every process runs the chunks process 0 has not found, in step (one process: done as it is)
+        width = len(st.columns) + len(OUTPUT_KEYS)
+        found = _from_lead(np.array([int(k in done) for k in range(n_chunks)], np.int32))
+        done = {k: _from_lead(done[k] if lead else np.zeros((min(st.chunk_size, st.samples - k * st.chunk_size), width)))
+                for k in np.flatnonzero(found).tolist()}
     if len(done) < n_chunks:
         compiled_chunk(st)
     bar = _progress(st.samples, progress and lead)
