@@ -32,7 +32,7 @@ from ._io import write_atomic
 SUBDIR = "programs"
 
 _DIR: Path | None = None
-_LOADED: dict = {}  # full key -> compiled program, for the rest of the process
+_LOADED: dict = {}  # full key -> its compiled _Lowered, for the rest of the process
 _SOURCE: list = []  # the package source's hash, computed once
 _CONSTANT = re.compile(r"_?[A-Z][A-Z0-9_]*$")
 
@@ -76,6 +76,8 @@ def _fingerprint() -> str:
 
 def _aval(x) -> str:
     sharding = getattr(x, "sharding", None)
+    if isinstance(x, jax.ShapeDtypeStruct):
+        return f"{x.shape}:{x.dtype}:{sharding}"
     return f"{jax.numpy.shape(x)}:{jax.numpy.result_type(x)}:{sharding}"
 
 
@@ -91,12 +93,33 @@ def _key(name: str, static_key: str, leaves, treedef) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:40]
 
 
-def cached(name: str, fn, static_key, args: tuple, compiler_options=None):
-    """``fn`` compiled for ``args`` (a tuple of pytrees of arrays) from a program kept on disk, or None.
+class _Lowered:
+    """A kept program lowered for its arguments: ``compile()`` gives a callable of the same arguments (and
+    keeps it for the rest of the process), ``out_info`` its results' shapes and dtypes."""
 
-    Returns a callable of the same arguments, or None where programs are not kept (no compilation cache, a
-    ``static_key`` of None, a program that cannot be exported, or a run over several processes, whose
-    processes would each write the same file): the caller then calls ``fn`` directly.
+    def __init__(self, key, lowered):
+        self.key, self.lowered, self.out_info, self.program = key, lowered, lowered.out_info, None
+
+    def compile(self, compiler_options=None):
+        if self.program is None:
+            compiled = self.lowered.compile(compiler_options)
+
+            def call(*a):
+                return compiled(*jax.tree.leaves(a))
+
+            self.program, self.lowered = call, None
+            _LOADED[self.key] = self
+        return self.program
+
+
+def lowered(name: str, fn, static_key, args: tuple, compiler_options=None):
+    """``fn`` lowered for ``args`` (a tuple of pytrees of arrays, or of ``jax.ShapeDtypeStruct``) from a
+    program kept on disk, or None.
+
+    Returns an object whose ``compile()`` gives a callable of the same arguments (XLA's compile, which may run
+    on another thread: it does not hold Python's lock), or None where programs are not kept (no compilation
+    cache, a ``static_key`` of None, a program that cannot be exported, or a run over several processes,
+    whose processes would each write the same file): the caller then lowers ``fn`` itself.
     ``static_key``: a string that holds everything ``fn`` closes over that shapes its trace.
     """
     if _DIR is None or static_key is None or jax.process_count() > 1:
@@ -107,11 +130,11 @@ def cached(name: str, fn, static_key, args: tuple, compiler_options=None):
         return _LOADED[key]
     path = _DIR / f"{name}-{key}.jaxexport"
 
-    def compiled(exported):
-        return jax.jit(exported.call, compiler_options=compiler_options).lower(*leaves).compile()
+    def lower(exported):
+        return jax.jit(exported.call, compiler_options=compiler_options).lower(*leaves)
 
     try:
-        program = compiled(jax.export.deserialize(bytearray(path.read_bytes())))
+        program = lower(jax.export.deserialize(bytearray(path.read_bytes())))
     except Exception:  # noqa: BLE001 - no file yet, or one that cannot be read back: export it again
         program = None
     if program is None:
@@ -130,10 +153,13 @@ def cached(name: str, fn, static_key, args: tuple, compiler_options=None):
             write_atomic(path, lambda tmp: tmp.write_bytes(bytes(data)))
         except OSError:
             pass  # an unwritable cache only costs time
-        program = compiled(exported)
+        program = lower(exported)
+    return _Lowered(key, program)
 
-    def call(*a):
-        return program(*jax.tree.leaves(a))
 
-    _LOADED[key] = call
-    return call
+def cached(name: str, fn, static_key, args: tuple, compiler_options=None):
+    """``fn`` compiled for ``args`` (a tuple of pytrees of arrays) from a program kept on disk, or None:
+    :func:`lowered`, compiled. Returns a callable of the same arguments, or None where programs are not
+    kept (the caller then calls ``fn`` directly)."""
+    kept = lowered(name, fn, static_key, args, compiler_options)
+    return None if kept is None else kept.compile()

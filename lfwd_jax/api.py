@@ -48,7 +48,8 @@ def run_reduced(device: Device, soil, options: Options):
 
 
 @partial(jax.jit, static_argnames=("sparse", "s_max_only"))
-def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True, steps=None, s_max_only: bool = False):
+def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True, steps=None, s_max_only: bool = False,
+                     tables=None):
     """:func:`run_reduced` for B samples at once: Device and soil leaves of shape (B,) (or scalars), no vmap.
 
     The B drops advance together in one scan. At each step every sample takes a short step, and only the
@@ -66,7 +67,9 @@ def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True
     leaves instead.
 
     ``sparse=False``: every step runs the event code for all samples (what suits a GPU); the propagators are
-    still computed batched (:func:`lfwd_jax.solver.propagators_many`).
+    still computed batched (:func:`lfwd_jax.solver.propagators_many`). ``tables``: those propagators, (B, 4,
+    5, 7), where the caller computed them (``lf.montecarlo`` does, in a program of its own); the same
+    numbers to round-off.
 
     ``s_max_only``: only ``s_max_mm``, ``Evd_MN_m2`` and ``s_max_step``, the step of the record after which
     s_max is reached (int); the other peaks are not refined, so fewer steps take the event code. ``steps``
@@ -76,7 +79,7 @@ def run_reduced_many(device: Device, soil, options: Options, sparse: bool = True
     """
     device, system = batched_system(device, soil)
     init, update, quiet = running_fold(options.dt, sparse=sparse, s_max_only=s_max_only)
-    acc, info = reduce_system(system, options, init, update, quiet=quiet, steps=steps)
+    acc, info = reduce_system(system, options, init, update, quiet=quiet, steps=steps, tables=tables)
     if s_max_only:
         return {**s_max_figures(acc["s"], device.plate_radius), "s_max_step": acc["n_s"]}
     return running_figures(acc, info, device.plate_radius)

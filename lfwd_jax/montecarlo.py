@@ -303,14 +303,15 @@ def _scenario_value(st: Study, name: str) -> float:
     return float(getattr(st.scenario.device if section == "device" else st.scenario.soil, key))
 
 
-def _figures_many(st: Study, thetas, names=None, steps=None, s_max_only=False):
+def _figures_many(st: Study, thetas, names=None, steps=None, s_max_only=False, tables=None):
     """The figures of a batch of samples, thetas (B, d): one scan for all of them
-    (:func:`lfwd_jax.api.run_reduced_many`, with its ``steps`` and ``s_max_only``; its sparse event path on
-    CPU devices). A dict of (B,) arrays."""
+    (:func:`lfwd_jax.api.run_reduced_many`, with its ``steps``, ``s_max_only`` and ``tables``; its sparse
+    event path on CPU devices). A dict of (B,) arrays."""
     from .api import run_reduced_many
 
     device, soil = _models(st, [thetas[:, j] for j in range(thetas.shape[1])], names)
-    ev = run_reduced_many(device, soil, st.options, sparse=_on_cpu(), steps=steps, s_max_only=s_max_only)
+    ev = run_reduced_many(device, soil, st.options, sparse=_on_cpu(), steps=steps, s_max_only=s_max_only,
+                          tables=tables)
     return {k: v[0] for k, v in ev.items()}
 
 
@@ -470,15 +471,16 @@ def _compiler_options(quick: bool = False):
     return options
 
 
-def _batched(fn, n_args=1, quick=False):
+def _batched(fn, n_args=1, quick=False, options=True):
     """jit of ``fn``, a function of a batch of samples (arrays with a leading sample axis); on CPU devices a
     loop over CPU_BATCH-sample blocks, run by every device on its own shard (shard_map) when there are
-    several, compiled with :func:`_compiler_options`. Elsewhere the whole sharded batch in one call."""
+    several, compiled with :func:`_compiler_options` (``options=False``: the caller gives them to the
+    compile). Elsewhere the whole sharded batch in one call."""
     def local(*xs):
         return _in_blocks(fn, xs)
 
     if _on_cpu():
-        options = _compiler_options(quick)
+        options = _compiler_options(quick) if options else None
         if len(_devices(quick)) == 1:
             return jax.jit(local, compiler_options=options)
         from jax.sharding import PartitionSpec
@@ -489,17 +491,30 @@ def _batched(fn, n_args=1, quick=False):
     return jax.jit(fn)
 
 
-def _chunk_program(st: Study):
-    """jit of the batch i -> (theta_i, figures_i) of sample indices, the sample axis sharded over jax.devices()."""
+def _chunk_programs(st: Study):
+    """The two jit programs of a chunk, the sample axis sharded over the devices of :func:`_devices`:
+    ``draw``, sample indices i -> (theta_i, the propagators of sample i's four modes), and ``simulate``,
+    (theta, propagators) -> figures. One program would do, but as two XLA compiles them at once on two
+    cores (:func:`compile_ahead`). The numbers are those of one program to round-off (XLA compiles the
+    propagators' loops in another context: up to 5e-15 relative, tests/test_montecarlo.py), and still the
+    same whatever the chunk size and device count."""
     key = ("chunk", _quick(st.samples)) + _key(st)
     if key not in _PROGRAMS:
+        from .api import batched_system
+        from .solver import propagators_many
 
-        def batch(i):
+        def draw(i):
             theta = jax.vmap(lambda k: _parameters(st, k))(i)
-            f = _figures_many(st, theta)
-            return theta, jnp.stack([f[k] for k in OUTPUT_KEYS], axis=1)
+            device, soil = _models(st, [theta[:, j] for j in range(theta.shape[1])])
+            return theta, propagators_many(batched_system(device, soil)[1], st.options)
 
-        _PROGRAMS[key] = _batched(batch, quick=_quick(st.samples))
+        def simulate(theta, tables):
+            f = _figures_many(st, theta, tables=tables)
+            return jnp.stack([f[k] for k in OUTPUT_KEYS], axis=1)
+
+        quick = _quick(st.samples)  # (compiler options given to the compile: compile_ahead)
+        _PROGRAMS[key] = (_batched(draw, quick=quick, options=False),
+                          _batched(simulate, n_args=2, quick=quick, options=False))
     return _PROGRAMS[key]
 
 
@@ -508,13 +523,19 @@ def _padded(n: int, quick: bool = False) -> int:
     return -(-n // nd) * nd
 
 
+def _sharding(quick: bool = False):
+    """The sharding of a program's sample axis: the one device of :func:`_devices`, or split over them."""
+    from jax.sharding import NamedSharding, PartitionSpec, SingleDeviceSharding
+
+    devices = _devices(quick)
+    if len(devices) == 1:
+        return SingleDeviceSharding(devices[0])
+    return NamedSharding(_mesh(quick), PartitionSpec("samples"))
+
+
 def _put(x, quick: bool = False):
     """x on the devices of :func:`_devices`, sharded on its first axis."""
-    if len(_devices(quick)) == 1:
-        return jax.device_put(x, _devices(quick)[0])
-    from jax.sharding import NamedSharding, PartitionSpec
-
-    return jax.device_put(x, NamedSharding(_mesh(quick), PartitionSpec("samples")))
+    return jax.device_put(x, _sharding(quick))
 
 
 def _width(st: Study) -> int:
@@ -522,16 +543,77 @@ def _width(st: Study) -> int:
     return _padded(min(st.chunk_size, st.samples), _quick(st.samples))
 
 
-def compiled_chunk(st: Study):
-    """The compiled chunk program (ahead of time, cached), so that compilation is timed apart."""
+def _compiled_key(st: Study) -> tuple:
     quick = _quick(st.samples)
-    key = ("compiled", _width(st), len(_devices(quick)), quick) + _key(st)
-    if key not in _PROGRAMS:
-        x = _put(np.arange(_width(st), dtype=np.int64), quick)
-        prog = _chunk_program(st)
-        kept = _programs.cached("montecarlo", prog, repr(key), (x,), _compiler_options(quick))  # a rerun skips the trace
-        _PROGRAMS[key] = kept if kept is not None else prog.lower(x).compile()
-    return _PROGRAMS[key]
+    return ("compiled", _width(st), len(_devices(quick)), quick) + _key(st)
+
+
+_BACKGROUND: list = []  # the threads that compile ahead, started on first use
+
+
+def compile_ahead(st: Study) -> None:
+    """Trace and lower the chunk programs of ``st`` here, and leave XLA's compiles to two background threads.
+
+    XLA compiles without holding Python's lock. The simulation program, the larger, is lowered first (its
+    arguments' shapes are known without the draw program) and compiles while the draw program is lowered and
+    compiled on the other core and while the caller checks the samples (:func:`check_samples`);
+    :func:`compiled_chunk` waits for both. A cold first call of a small study took 0.5-0.7 s less than with
+    one program compiled after the checks (docs/performance.md, "The first call"). A no-op where the programs
+    are compiled or being compiled.
+    """
+    from .solver import propagators_many_shape
+
+    key = _compiled_key(st)
+    if key in _PROGRAMS:
+        return
+    if not _BACKGROUND:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _BACKGROUND.append(ThreadPoolExecutor(max_workers=2, thread_name_prefix="lfwd-compile"))
+    quick, width = _quick(st.samples), _width(st)
+    sharding = _sharding(quick)
+    draw, simulate = _chunk_programs(st)
+
+    def lowered(name, prog, args):  # a rerun reads the traced program back (lfwd_jax/_programs.py)
+        kept = _programs.lowered(name, prog, repr(key), args)
+        return kept if kept is not None else prog.lower(*args)
+
+    def compile_(low):  # on a background thread, with the options (their probe compile, once, there too)
+        return low.compile(_compiler_options(quick))
+
+    drawn = tuple(jax.ShapeDtypeStruct(shape, jnp.float64, sharding=sharding)
+                  for shape in ((width, len(st.names)), propagators_many_shape(width)))
+    simulate_c = _BACKGROUND[0].submit(compile_, lowered("montecarlo", simulate, drawn))
+    low = lowered("montecarlo_draw", draw, (_put(np.arange(width, dtype=np.int64), quick),))
+    if [(o.shape, o.dtype) for o in low.out_info] != [(o.shape, o.dtype) for o in drawn]:
+        raise RuntimeError(f"the draw program gives {low.out_info}, the simulation program takes {drawn}")
+    draw_c = _BACKGROUND[0].submit(compile_, low)
+
+    def chunk(x):
+        theta, tables = jax.device_put(draw_c.result()(x), sharding)  # (a no-op where they are there already)
+        return theta, simulate_c.result()(theta, tables)
+
+    _PROGRAMS[key] = (chunk, simulate_c, draw_c)
+
+
+def _waited(st: Study, *which):
+    """The compiled programs ``which`` (1: simulate, 2: draw) of :func:`compile_ahead`'s entry, waited for; a
+    compile that failed raises here, and is dropped, so that the next call compiles again."""
+    entry = _PROGRAMS[_compiled_key(st)]
+    try:
+        got = [entry[k].result() for k in which]
+    except BaseException:
+        _PROGRAMS.pop(_compiled_key(st), None)
+        raise
+    return got[0] if len(got) == 1 else got
+
+
+def compiled_chunk(st: Study):
+    """The compiled chunk program, indices -> (theta, figures), so that compilation is timed apart: the two
+    programs of :func:`_chunk_programs`, compiled ahead of time (:func:`compile_ahead`; this waits for them)."""
+    compile_ahead(st)
+    _waited(st, 1, 2)
+    return _PROGRAMS[_compiled_key(st)][0]
 
 
 def simulate_chunk(st: Study, start: int, size: int) -> np.ndarray:
@@ -555,11 +637,21 @@ def check_samples(st: Study) -> None:
 
     The samples are drawn (cheap) chunk by chunk and passed through the Device/soil validation; a value out
     of range raises a ScenarioError naming ``montecarlo.vary.<section>.<key>``. dt is checked against the
-    stiffest oscillation and the fastest decay at the corners of the sampled box (:func:`_corners`).
+    stiffest oscillation and the fastest decay at the corners of the sampled box (:func:`_corners`). A small
+    study whose chunk programs are compiling (:func:`compile_ahead`) is drawn by the chunks' draw program.
     """
     lo = np.full(len(st.names), np.inf)
     hi = np.full(len(st.names), -np.inf)
-    prog = _parameter_program(st)
+    if _quick(st.samples) and _compiled_key(st) in _PROGRAMS:
+        # the chunks' own draw program, which compile_ahead compiles anyway: a small study's checks then
+        # compile nothing of their own (its first call is mostly compiles), and bound the values it simulates
+        draw = _waited(st, 2)
+
+        def prog(i):
+            return _fetch(draw(_put(i, True))[0])
+    else:
+        prog = _parameter_program(st)
+
     width = _width(st)
     for start in range(0, st.samples, width):
         size = min(width, st.samples - start)
@@ -881,6 +973,7 @@ def montecarlo(scenario, samples=None, seed=None, vary=None, correlation=None, c
     st = study(scenario, samples=samples, seed=seed, vary=vary, correlation=correlation, chunk_size=chunk_size,
                dt=dt, duration=duration)
     keep = check_keep_series(st, keep_series)
+    compile_ahead(st)  # overlaps the checks
     check_samples(st)
     rows, rate = run_chunks(st, progress=progress)
     return _result(st, rows, rate, keep)
@@ -931,6 +1024,8 @@ def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False
     """
     keep = check_keep_series(st, keep_series, field="--series")
     wrt = check_wrt(st, elasticity_wrt, field="--wrt")
+    if not resume:
+        compile_ahead(st)  # overlaps the checks (a resumed run may have every chunk already)
     check_samples(st)
     parts = parts_dir(output)
     rows, rate = run_chunks(st, parts=parts, resume=resume, progress=progress)

@@ -232,6 +232,11 @@ def propagators_many(system: System, options: Options):
     return jnp.moveaxis(tables, -1, 0)
 
 
+def propagators_many_shape(batch: int) -> tuple:
+    """The shape of :func:`propagators_many` of ``batch`` systems, known without tracing it."""
+    return (batch, len(_modes()), N_STATE, N_AUG)
+
+
 def _pattern(system: System, driven: bool = False) -> np.ndarray:
     """Static (5, 7) mask ((5, 9) for the load-driven mode) of the propagator entries that can be nonzero
     in any mode, for this model type."""
@@ -908,7 +913,7 @@ def _vector_doubles(cpuinfo: str = "/proc/cpuinfo") -> int:
 EVENT_GROUP = _vector_doubles()
 
 
-def reduce_system(system: System, options: Options, init, update, quiet=None, steps=None):
+def reduce_system(system: System, options: Options, init, update, quiet=None, steps=None, tables=None):
     """Like :func:`simulate_system`, but keep no series: fold every step into running figures instead.
 
     ``init(record)`` and ``update(acc, record_before, record_after)`` see the records of the grid points as
@@ -930,6 +935,8 @@ def reduce_system(system: System, options: Options, init, update, quiet=None, st
     ``options.n_steps``), by a ``lax.while_loop`` instead of the scan; the figures are then those of the
     shortened record, bit for bit its first steps. The Monte Carlo elasticities use it to stop where every
     sample of a block has reached its s_max (:func:`lfwd_jax.evaluate.with_peak_step`).
+
+    ``tables``: the batch's :func:`propagators_many`, where the caller computed them (else computed here).
     """
     batched = jnp.ndim(system.m) == 1
     sparse = quiet is not None and options.switching == "masked"
@@ -1030,7 +1037,8 @@ def reduce_system(system: System, options: Options, init, update, quiet=None, st
         last = jnp.minimum(jnp.asarray(steps, n0.dtype), options.n_steps)
         return jax.lax.while_loop(lambda c: c[0] < last, lambda c: (c[0] + 1, body(c[1], c[0])[0]), (n0, c0))[1]
 
-    tables = propagators_many(system, options) if batched else None
+    if tables is None and batched:
+        tables = propagators_many(system, options)
     return _drops(system, options, one_drop, tables)
 
 

@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -153,6 +154,50 @@ def test_a_coarse_step_keeps_the_figures(st):
 def test_chunk_size_does_not_change_results(st, table):
     other, _ = run_chunks(dataclasses.replace(st, chunk_size=7))
     np.testing.assert_array_equal(other, table)
+
+
+def test_the_two_chunk_programs_equal_one_program(st, table):
+    """A chunk runs as two programs, the draw with the propagators and then the simulation, so that XLA
+    compiles them at once (montecarlo.compile_ahead). The table equals that of one program that computes
+    each block's propagators inside its own simulation, as lf.run_reduced_many does by itself, to round-off
+    (XLA compiles the propagators' loops in another context: 15 of the 481 numbers here differ, by at most
+    5e-15 relative; the benchmark's study gave the same table bit for bit). A wrong wiring (another sample's
+    or mode's propagators) would be off at 1e-3 or more."""
+    montecarlo = sys.modules["lfwd_jax.montecarlo"]
+
+    def one(i):
+        theta = jax.vmap(lambda k: montecarlo._parameters(st, k))(i)
+        f = montecarlo._figures_many(st, theta)
+        return theta, jnp.stack([f[k] for k in OUTPUT_KEYS], axis=1)
+
+    width = montecarlo._width(st)
+    rows = []
+    for start in range(0, st.samples, width):
+        x = montecarlo._put(np.arange(start, start + width, dtype=np.int64), montecarlo._quick(st.samples))
+        theta, out = montecarlo._batched(one, quick=montecarlo._quick(st.samples))(x)
+        rows.append(np.concatenate([np.asarray(theta), np.asarray(out)], axis=1))
+    np.testing.assert_allclose(np.concatenate(rows)[: st.samples], table, rtol=1e-13, atol=0)
+
+
+def test_the_checks_of_a_small_study_use_the_chunks_draw(st, table, monkeypatch):
+    """With the chunk programs compiling (compile_ahead), a small study's checks bound the values that the
+    chunks simulate, from the chunks' draw program, and compile no parameter program of their own; a value out
+    of range is still found."""
+    montecarlo = sys.modules["lfwd_jax.montecarlo"]
+    monkeypatch.setattr(montecarlo, "_PROGRAMS", {})
+    montecarlo.compile_ahead(st)
+    seen = []
+    monkeypatch.setattr(montecarlo, "_validate_values", lambda s, lo, hi: seen.append((lo, hi)))
+    check_samples(st)
+    d = len(st.names)
+    np.testing.assert_array_equal(seen[0][0], table[:, :d].min(0))
+    np.testing.assert_array_equal(seen[0][1], table[:, :d].max(0))
+    assert not [k for k in montecarlo._PROGRAMS if k[0] == "params"]
+    monkeypatch.undo()
+    wide = study(scenario({"vary": {"soil": {"E_dyn_l": {"dist": "normal", "mean": 8e7, "std": 8e7}}}, "samples": 64}))
+    montecarlo.compile_ahead(wide)
+    with pytest.raises(lf.ScenarioError, match="montecarlo.vary.soil.E_dyn_l"):
+        check_samples(wide)
 
 
 def test_a_small_study_compiles_quick_and_agrees_to_round_off(st, table, monkeypatch):

@@ -103,17 +103,20 @@ def test_a_kept_monte_carlo_chunk_gives_the_same_table(programs, monkeypatch):
                      "K_p": {"dist": "uniform", "low": 4e7, "high": 2e8}}}
     st = montecarlo.study(scen, samples=70, vary=vary, seed=3)
     x = montecarlo._put(np.arange(montecarlo._width(st), dtype=np.int64), montecarlo._quick(st.samples))
-    theta, direct = montecarlo._chunk_program(st).lower(x).compile()(x)
+    draw, simulate = montecarlo._chunk_programs(st)  # the chunk's two programs, called directly
+    theta, tables = draw.lower(x).compile()(x)
+    direct = simulate.lower(theta, tables).compile()(theta, tables)
     monkeypatch.setattr(montecarlo, "_PROGRAMS", dict(montecarlo._PROGRAMS))
     for key in [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]:
         del montecarlo._PROGRAMS[key]
     montecarlo.compiled_chunk(st)  # exported, kept
     assert len(list(programs.glob("montecarlo-*.jaxexport"))) == 1
+    assert len(list(programs.glob("montecarlo_draw-*.jaxexport"))) == 1
     for key in [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]:
         del montecarlo._PROGRAMS[key]
     attempts = _from_file_only(monkeypatch)
     theta_k, kept = montecarlo.compiled_chunk(st)(x)
-    assert not attempts and len(_programs._LOADED) == 1
+    assert not attempts and len(_programs._LOADED) == 2
     np.testing.assert_array_equal(np.asarray(theta_k), np.asarray(theta))
     np.testing.assert_array_equal(np.asarray(kept), np.asarray(direct))
     assert np.isfinite(np.asarray(direct)[:, :4]).all()
