@@ -512,7 +512,7 @@ def _chunk_programs(st: Study):
             f = _figures_many(st, theta, tables=tables)
             return jnp.stack([f[k] for k in OUTPUT_KEYS], axis=1)
 
-        quick = _quick(st.samples)  # (compiler options given to the compile: compile_ahead)
+        quick = _quick(st.samples)  # (compiler options: given to the compile, _compiling)
         _PROGRAMS[key] = (_batched(draw, quick=quick, options=False),
                           _batched(simulate, n_args=2, quick=quick, options=False))
     return _PROGRAMS[key]
@@ -551,69 +551,66 @@ def _compiled_key(st: Study) -> tuple:
 _BACKGROUND: list = []  # the threads that compile ahead, started on first use
 
 
-def compile_ahead(st: Study) -> None:
-    """Trace and lower the chunk programs of ``st`` here, and leave XLA's compiles to two background threads.
+def _compiling(name: str, prog, key: tuple, args: tuple, quick: bool):
+    """``prog`` lowered for ``args`` here (or its kept program read back, :mod:`lfwd_jax._programs`) and
+    compiled on a background thread with :func:`_compiler_options` (their probe compile, once, there too):
+    a Future, kept in _PROGRAMS under ``key`` for the rest of the process (:func:`_compiled_result` waits
+    for it). XLA compiles without holding Python's lock, so the caller traces the next program or checks
+    the samples meanwhile, and two compiles run at once on two cores (docs/performance.md, "The first call").
+    """
+    if key not in _PROGRAMS:
+        if not _BACKGROUND:
+            from concurrent.futures import ThreadPoolExecutor
 
-    XLA compiles without holding Python's lock. The simulation program, the larger, is lowered first (its
-    arguments' shapes are known without the draw program) and compiles while the draw program is lowered and
-    compiled on the other core and while the caller checks the samples (:func:`check_samples`);
-    :func:`compiled_chunk` waits for both. A cold first call of a small study took 0.5-0.7 s less than with
-    one program compiled after the checks (docs/performance.md, "The first call"). A no-op where the programs
-    are compiled or being compiled.
+            _BACKGROUND.append(ThreadPoolExecutor(max_workers=2, thread_name_prefix="lfwd-compile"))
+        kept = _programs.lowered(name, prog, repr(key), args)
+        low = kept if kept is not None else prog.lower(*args)
+        _PROGRAMS[key] = _BACKGROUND[0].submit(lambda: low.compile(_compiler_options(quick)))
+    return _PROGRAMS[key]
+
+
+def _compiled_result(key: tuple):
+    """The compiled program of :func:`_compiling`'s ``key``, waited for; a compile that failed raises here
+    and is dropped, so that the next call compiles again."""
+    try:
+        return _PROGRAMS[key].result()
+    except BaseException:
+        _PROGRAMS.pop(key, None)
+        raise
+
+
+def compile_ahead(st: Study) -> None:
+    """Start compiling the two chunk programs of ``st`` (:func:`_chunk_programs`) on background threads.
+
+    The simulation program, the larger, is lowered first (its arguments' shapes are known without the draw
+    program) and compiles while the draw program is lowered and compiled on the other core and while the
+    caller checks the samples (:func:`check_samples`); :func:`compiled_chunk` waits for both. A cold first
+    call of a small study took 0.5-0.7 s less than with one program compiled after the checks
+    (docs/performance.md, "The first call"). A no-op where the programs are compiled or being compiled.
     """
     from .solver import propagators_many_shape
 
-    key = _compiled_key(st)
-    if key in _PROGRAMS:
-        return
-    if not _BACKGROUND:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _BACKGROUND.append(ThreadPoolExecutor(max_workers=2, thread_name_prefix="lfwd-compile"))
-    quick, width = _quick(st.samples), _width(st)
+    quick, width, key = _quick(st.samples), _width(st), _compiled_key(st)
     sharding = _sharding(quick)
     draw, simulate = _chunk_programs(st)
-
-    def lowered(name, prog, args):  # a rerun reads the traced program back (lfwd_jax/_programs.py)
-        kept = _programs.lowered(name, prog, repr(key), args)
-        return kept if kept is not None else prog.lower(*args)
-
-    def compile_(low):  # on a background thread, with the options (their probe compile, once, there too)
-        return low.compile(_compiler_options(quick))
-
     drawn = tuple(jax.ShapeDtypeStruct(shape, jnp.float64, sharding=sharding)
                   for shape in ((width, len(st.names)), propagators_many_shape(width)))
-    simulate_c = _BACKGROUND[0].submit(compile_, lowered("montecarlo", simulate, drawn))
-    low = lowered("montecarlo_draw", draw, (_put(np.arange(width, dtype=np.int64), quick),))
-    if [(o.shape, o.dtype) for o in low.out_info] != [(o.shape, o.dtype) for o in drawn]:
-        raise RuntimeError(f"the draw program gives {low.out_info}, the simulation program takes {drawn}")
-    draw_c = _BACKGROUND[0].submit(compile_, low)
-
-    def chunk(x):
-        theta, tables = jax.device_put(draw_c.result()(x), sharding)  # (a no-op where they are there already)
-        return theta, simulate_c.result()(theta, tables)
-
-    _PROGRAMS[key] = (chunk, simulate_c, draw_c)
-
-
-def _waited(st: Study, *which):
-    """The compiled programs ``which`` (1: simulate, 2: draw) of :func:`compile_ahead`'s entry, waited for; a
-    compile that failed raises here, and is dropped, so that the next call compiles again."""
-    entry = _PROGRAMS[_compiled_key(st)]
-    try:
-        got = [entry[k].result() for k in which]
-    except BaseException:
-        _PROGRAMS.pop(_compiled_key(st), None)
-        raise
-    return got[0] if len(got) == 1 else got
+    _compiling("montecarlo", simulate, key + ("simulate",), drawn, quick)
+    _compiling("montecarlo_draw", draw, key + ("draw",), (_put(np.arange(width, dtype=np.int64), quick),), quick)
 
 
 def compiled_chunk(st: Study):
     """The compiled chunk program, indices -> (theta, figures), so that compilation is timed apart: the two
     programs of :func:`_chunk_programs`, compiled ahead of time (:func:`compile_ahead`; this waits for them)."""
     compile_ahead(st)
-    _waited(st, 1, 2)
-    return _PROGRAMS[_compiled_key(st)][0]
+    key, sharding = _compiled_key(st), _sharding(_quick(st.samples))
+    simulate, draw = _compiled_result(key + ("simulate",)), _compiled_result(key + ("draw",))
+
+    def chunk(x):
+        theta, tables = jax.device_put(draw(x), sharding)  # (a no-op where they are there already)
+        return theta, simulate(theta, tables)
+
+    return chunk
 
 
 def simulate_chunk(st: Study, start: int, size: int) -> np.ndarray:
@@ -642,10 +639,10 @@ def check_samples(st: Study) -> None:
     """
     lo = np.full(len(st.names), np.inf)
     hi = np.full(len(st.names), -np.inf)
-    if _quick(st.samples) and _compiled_key(st) in _PROGRAMS:
+    if _quick(st.samples) and _compiled_key(st) + ("draw",) in _PROGRAMS:
         # the chunks' own draw program, which compile_ahead compiles anyway: a small study's checks then
         # compile nothing of their own (its first call is mostly compiles), and bound the values it simulates
-        draw = _waited(st, 2)
+        draw = _compiled_result(_compiled_key(st) + ("draw",))
 
         def prog(i):
             return _fetch(draw(_put(i, True))[0])
@@ -1066,7 +1063,7 @@ def _peak_step_program(st: Study, quick=False):
             theta = jax.vmap(lambda k: _parameters(st, k))(i)
             return _figures_many(st, theta, s_max_only=True)["s_max_step"]
 
-        _PROGRAMS[key] = _batched(batch, quick=quick)
+        _PROGRAMS[key] = _batched(batch, quick=quick, options=False)  # (compiler options: _compiling)
     return _PROGRAMS[key]
 
 
@@ -1095,7 +1092,7 @@ def _elasticity_program(st: Study, wrt, quick=False):
             direction = (jnp.arange(len(names))[None, :] == cols[j][:, None]).astype(jnp.float64)
             return jax.jvp(log_evd, (jnp.log(full),), (direction,))[1]  # d ln Evd / d ln x
 
-        _PROGRAMS[key] = _batched(batch, n_args=3, quick=quick)
+        _PROGRAMS[key] = _batched(batch, n_args=3, quick=quick, options=False)  # (compiler options: _compiling)
     return _PROGRAMS[key]
 
 
@@ -1151,22 +1148,20 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     if n < 1:
         raise ParameterError("samples", f"must be >= 1, got {samples!r}")
     quick = _quick(n)
-    options = _compiler_options(quick)
     d = len(wrt)
     devices = len(_devices(quick))
     per_call = min(chunk_size, n)
     width_s = _padded(per_call, quick)  # samples per call of the peak-step program
     width = _padded(per_call * d, quick)  # pairs (sample, parameter) per call of the elasticity program
-    index = _put(np.zeros(width_s, dtype=np.int64), quick)
-    peaks = _peak_step_program(st, quick)
-    peaks = _programs.cached("peak_step", peaks, repr(("peak step", width_s, devices, quick) + _key(st)), (index,),
-                             options) or peaks
+    # the two programs compile at once on background threads, the larger first (docs/performance.md)
     pair = _put(np.zeros(width, dtype=np.int64), quick)
-    stop0 = _put(np.zeros(width, dtype=np.int32), quick)
-    prog = _elasticity_program(st, wrt, quick)
-    key = ("elast", wrt, width, devices, quick) + _key(st)
-    kept = _programs.cached("elasticities", prog, repr(key), (pair, pair, stop0), options)  # a rerun: no trace
-    prog = kept or prog
+    key = ("compiled elasticities", wrt, width, devices, quick) + _key(st)
+    _compiling("elasticities", _elasticity_program(st, wrt, quick), key,
+               (pair, pair, _put(np.zeros(width, dtype=np.int32), quick)), quick)
+    key_s = ("compiled peak step", width_s, devices, quick) + _key(st)
+    _compiling("peak_step", _peak_step_program(st, quick), key_s, (_put(np.zeros(width_s, dtype=np.int64), quick),),
+               quick)
+    peaks, prog = _compiled_result(key_s), _compiled_result(key)
     out = []
     for first in range(0, n, per_call):
         size = min(per_call, n - first)

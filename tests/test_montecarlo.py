@@ -212,7 +212,7 @@ def test_a_small_study_compiles_quick_and_agrees_to_round_off(st, table, monkeyp
     quick, _ = run_chunks(st)
     monkeypatch.setattr(montecarlo, "QUICK_SAMPLES", st.samples - 1)  # the same study counted as a large one
     full, _ = run_chunks(st)
-    assert sorted(k[3] for k in montecarlo._PROGRAMS if k[0] == "compiled") == [False, True]
+    assert sorted({k[3] for k in montecarlo._PROGRAMS if k[0] == "compiled"}) == [False, True]
     np.testing.assert_allclose(quick, full, rtol=1e-12, atol=0)
     np.testing.assert_allclose(quick, table, rtol=1e-12, atol=0)
 
@@ -257,9 +257,11 @@ def test_elasticities_equal_those_of_the_whole_record(st, monkeypatch):
     assert np.unique(steps).size > 3 and steps.max() < st.options.n_steps // 2
 
     def whole_record(st_, quick=False):
-        return lambda i: jnp.full(i.shape, st_.options.n_steps, jnp.int32)
+        return jax.jit(lambda i: jnp.full(i.shape, st_.options.n_steps, jnp.int32))
 
     monkeypatch.setattr(montecarlo, "_peak_step_program", whole_record)
+    monkeypatch.setattr(montecarlo, "_PROGRAMS", {k: v for k, v in montecarlo._PROGRAMS.items()
+                                                  if k[0] != "compiled peak step"})  # compiled again, from it
     whole = elasticities(st, samples=20, chunk_size=10)
     for k in whole:
         np.testing.assert_array_equal(ended[k], whole[k], err_msg=k)
@@ -409,8 +411,8 @@ scen = lf.load(sys.argv[1])
 def table(st):
     montecarlo._PROGRAMS.clear()
     rows, _ = run_chunks(st)
-    (key,) = [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]
-    assert key[2] == 4, key  # the chunk program ran on four devices
+    keys = [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]  # the chunk's simulation and draw
+    assert len(keys) == 2 and all(k[2] == 4 for k in keys), keys  # the chunk programs ran on four devices
     return rows
 
 

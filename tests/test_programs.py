@@ -163,12 +163,21 @@ def test_kept_elasticities_are_the_same(programs, monkeypatch):
     st = montecarlo.study(scen, samples=5, vary={"soil": {"E_dyn": {"dist": "lognormal", "median": 8e7, "cov": 0.3}}},
                           duration=0.03)
     monkeypatch.setattr(_programs, "_DIR", None)
+    monkeypatch.setattr(montecarlo, "_PROGRAMS", dict(montecarlo._PROGRAMS))
+
+    def forget_compiled():  # the programs compiled in this process (montecarlo._compiling)
+        for key in [k for k in montecarlo._PROGRAMS if k[0].startswith("compiled")]:
+            del montecarlo._PROGRAMS[key]
+
+    forget_compiled()
     direct = montecarlo.elasticities(st)["E_dyn"]
     _programs.enable(programs.parent)
+    forget_compiled()
     montecarlo.elasticities(st)
     assert len(list(programs.glob("elasticities-*.jaxexport"))) == 1
     assert len(list(programs.glob("peak_step-*.jaxexport"))) == 1  # the s_max steps that end its records
     attempts = _from_file_only(monkeypatch)
+    forget_compiled()
     kept = montecarlo.elasticities(st)["E_dyn"]
     assert not attempts and len(_programs._LOADED) == 2
     np.testing.assert_array_equal(kept, direct)
