@@ -1024,6 +1024,8 @@ def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False
     if not resume:
         compile_ahead(st)  # overlaps the checks (a resumed run may have every chunk already)
     check_samples(st)
+    if elasticity_samples or tornado_path:  # their programs compile while the chunks run
+        compile_elasticities_ahead(st, samples=elasticity_samples or None, wrt=wrt)
     parts = parts_dir(output)
     rows, rate = run_chunks(st, parts=parts, resume=resume, progress=progress)
     res = _result(st, rows, rate, keep)
@@ -1132,6 +1134,38 @@ def check_wrt(st: Study, wrt=None, field: str = "wrt") -> tuple:
     return wrt
 
 
+def _elasticity_count(st: Study, samples) -> int:
+    n = st.samples if samples is None else min(int(samples), st.samples)
+    if n < 1:
+        raise ParameterError("samples", f"must be >= 1, got {samples!r}")
+    return n
+
+
+def _elasticity_compiles(st: Study, n: int, wrt: tuple, chunk_size: int):
+    """Start compiling the two elasticity programs for the first ``n`` samples (:func:`_compiling`; the jvp
+    program, the larger, first, so that the peak-step program is lowered and compiled meanwhile). Returns
+    their keys and the layout (quick, devices, samples per call, and the widths of the two programs)."""
+    quick = _quick(n)
+    devices = len(_devices(quick))
+    per_call = min(chunk_size, n)
+    width_s = _padded(per_call, quick)  # samples per call of the peak-step program
+    width = _padded(per_call * len(wrt), quick)  # pairs (sample, parameter) per call of the elasticity program
+    pair = _put(np.zeros(width, dtype=np.int64), quick)
+    key = ("compiled elasticities", wrt, width, devices, quick) + _key(st)
+    _compiling("elasticities", _elasticity_program(st, wrt, quick), key,
+               (pair, pair, _put(np.zeros(width, dtype=np.int32), quick)), quick)
+    key_s = ("compiled peak step", width_s, devices, quick) + _key(st)
+    _compiling("peak_step", _peak_step_program(st, quick), key_s, (_put(np.zeros(width_s, dtype=np.int64), quick),),
+               quick)
+    return key, key_s, (quick, devices, per_call, width_s, width)
+
+
+def compile_elasticities_ahead(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> None:
+    """Start compiling the programs of :func:`elasticities` with the same arguments, so that they compile
+    while the study's chunks run (``lfwd montecarlo --elasticities``)."""
+    _elasticity_compiles(st, _elasticity_count(st, samples), check_wrt(st, wrt), chunk_size)
+
+
 def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> dict:
     """d ln Evd / d ln theta per sample (forward mode, vmapped) for the first ``samples`` samples, with
     respect to the fields ``wrt`` (:func:`check_wrt`: default the varied ones, ``"all"`` every positive one).
@@ -1144,23 +1178,9 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     Only fields with positive values can be differentiated logarithmically (a zero precompression cannot).
     """
     wrt = check_wrt(st, wrt)
-    n = st.samples if samples is None else min(int(samples), st.samples)
-    if n < 1:
-        raise ParameterError("samples", f"must be >= 1, got {samples!r}")
-    quick = _quick(n)
+    n = _elasticity_count(st, samples)
+    key, key_s, (quick, devices, per_call, width_s, width) = _elasticity_compiles(st, n, wrt, chunk_size)
     d = len(wrt)
-    devices = len(_devices(quick))
-    per_call = min(chunk_size, n)
-    width_s = _padded(per_call, quick)  # samples per call of the peak-step program
-    width = _padded(per_call * d, quick)  # pairs (sample, parameter) per call of the elasticity program
-    # the two programs compile at once on background threads, the larger first (docs/performance.md)
-    pair = _put(np.zeros(width, dtype=np.int64), quick)
-    key = ("compiled elasticities", wrt, width, devices, quick) + _key(st)
-    _compiling("elasticities", _elasticity_program(st, wrt, quick), key,
-               (pair, pair, _put(np.zeros(width, dtype=np.int32), quick)), quick)
-    key_s = ("compiled peak step", width_s, devices, quick) + _key(st)
-    _compiling("peak_step", _peak_step_program(st, quick), key_s, (_put(np.zeros(width_s, dtype=np.int64), quick),),
-               quick)
     peaks, prog = _compiled_result(key_s), _compiled_result(key)
     out = []
     for first in range(0, n, per_call):
