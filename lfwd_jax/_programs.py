@@ -76,8 +76,6 @@ def _fingerprint() -> str:
 
 def _aval(x) -> str:
     sharding = getattr(x, "sharding", None)
-    if isinstance(x, jax.ShapeDtypeStruct):
-        return f"{x.shape}:{x.dtype}:{sharding}"
     return f"{jax.numpy.shape(x)}:{jax.numpy.result_type(x)}:{sharding}"
 
 
@@ -94,11 +92,11 @@ def _key(name: str, static_key: str, leaves, treedef) -> str:
 
 
 class _Lowered:
-    """A kept program lowered for its arguments: ``compile()`` gives a callable of the same arguments (and
-    keeps it for the rest of the process), ``out_info`` its results' shapes and dtypes."""
+    """A kept program lowered for its arguments: ``compile(compiler_options)`` gives a callable of the same
+    arguments (and keeps it for the rest of the process)."""
 
     def __init__(self, key, lowered):
-        self.key, self.lowered, self.out_info, self.program = key, lowered, lowered.out_info, None
+        self.key, self.lowered, self.program = key, lowered, None
 
     def compile(self, compiler_options=None):
         if self.program is None:
@@ -112,11 +110,11 @@ class _Lowered:
         return self.program
 
 
-def lowered(name: str, fn, static_key, args: tuple, compiler_options=None):
+def lowered(name: str, fn, static_key, args: tuple):
     """``fn`` lowered for ``args`` (a tuple of pytrees of arrays, or of ``jax.ShapeDtypeStruct``) from a
     program kept on disk, or None.
 
-    Returns an object whose ``compile()`` gives a callable of the same arguments (XLA's compile, which may run
+    Returns an object whose ``compile(compiler_options)`` gives a callable of the same arguments (XLA's compile, which may run
     on another thread: it does not hold Python's lock), or None where programs are not kept (no compilation
     cache, a ``static_key`` of None, a program that cannot be exported, or a run over several processes,
     whose processes would each write the same file): the caller then lowers ``fn`` itself.
@@ -131,7 +129,7 @@ def lowered(name: str, fn, static_key, args: tuple, compiler_options=None):
     path = _DIR / f"{name}-{key}.jaxexport"
 
     def lower(exported):
-        return jax.jit(exported.call, compiler_options=compiler_options).lower(*leaves)
+        return jax.jit(exported.call).lower(*leaves)
 
     try:
         program = lower(jax.export.deserialize(bytearray(path.read_bytes())))
@@ -161,5 +159,5 @@ def cached(name: str, fn, static_key, args: tuple, compiler_options=None):
     """``fn`` compiled for ``args`` (a tuple of pytrees of arrays) from a program kept on disk, or None:
     :func:`lowered`, compiled. Returns a callable of the same arguments, or None where programs are not
     kept (the caller then calls ``fn`` directly)."""
-    kept = lowered(name, fn, static_key, args, compiler_options)
-    return None if kept is None else kept.compile()
+    kept = lowered(name, fn, static_key, args)
+    return None if kept is None else kept.compile(compiler_options)

@@ -471,23 +471,22 @@ def _compiler_options(quick: bool = False):
     return options
 
 
-def _batched(fn, n_args=1, quick=False, options=True):
+def _batched(fn, n_args=1, quick=False):
     """jit of ``fn``, a function of a batch of samples (arrays with a leading sample axis); on CPU devices a
     loop over CPU_BATCH-sample blocks, run by every device on its own shard (shard_map) when there are
-    several, compiled with :func:`_compiler_options` (``options=False``: the caller gives them to the
-    compile). Elsewhere the whole sharded batch in one call."""
+    several. Elsewhere the whole sharded batch in one call. Compiled by :func:`_compiling`, which gives the
+    compile :func:`_compiler_options`."""
     def local(*xs):
         return _in_blocks(fn, xs)
 
     if _on_cpu():
-        options = _compiler_options(quick) if options else None
         if len(_devices(quick)) == 1:
-            return jax.jit(local, compiler_options=options)
+            return jax.jit(local)
         from jax.sharding import PartitionSpec
 
         spec = PartitionSpec("samples")
         return jax.jit(jax.shard_map(local, mesh=_mesh(quick), in_specs=(spec,) * n_args, out_specs=spec,
-                                     check_vma=False), compiler_options=options)
+                                     check_vma=False))
     return jax.jit(fn)
 
 
@@ -512,9 +511,8 @@ def _chunk_programs(st: Study):
             f = _figures_many(st, theta, tables=tables)
             return jnp.stack([f[k] for k in OUTPUT_KEYS], axis=1)
 
-        quick = _quick(st.samples)  # (compiler options: given to the compile, _compiling)
-        _PROGRAMS[key] = (_batched(draw, quick=quick, options=False),
-                          _batched(simulate, n_args=2, quick=quick, options=False))
+        quick = _quick(st.samples)
+        _PROGRAMS[key] = (_batched(draw, quick=quick), _batched(simulate, n_args=2, quick=quick))
     return _PROGRAMS[key]
 
 
@@ -536,6 +534,11 @@ def _sharding(quick: bool = False):
 def _put(x, quick: bool = False):
     """x on the devices of :func:`_devices`, sharded on its first axis."""
     return jax.device_put(x, _sharding(quick))
+
+
+def _spec(shape, dtype, quick: bool = False):
+    """The argument of that shape and dtype, placed as :func:`_put` places it (what a program is lowered for)."""
+    return jax.ShapeDtypeStruct(shape, dtype, sharding=_sharding(quick))
 
 
 def _width(st: Study) -> int:
@@ -591,12 +594,10 @@ def compile_ahead(st: Study) -> None:
     from .solver import propagators_many_shape
 
     quick, width, key = _quick(st.samples), _width(st), _compiled_key(st)
-    sharding = _sharding(quick)
     draw, simulate = _chunk_programs(st)
-    drawn = tuple(jax.ShapeDtypeStruct(shape, jnp.float64, sharding=sharding)
-                  for shape in ((width, len(st.names)), propagators_many_shape(width)))
+    drawn = tuple(_spec(shape, jnp.float64, quick) for shape in ((width, len(st.names)), propagators_many_shape(width)))
     _compiling("montecarlo", simulate, key + ("simulate",), drawn, quick)
-    _compiling("montecarlo_draw", draw, key + ("draw",), (_put(np.arange(width, dtype=np.int64), quick),), quick)
+    _compiling("montecarlo_draw", draw, key + ("draw",), (_spec((width,), jnp.int64, quick),), quick)
 
 
 def compiled_chunk(st: Study):
@@ -1065,7 +1066,7 @@ def _peak_step_program(st: Study, quick=False):
             theta = jax.vmap(lambda k: _parameters(st, k))(i)
             return _figures_many(st, theta, s_max_only=True)["s_max_step"]
 
-        _PROGRAMS[key] = _batched(batch, quick=quick, options=False)  # (compiler options: _compiling)
+        _PROGRAMS[key] = _batched(batch, quick=quick)
     return _PROGRAMS[key]
 
 
@@ -1094,7 +1095,7 @@ def _elasticity_program(st: Study, wrt, quick=False):
             direction = (jnp.arange(len(names))[None, :] == cols[j][:, None]).astype(jnp.float64)
             return jax.jvp(log_evd, (jnp.log(full),), (direction,))[1]  # d ln Evd / d ln x
 
-        _PROGRAMS[key] = _batched(batch, n_args=3, quick=quick, options=False)  # (compiler options: _compiling)
+        _PROGRAMS[key] = _batched(batch, n_args=3, quick=quick)
     return _PROGRAMS[key]
 
 
@@ -1150,13 +1151,12 @@ def _elasticity_compiles(st: Study, n: int, wrt: tuple, chunk_size: int):
     per_call = min(chunk_size, n)
     width_s = _padded(per_call, quick)  # samples per call of the peak-step program
     width = _padded(per_call * len(wrt), quick)  # pairs (sample, parameter) per call of the elasticity program
-    pair = _put(np.zeros(width, dtype=np.int64), quick)
+    pair = _spec((width,), jnp.int64, quick)
     key = ("compiled elasticities", wrt, width, devices, quick) + _key(st)
-    _compiling("elasticities", _elasticity_program(st, wrt, quick), key,
-               (pair, pair, _put(np.zeros(width, dtype=np.int32), quick)), quick)
-    key_s = ("compiled peak step", width_s, devices, quick) + _key(st)
-    _compiling("peak_step", _peak_step_program(st, quick), key_s, (_put(np.zeros(width_s, dtype=np.int64), quick),),
+    _compiling("elasticities", _elasticity_program(st, wrt, quick), key, (pair, pair, _spec((width,), jnp.int32, quick)),
                quick)
+    key_s = ("compiled peak step", width_s, devices, quick) + _key(st)
+    _compiling("peak_step", _peak_step_program(st, quick), key_s, (_spec((width_s,), jnp.int64, quick),), quick)
     return key, key_s, (quick, devices, per_call, width_s, width)
 
 

@@ -170,11 +170,11 @@ def test_the_two_chunk_programs_equal_one_program(st, table):
         f = montecarlo._figures_many(st, theta)
         return theta, jnp.stack([f[k] for k in OUTPUT_KEYS], axis=1)
 
-    width = montecarlo._width(st)
+    width, quick = montecarlo._width(st), montecarlo._quick(st.samples)
     rows = []
     for start in range(0, st.samples, width):
-        x = montecarlo._put(np.arange(start, start + width, dtype=np.int64), montecarlo._quick(st.samples))
-        theta, out = montecarlo._batched(one, quick=montecarlo._quick(st.samples))(x)
+        x = montecarlo._put(np.arange(start, start + width, dtype=np.int64), quick)
+        theta, out = montecarlo._batched(one, quick=quick).lower(x).compile(montecarlo._compiler_options(quick))(x)
         rows.append(np.concatenate([np.asarray(theta), np.asarray(out)], axis=1))
     np.testing.assert_allclose(np.concatenate(rows)[: st.samples], table, rtol=1e-13, atol=0)
 

@@ -103,9 +103,10 @@ def test_a_kept_monte_carlo_chunk_gives_the_same_table(programs, monkeypatch):
                      "K_p": {"dist": "uniform", "low": 4e7, "high": 2e8}}}
     st = montecarlo.study(scen, samples=70, vary=vary, seed=3)
     x = montecarlo._put(np.arange(montecarlo._width(st), dtype=np.int64), montecarlo._quick(st.samples))
-    draw, simulate = montecarlo._chunk_programs(st)  # the chunk's two programs, called directly
-    theta, tables = draw.lower(x).compile()(x)
-    direct = simulate.lower(theta, tables).compile()(theta, tables)
+    draw, simulate = montecarlo._chunk_programs(st)  # the chunk's two programs, compiled directly
+    options = montecarlo._compiler_options(montecarlo._quick(st.samples))
+    theta, tables = draw.lower(x).compile(options)(x)
+    direct = simulate.lower(theta, tables).compile(options)(theta, tables)
     monkeypatch.setattr(montecarlo, "_PROGRAMS", dict(montecarlo._PROGRAMS))
     for key in [k for k in montecarlo._PROGRAMS if k[0] == "compiled"]:
         del montecarlo._PROGRAMS[key]
