@@ -55,13 +55,34 @@ from .evaluate import EVALUATION_KEYS
 from .result import S_MAX_PLAUSIBLE_MM
 from .solver import Options
 
-#: Distributions and their parameters (all required).
+#: Distributions and their canonical parameters: what a sample is drawn from (:meth:`Distribution.transform`)
+#: and what the summary and the resume fingerprint show.
 DISTRIBUTIONS = {
     "normal": ("mean", "std"),
     "lognormal": ("median", "cov"),
     "uniform": ("low", "high"),
     "truncnormal": ("mean", "std", "low", "high"),
 }
+
+#: The parameters a scenario may give for each distribution: one of these sets, exactly (the first is the
+#: canonical one). The others are converted (:meth:`Distribution.parse`): a normal's ``cov`` is std / |mean|;
+#: a lognormal's ``mean`` and ``std`` (or ``cov``) are those of the variable itself, ``mu`` and ``sigma``
+#: those of its logarithm; a truncated normal may leave out one of its bounds (no truncation on that side).
+PARAMETRIZATIONS = {
+    "normal": (("mean", "std"), ("mean", "cov")),
+    "lognormal": (("median", "cov"), ("mean", "cov"), ("mean", "std"), ("mu", "sigma")),
+    "uniform": (("low", "high"),),
+    "truncnormal": (("mean", "std", "low", "high"), ("mean", "std", "low"), ("mean", "std", "high"),
+                    ("mean", "cov", "low", "high"), ("mean", "cov", "low"), ("mean", "cov", "high")),
+}
+
+#: Other names of the distributions (scipy.stats' among them).
+DIST_ALIASES = {"gaussian": "normal", "lognorm": "lognormal", "log-normal": "lognormal",
+                "truncnorm": "truncnormal", "truncated_normal": "truncnormal", "truncated-normal": "truncnormal"}
+
+#: How each distribution's parameters may be given, in words (the error messages).
+_TAKES = {"normal": "mean and std, or mean and cov", "lognormal": "median and cov, mean and cov, mean and std, or mu and sigma",
+          "uniform": "low and high", "truncnormal": "mean and std (or cov), with low, high or both"}
 
 #: The figures of every sample, in the order of the CSV columns after the varied parameters.
 OUTPUT_KEYS = ("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N") + tuple(
@@ -98,32 +119,76 @@ class Distribution:
 
     @classmethod
     def parse(cls, field: str, spec) -> "Distribution":
-        """Validate ``{dist = ..., <params>}``; ScenarioError names ``field.<key>``."""
+        """Validate ``{dist = ..., <params>}`` (any of the kind's PARAMETRIZATIONS, its name or one of
+        DIST_ALIASES) and convert it to the canonical parameters; ScenarioError names ``field.<key>``."""
         if not isinstance(spec, dict):
             raise ScenarioError(field, f"must be a table like {{ dist = \"normal\", mean = ..., std = ... }}, got {spec!r}")
         if "dist" not in spec:
             raise ScenarioError(f"{field}.dist", f"is required; one of: {', '.join(DISTRIBUTIONS)}")
-        kind = spec["dist"]
+        given_kind = spec["dist"]
+        kind = DIST_ALIASES.get(given_kind, given_kind) if isinstance(given_kind, str) else None
         if kind not in DISTRIBUTIONS:
-            raise ScenarioError(f"{field}.dist", f"must be one of: {', '.join(DISTRIBUTIONS)}; got {kind!r}")
-        names = DISTRIBUTIONS[kind]
-        for key in spec:
-            if key != "dist" and key not in names:
-                raise ScenarioError(f"{field}.{key}", f"unknown key for dist {kind!r} (it takes: {', '.join(names)})")
-        for key in names:
-            if key not in spec:
-                raise ScenarioError(f"{field}.{key}", f"is required by dist {kind!r} (it takes: {', '.join(names)})")
-        p = {k: _num(f"{field}.{k}", spec[k]) for k in names}
-        if kind in ("normal", "truncnormal") and not p["std"] > 0:
-            raise ScenarioError(f"{field}.std", f"must be > 0, got {p['std']:g}")
+            raise ScenarioError(f"{field}.dist", f"must be one of: {', '.join(DISTRIBUTIONS)}; got {given_kind!r}")
+        takes = f"(dist {kind!r} takes {_TAKES[kind]})"
+        given = [k for k in spec if k != "dist"]
+        choices = PARAMETRIZATIONS[kind]
+        known = {k for keys in choices for k in keys}
+        for key in given:
+            if key not in known:
+                raise ScenarioError(f"{field}.{key}", f"unknown key {takes}")
+        # the parametrization the keys come closest to: most keys in common, then fewest missing
+        keys = max(choices, key=lambda c: (len(set(c) & set(given)), -len(set(c) - set(given))))
+        for key in given:
+            if key not in keys:
+                raise ScenarioError(f"{field}.{key}", f"cannot be given with {' and '.join(k for k in keys if k in given)} {takes}")
+        for key in keys:
+            if key not in given:
+                raise ScenarioError(f"{field}.{key}", f"is required {takes}")
+        p = {k: _num(f"{field}.{k}", spec[k]) for k in keys}
+
+        def positive(*names):
+            for k in names:
+                if k in p and not p[k] > 0:
+                    raise ScenarioError(f"{field}.{k}", f"must be > 0, got {p[k]:g}")
+
+        positive("std", "cov", "sigma")
+        if "cov" in p and kind in ("normal", "truncnormal"):  # std = cov |mean|
+            if p["mean"] == 0:
+                raise ScenarioError(f"{field}.mean", "must not be 0 where cov is given (std = cov |mean|)")
+            p["std"] = p.pop("cov") * abs(p["mean"])
         if kind == "lognormal":
-            if not p["median"] > 0:
-                raise ScenarioError(f"{field}.median", f"must be > 0, got {p['median']:g}")
-            if not p["cov"] > 0:
-                raise ScenarioError(f"{field}.cov", f"must be > 0, got {p['cov']:g}")
-        if kind in ("uniform", "truncnormal") and not p["high"] > p["low"]:
-            raise ScenarioError(f"{field}.high", f"must be > low = {p['low']:g}, got {p['high']:g}")
-        return cls(kind, tuple(p[k] for k in names))
+            positive("median", "mean")
+            if "mu" in p:  # the logarithm's mean and std: median exp(mu), cov sqrt(exp(sigma^2) - 1)
+                if not -700.0 < p["mu"] < 700.0:
+                    raise ScenarioError(f"{field}.mu", f"must be in (-700, 700) (exp(mu) is the median), got {p['mu']:g}")
+                if not p["sigma"] < 26.0:
+                    raise ScenarioError(f"{field}.sigma", f"must be < 26 (cov = sqrt(exp(sigma^2) - 1)), got {p['sigma']:g}")
+                p = {"median": math.exp(p["mu"]), "cov": math.sqrt(math.expm1(p["sigma"] ** 2))}
+            elif "mean" in p:  # the variable's own mean and std or cov: median = mean / sqrt(1 + cov^2)
+                cov = p["cov"] if "cov" in p else p["std"] / p["mean"]
+                p = {"median": p["mean"] / math.sqrt(1.0 + cov * cov), "cov": cov}
+        if kind in ("uniform", "truncnormal"):
+            lo, hi = p.setdefault("low", -math.inf), p.setdefault("high", math.inf)
+            if not hi > lo:
+                raise ScenarioError(f"{field}.high", f"must be > low = {lo:g}, got {hi:g}")
+        dist = cls(kind, tuple(p[k] for k in DISTRIBUTIONS[kind]))
+        if kind == "truncnormal" and not dist._truncation()[2] > 1e-300:
+            side = "low" if p["low"] > p["mean"] else "high"
+            raise ScenarioError(f"{field}.{side}", f"leaves the normal no probability in float64: [low, high] = "
+                                f"[{p['low']:g}, {p['high']:g}] lies more than about 37 std = {37 * p['std']:g} from mean = {p['mean']:g}")
+        return dist
+
+    def _truncation(self):
+        """A truncated normal's (sign, Phi(a), Phi(b) - Phi(a)) for its standardised bounds a < b, taken on
+        the side of the mean where the normal CDF is accurate: sign -1 where the interval lies above the
+        mean, whose mirror image [-b, -a] is then used (Phi(a) near 1 would lose the upper tail)."""
+        mean, std, low, high = self.params
+        a, b = (low - mean) / std, (high - mean) / std
+        sign = 1.0
+        if a > 0:
+            sign, a, b = -1.0, -b, -a
+        Phi = lambda t: 0.5 * math.erfc(-t / math.sqrt(2.0))  # noqa: E731 - the normal CDF
+        return sign, Phi(a), Phi(b) - Phi(a)
 
     def transform(self, z):
         """The quantile of a standard normal z under this distribution (jax, elementwise)."""
@@ -135,10 +200,10 @@ class Distribution:
             return p["median"] * jnp.exp(sigma * z)
         if self.kind == "uniform":
             return p["low"] + (p["high"] - p["low"]) * ndtr(z)
-        a = (p["low"] - p["mean"]) / p["std"]  # truncnormal: inverse CDF of the truncated normal
-        b = (p["high"] - p["mean"]) / p["std"]
-        Fa, Fb = 0.5 * math.erfc(-a / math.sqrt(2.0)), 0.5 * math.erfc(-b / math.sqrt(2.0))  # normal CDF
-        x = p["mean"] + p["std"] * ndtri(Fa + (Fb - Fa) * ndtr(z))
+        # truncnormal: the inverse CDF of the truncated normal, mean + std ndtri(Phi(a) + (Phi(b) - Phi(a)) Phi(z)),
+        # mirrored where the interval lies above the mean (then z -> -z keeps the samples' order)
+        sign, Fa, mass = self._truncation()
+        x = p["mean"] + sign * p["std"] * ndtri(Fa + mass * ndtr(sign * z))
         return jnp.clip(x, p["low"], p["high"])
 
     def describe(self) -> str:

@@ -97,6 +97,47 @@ def test_distribution_moments_and_ranges():
     assert abs(x[:, 3].mean() - mean) < 5 * 200 * se
 
 
+# the other ways of giving a distribution: each against scipy.stats' own distribution of the same
+# parameters (Kolmogorov-Smirnov statistic below its 1 % critical value, 1.63 / sqrt(n)), through the study's
+# draw program
+OTHER_PARAMETRIZATIONS = {
+    "lognormal_mean_std": ({"dist": "lognormal", "mean": 1e8, "std": 3e7},
+                           lambda st: st.lognorm(s=math.sqrt(math.log(1.09)), scale=1e8 / math.sqrt(1.09))),
+    "lognormal_mean_cov": ({"dist": "lognormal", "mean": 1e8, "cov": 0.5},
+                           lambda st: st.lognorm(s=math.sqrt(math.log(1.25)), scale=1e8 / math.sqrt(1.25))),
+    "lognorm_mu_sigma": ({"dist": "lognorm", "mu": math.log(9e7), "sigma": 0.4},
+                         lambda st: st.lognorm(s=0.4, scale=9e7)),
+    "gaussian_mean_cov": ({"dist": "gaussian", "mean": 9e7, "cov": 0.1}, lambda st: st.norm(9e7, 9e6)),
+    "truncnorm_low_only": ({"dist": "truncnorm", "mean": 8e7, "std": 4e7, "low": 1e7},
+                           lambda st: st.truncnorm(-1.75, np.inf, loc=8e7, scale=4e7)),
+    "truncated_normal_high_only": ({"dist": "truncated_normal", "mean": 8e7, "cov": 0.25, "high": 9e7},
+                                   lambda st: st.truncnorm(-np.inf, 0.5, loc=8e7, scale=2e7)),
+    # an interval far above the mean: Phi(a) is 1 - 1e-15 there, the mirrored interval keeps the tail
+    "truncnormal_far_tail": ({"dist": "truncnormal", "mean": 1e7, "std": 1e7, "low": 9e7, "high": 1e8},
+                             lambda st: st.truncnorm(8.0, 9.0, loc=1e7, scale=1e7)),
+}
+
+
+@pytest.mark.parametrize("name", list(OTHER_PARAMETRIZATIONS))
+def test_other_parametrizations_draw_the_same_distribution_as_scipy(name):
+    stats = pytest.importorskip("scipy.stats")
+    spec, ref = OTHER_PARAMETRIZATIONS[name]
+    x = _draw({"soil": {"K_p": spec}}, n=20000)[:, 0]
+    dist = ref(stats)
+    assert stats.kstest(x, dist.cdf).statistic < 1.63 / math.sqrt(len(x))
+    lo, hi = dist.support()
+    assert x.min() >= lo and x.max() <= hi
+    assert abs(x.mean() / dist.mean() - 1) < 5 * dist.std() / dist.mean() / math.sqrt(len(x))
+
+
+def test_a_distribution_given_two_ways_is_one_study():
+    """The canonical parameters are what the summary shows and what --resume compares."""
+    a = study(scenario({"vary": {"soil": {"K_p": {"dist": "lognormal", "median": 8e7, "cov": 0.3}}}}))
+    b = study(scenario({"vary": {"soil": {"K_p": {"dist": "lognormal", "mean": 8e7 * math.sqrt(1.09), "cov": 0.3}}}}))
+    assert a.dists[0].kind == b.dists[0].kind == "lognormal"
+    assert np.allclose(a.dists[0].params, b.dists[0].params, rtol=1e-15)
+
+
 def test_copula_correlation():
     vary = {"soil": {"E_dyn_l": {"dist": "normal", "mean": 8e7, "std": 1e7},
                      "E_dyn_u": {"dist": "normal", "mean": 1.6e8, "std": 2e7},
@@ -287,6 +328,18 @@ BAD = {
                   "E_dyn_u": {"dist": "normal", "mean": 1.6e8, "std": 1e7}}},
         {"names": ["soil.E_dyn_l", "soil.K_p", "soil.E_dyn_u"], "matrix": [[1, 0.9, -0.9], [0.9, 1, 0.9], [-0.9, 0.9, 1]]},
         "montecarlo.correlation.matrix"),
+    "two_parametrizations": ({"soil": {"K_p": {"dist": "lognormal", "median": 8e7, "mean": 9e7}}}, None,
+                             "montecarlo.vary.soil.K_p.mean"),
+    "truncnormal_without_bounds": ({"soil": {"K_p": {"dist": "truncnormal", "mean": 8e7, "std": 1e7}}}, None,
+                                   "montecarlo.vary.soil.K_p.low"),
+    "truncnormal_without_mass": ({"soil": {"K_p": {"dist": "truncnormal", "mean": 8e7, "std": 1e6, "low": 2e8}}}, None,
+                                 "montecarlo.vary.soil.K_p.low"),
+    "normal_cov_of_zero_mean": ({"device": {"buffer_precompression": {"dist": "normal", "mean": 0.0, "cov": 0.1}}}, None,
+                                "montecarlo.vary.device.buffer_precompression.mean"),
+    "lognormal_mu_too_large": ({"soil": {"K_p": {"dist": "lognormal", "mu": 1e3, "sigma": 0.1}}}, None,
+                               "montecarlo.vary.soil.K_p.mu"),
+    "dist_not_a_string": ({"soil": {"K_p": {"dist": ["normal"], "mean": 8e7, "std": 1e7}}}, None,
+                          "montecarlo.vary.soil.K_p.dist"),
     "samples_out_of_model_range": ({"soil": {"E_dyn_l": {"dist": "normal", "mean": 1e7, "std": 1e7}}}, None,
                                    "montecarlo.vary.soil.E_dyn_l"),
 }
