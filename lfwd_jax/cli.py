@@ -25,6 +25,18 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_INPUT)
 
 
+def _check_distinct(*outputs) -> None:
+    """Every output file (option, path or None) once: a later option naming an earlier one's file is an error."""
+    seen = {}
+    for option, path in outputs:
+        if path is None:
+            continue
+        key = Path(path).resolve()
+        if key in seen:
+            raise ParameterError(option, f"is the same file as {seen[key]}: {path}")
+        seen[key] = option
+
+
 def _check_output(option: str, path: str | None, suffixes: tuple) -> None:
     if path is None:
         return
@@ -253,6 +265,9 @@ def cmd_montecarlo(args) -> int:
     _check_output("--json", args.json, (".json",))
     _check_output("--plot", args.plot, (".png", ".pdf", ".svg"))
     _check_output("--tornado", args.tornado, (".png", ".pdf", ".svg"))
+    _check_output("--elasticities-csv", args.elasticities_csv, (".csv",))
+    _check_distinct(("-o/--output", args.output), ("--json", args.json), ("--plot", args.plot),
+                    ("--tornado", args.tornado), ("--elasticities-csv", args.elasticities_csv))
     samples = None if args.samples is None else _positive_int("--samples")(args.samples)
     chunk = None if args.chunk_size is None else _positive_int("--chunk-size")(args.chunk_size)
     seed = None if args.seed is None else _int_at_least("--seed", 0)(args.seed)
@@ -261,8 +276,8 @@ def cmd_montecarlo(args) -> int:
         elast = _positive_int("--elasticities")(args.elasticities)
     wrt = None
     if args.wrt is not None:
-        if not (args.elasticities is not None or args.tornado):
-            raise ParameterError("--wrt", "needs --elasticities or --tornado (the elasticities it names)")
+        if not (args.elasticities is not None or args.tornado or args.elasticities_csv):
+            raise ParameterError("--wrt", "needs --elasticities, --tornado or --elasticities-csv (the elasticities it names)")
         wrt = "all" if args.wrt.strip() == "all" else tuple(x.strip() for x in args.wrt.split(","))
     keep = _sample_indices("--series", args.series) if args.series is not None else ()
     if args.series_dir is not None and not keep:
@@ -274,7 +289,8 @@ def cmd_montecarlo(args) -> int:
     progress = not args.quiet and sys.stderr.isatty()
     res = run_to_files(st, args.output, json_path=args.json, plot_path=args.plot, resume=args.resume,
                        progress=progress, elasticity_samples=elast, tornado_path=args.tornado,
-                       keep_series=keep, series_dir=args.series_dir, elasticity_wrt=wrt)
+                       keep_series=keep, series_dir=args.series_dir, elasticity_wrt=wrt,
+                       elasticities_path=args.elasticities_csv)
     import jax
 
     _report(res, args.quiet or jax.process_index() > 0)  # process 0 of a run over several reports
@@ -334,6 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--chunk-size", help="samples per chunk (overrides montecarlo.chunk_size)")
     m.add_argument("--elasticities", help="also compute d ln Evd / d ln theta for the first N samples")
     m.add_argument("--tornado", help="write a tornado plot of the elasticities (.png, .pdf or .svg)")
+    m.add_argument("--elasticities-csv", help="write the per-sample elasticities (one row per sample: sample, then "
+                   "dlnEvd_dln_<field>); computed for all samples unless --elasticities limits them")
     m.add_argument("--wrt", help="the fields of the elasticities: comma-separated (soil.K_p,device.drop_height), "
                    "or all (every positive device and soil field); default the varied ones")
     m.add_argument("--series", help="also write the full time series of these samples (comma-separated rows of "

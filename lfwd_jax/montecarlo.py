@@ -97,6 +97,7 @@ DEFAULT_CHUNK = 65536
 DEFAULT_DT = 1e-4
 DEFAULT_DURATION = 0.04
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
+ELASTICITY_PREFIX = "dlnEvd_dln_"  # the columns of the per-sample elasticities' CSV (--elasticities-csv)
 MAX_KEPT_SERIES = 100  # full time series are for looking at a few samples, not for storing the study
 
 
@@ -1009,6 +1010,20 @@ class MonteCarloResult(JsonOutput, CsvOutput):
             e = self.elasticities()
         return tornado_plot(e, path=path)
 
+    def write_elasticities_csv_to(self, path, elasticities=None) -> None:
+        """Write the per-sample elasticities (those of :meth:`elasticities`, computed for every sample if
+        there are none yet) to ``path``: a column ``sample`` (the row of the samples table, from 0), then
+        ``dlnEvd_dln_<column>`` per parameter (``%.17g``)."""
+        e = elasticities if elasticities is not None else self._elasticities
+        if e is None:
+            e = self.elasticities()
+        names = list(e)
+        n = len(next(iter(e.values())))
+        rows = np.column_stack([np.arange(n, dtype=float)] + [np.asarray(e[k], float) for k in names])
+        with open(path, "w", newline="") as fh:
+            fh.write(",".join(["sample"] + [ELASTICITY_PREFIX + k for k in names]) + "\n")
+            np.savetxt(fh, rows, fmt=["%d"] + ["%.17g"] * len(names), delimiter=",")
+
 
 def _json(x):
     x = float(x)
@@ -1078,24 +1093,29 @@ def series_dir_for(output) -> Path:
 
 def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False, progress=False,
                  elasticity_samples: int = 0, tornado_path=None, keep_series=(), series_dir=None,
-                 elasticity_wrt=None) -> MonteCarloResult:
+                 elasticity_wrt=None, elasticities_path=None) -> MonteCarloResult:
     """What ``lfwd montecarlo`` does: chunks to ``OUTPUT.parts``, then all outputs at once, atomically.
 
     ``keep_series``: sample indices (rows of the table, from 0) whose full time series are also written,
     each as ``sample_<i>.csv`` in ``series_dir`` (default :func:`series_dir_for`), in the format of
     ``lfwd simulate -o``. ``elasticity_wrt``: the fields of the elasticities (:func:`check_wrt`).
+    ``elasticities_path``: also write the per-sample elasticities there
+    (:meth:`MonteCarloResult.write_elasticities_csv_to`). The elasticities are computed where any of
+    ``elasticity_samples``, ``tornado_path`` or ``elasticities_path`` asks for them (for every sample unless
+    ``elasticity_samples`` limits them).
     """
     keep = check_keep_series(st, keep_series, field="--series")
     wrt = check_wrt(st, elasticity_wrt, field="--wrt")
     if not resume:
         compile_ahead(st)  # overlaps the checks (a resumed run may have every chunk already)
     check_samples(st)
-    if elasticity_samples or tornado_path:  # their programs compile while the chunks run
+    want_elasticities = bool(elasticity_samples or tornado_path or elasticities_path)
+    if want_elasticities:  # their programs compile while the chunks run
         compile_elasticities_ahead(st, samples=elasticity_samples or None, wrt=wrt)
     parts = parts_dir(output)
     rows, rate = run_chunks(st, parts=parts, resume=resume, progress=progress)
     res = _result(st, rows, rate, keep)
-    if elasticity_samples or tornado_path:
+    if want_elasticities:
         res.elasticities(samples=elasticity_samples or None, wrt=wrt)
     if not _lead():  # a run over several processes: process 0 writes the outputs
         return res
@@ -1110,6 +1130,8 @@ def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False
         from .plotting import figure_writer
 
         writers.append((tornado_path, figure_writer(res.tornado(), tornado_path)))
+    if elasticities_path:
+        writers.append((elasticities_path, res.write_elasticities_csv_to))
     if res.series:
         folder = Path(series_dir) if series_dir is not None else series_dir_for(output)
         writers += [(folder / f"sample_{i}.csv", r.write_csv_to) for i, r in res.series.items()]

@@ -431,6 +431,8 @@ CLI_BAD = {
     "wrt_zero_field": (["--tornado", "t.png", "--wrt", "device.buffer_precompression"], TOML, "--wrt"),
     "wrt_without_elasticities": (["--wrt", "all"], TOML, "--wrt"),
     "wrt_twice": (["--elasticities", "3", "--wrt", "soil.K_p,soil.K_p"], TOML, "--wrt"),
+    "elasticities_csv_is_the_output": (["--elasticities-csv", "out/../out/s.csv"], TOML, "--elasticities-csv"),
+    "elasticities_csv_suffix": (["--elasticities-csv", "e.txt"], TOML, "--elasticities-csv"),
     "distributed_without_cluster": (["--distributed"], TOML, "--distributed"),
     "process_id_out_of_range": (["--num-processes", "2", "--process-id", "2"], TOML, "--process-id"),
     "coordinator_without_port": (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], TOML,
@@ -449,6 +451,26 @@ def test_cli_bad_input(tmp_path, name):
     assert len(lines) == 1 and lines[0].startswith("lfwd: error: ") and field in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "cache") == ["s.toml"]
+
+
+def test_cli_writes_the_per_sample_elasticities(cli_dir, tmp_path):
+    """--elasticities-csv: one row per sample with the API's elasticities of the same study (which the test
+    above checks against finite differences), and the JSON's summary is theirs."""
+    import json
+
+    proc = subprocess.run(MODULE + ["montecarlo", str(cli_dir / "mc.toml"), "--samples", "40", "-o", "s.csv",
+                                    "--json", "s.json", "--elasticities", "6", "--elasticities-csv", "e.csv", "-q"],
+                          cwd=tmp_path, env=_env(tmp_path), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = (tmp_path / "e.csv").read_text().splitlines()
+    assert lines[0] == "sample,dlnEvd_dln_E_dyn_l,dlnEvd_dln_K_p"
+    got = np.loadtxt(tmp_path / "e.csv", delimiter=",", skiprows=1)
+    assert got.shape == (6, 3) and np.array_equal(got[:, 0], np.arange(6))
+    want = elasticities(study(lf.load(cli_dir / "mc.toml"), samples=40), samples=6)
+    for j, k in enumerate(("E_dyn_l", "K_p")):
+        np.testing.assert_allclose(got[:, 1 + j], want[k], rtol=1e-12)
+        summary = json.loads((tmp_path / "s.json").read_text())["elasticities"][k]
+        assert summary["n"] == 6 and summary["mean"] == pytest.approx(got[:, 1 + j].mean(), rel=1e-12)
 
 
 SHARDED = """
