@@ -895,7 +895,8 @@ class MonteCarloResult(JsonOutput, CsvOutput):
         return int(len(next(iter(self.table.values()))))
 
     def summary_dict(self) -> dict:
-        """Count, throughput, and for every output its mean, std and percentiles (nan-aware)."""
+        """Count, throughput, and for every output its mean, std, the standard error of the mean (``sem``,
+        std / sqrt(n) with n - 1 in the std) and percentiles (nan-aware)."""
         out = {"count": self.count, "throughput_sims_per_s": self.throughput, "seed": self.study.seed,
                "dt_s": self.study.options.dt, "duration_s": self.study.options.duration,
                "varied": {c: d.describe() for c, d in zip(self.study.columns, self.study.dists)}, "outputs": {}}
@@ -903,7 +904,9 @@ class MonteCarloResult(JsonOutput, CsvOutput):
             x = np.asarray(self.table[k], float)
             ok = np.isfinite(x)
             entry = {"mean": _json(np.mean(x[ok])) if ok.any() else None,
-                     "std": _json(np.std(x[ok])) if ok.any() else None, "n_finite": int(ok.sum())}
+                     "std": _json(np.std(x[ok])) if ok.any() else None, "n_finite": int(ok.sum()),
+                     # the standard error of the mean: how far the mean of this many samples may be off
+                     "sem": _json(np.std(x[ok], ddof=1) / math.sqrt(ok.sum())) if ok.sum() > 1 else None}
             for q in PERCENTILES:
                 entry[f"p{q}"] = _json(np.percentile(x[ok], q)) if ok.any() else None
             out["outputs"][k] = entry

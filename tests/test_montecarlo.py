@@ -645,6 +645,29 @@ def test_samples_with_a_softer_unloading_branch_heave_back_and_are_counted():
     assert [w.split(" samples")[0] for w in res.warnings] == ["8 of 8"] and "Pa (8e7, not 80)" in res.warnings[0]
 
 
+def test_the_summary_is_that_of_the_table(st, table):
+    """Count, means, std, the standard error of the mean and the percentiles of every output, against
+    numpy on the table's columns (a nan, as a sample without an uplift gives, is left out)."""
+    from lfwd_jax.montecarlo import PERCENTILES, _result
+
+    rows = np.array(table, float)
+    d = len(st.names)
+    rows[3, d + OUTPUT_KEYS.index("contact_duration_s")] = np.nan
+    res = _result(st, rows, 123.0)
+    summ = res.summary_dict()
+    assert summ["count"] == len(rows) and summ["throughput_sims_per_s"] == 123.0
+    for j, k in enumerate(OUTPUT_KEYS):
+        x = rows[:, d + j]
+        x = x[np.isfinite(x)]
+        e = summ["outputs"][k]
+        assert e["n_finite"] == len(x) == (len(rows) - 1 if k == "contact_duration_s" else len(rows))
+        assert e["mean"] == pytest.approx(x.mean(), rel=1e-13, abs=1e-300)
+        assert e["std"] == pytest.approx(x.std(), rel=1e-12, abs=1e-300)
+        assert e["sem"] == pytest.approx(np.sqrt(np.sum((x - x.mean()) ** 2) / (len(x) - 1) / len(x)), rel=1e-12, abs=1e-300)
+        for q in PERCENTILES:
+            assert e[f"p{q}"] == pytest.approx(np.quantile(x, q / 100), rel=1e-13, abs=1e-300)
+
+
 def test_lf_montecarlo_is_the_module_and_runs_the_study():
     """``lf.montecarlo(...)`` runs a study, and ``lfwd_jax.montecarlo`` is still the module with its names
     (the function of the same name used to shadow it, so ``import lfwd_jax.montecarlo as mc`` bound the
