@@ -38,6 +38,11 @@ Notes
   early ones to ~1e-15 s but drifts on the late ones).  Compare event lists
   only where the cone force / velocity amplitude is significant
   ('event_details' gives Fcone/Fsoil at every event).
+* A re-contact on a plate at rest (its node velocity at round-off level, either sign) is followed by the
+  branch the landing drives the node into: the node's velocity RECONTACT_PROBE_S after the event, in the
+  contact mode, decides, and a wrong branch reverses at the re-contact itself. Bracketing alone missed
+  that reversal when the velocity was already of the new sign (a saw-tooth soil then stayed on the
+  stiffer unloading branch through the whole second impact: its permanent set 46 % low).
 """
 from __future__ import annotations
 
@@ -58,6 +63,7 @@ _GLW = 0.5 * _GLW
 
 _EVENT_XTOL = 1e-17       # brentq absolute tolerance on the in-bracket offset [s]
 _SIMULT_TOL = 1e-13       # events closer than this are treated as simultaneous [s]
+RECONTACT_PROBE_S = 1e-6  # after a re-contact, the node's direction is read this long after it [s]
 
 
 def _e(i):
@@ -462,6 +468,15 @@ class _Solver:
                     short_flights += 1
                 contact = True
                 events.append((t_ev, "recontact"))
+                if not self.rigid and not any(n.startswith("reversal") for n in names):
+                    # the weight may land on a plate that has come to rest: its node velocity is then at
+                    # round-off level with either sign, and the landing drives it down at once. A sign change
+                    # cannot be bracketed from there, so the branch follows the direction the node takes just
+                    # after the landing (RECONTACT_PROBE_S in the new mode: far below any period)
+                    x_probe = expm(self.matrix(True, branch, zpl) * RECONTACT_PROBE_S) @ x_ev
+                    vn = self.vn_row(branch, zpl) @ x_probe
+                    if (branch == 0 and vn < 0) or (branch == 1 and vn > 0):
+                        names = list(names) + ["reversal_lu" if branch == 0 else "reversal_ul"]
             if "reversal_lu" in names:
                 zy = x_ev[_IZN] if self.nf else x_ev[_IZP]
                 r = self.K[0] / self.K[1]

@@ -120,6 +120,29 @@ def test_agreement_bouncing_with_recontact():
     assert err["n_uplifts"] == 2
 
 
+def test_agreement_second_impact_on_a_plate_at_rest():
+    """A low drop on a saw-tooth soil with near field: the weight lands again about 0.18 s after its uplift,
+    on a plate that has come to rest (node velocity at round-off level), and the landing loads the soil on
+    its loading branch again. The rebound is nearly elastic (the flight matches an uplift velocity of
+    0.88 m/s against an impact at 0.99 m/s), so the second impact adds nearly the first one's permanent set.
+    (The reference solver kept the unloading branch through the second impact until it read the node's
+    direction after a re-contact: then its set was 46 % low, tests/reference.py.)"""
+    device = lf.Device(drop_height=0.05)
+    soil = lf.SawToothNearField(E_dyn_l=3e7, E_dyn_u=4e7, K_p=1e8)
+    opt = lf.Options(dt=2e-5, duration=0.3)
+    err = compare(soil, device, opt, stride=5)
+    big = lambda ev: [e for e in ev if e[1] != 4]  # noqa: E731
+    assert [c for _, c in big(err["ref_events"])] == [1, 3, 1], "the scenario should land once more"
+    assert_events_match(big(err["events"]), big(err["ref_events"]), opt.dt, n_first=3)
+    assert err["n_uplifts"] == 2
+    # the first impact's figures, and the set at the end of the record after both impacts
+    assert_targets(err, what=("Fb_max", "contact", "zpl_end"), factor=2.0)
+    assert err["permanent_set_abs"] <= 1e-4 * abs(reference(soil, device, opt, stride=5)["zpl_end"])
+    first = simulate(soil, device, opt.replace(catch=True)).evaluation["permanent_set_mm"][0]
+    both = simulate(soil, device, opt).evaluation["permanent_set_mm"][0]
+    assert 1.7 < both / first < 2.0
+
+
 def test_agreement_catch():
     """catch=True: the operator catches the weight after its first rebound, so it never lands again."""
     opt = BOUNCE_OPT.replace(catch=True)
