@@ -390,8 +390,21 @@ def main(argv=None) -> int:
         sys.stderr.write(f"lfwd: error: {where}{e.strerror or e}\n")
         return 1
     except KeyboardInterrupt:
-        sys.stderr.write("lfwd: interrupted\n")
+        sys.stderr.write(f"lfwd: interrupted{_resume_hint(args)}\n")
         return 130
+
+
+def _resume_hint(args) -> str:
+    """For an interrupted ``lfwd montecarlo``: where its finished chunks are and how to continue."""
+    if getattr(args, "command", None) != "montecarlo":
+        return ""
+    from .montecarlo import parts_dir
+
+    parts = parts_dir(args.output)
+    done = len(list(parts.glob("chunk_*.npy"))) if parts.is_dir() else 0
+    if not done:
+        return ""
+    return f"; {done} finished chunk{'s' if done > 1 else ''} kept in {parts}: rerun the same command with --resume"
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -827,21 +827,23 @@ def run_chunks(st: Study, parts: Path | None = None, resume: bool = False, progr
     bar = _progress(st.samples, progress and lead)
     bar.update(sum(len(v) for v in done.values()))
     blocks, t_sim, n_sim = [], 0.0, 0
-    for k in range(n_chunks):
-        start = k * st.chunk_size
-        size = min(st.chunk_size, st.samples - start)
-        if k in done:
-            blocks.append(done[k])
-            continue
-        t0 = time.perf_counter()
-        rows = simulate_chunk(st, start, size)
-        t_sim += time.perf_counter() - t0
-        n_sim += size
-        if parts is not None and lead:
-            write_atomic(parts / f"chunk_{k:06d}.npy", lambda t, rows=rows: _save_npy(t, rows))
-        blocks.append(rows)
-        bar.update(size)
-    bar.close()
+    try:  # the bar is closed (its line ended) also when the run is interrupted
+        for k in range(n_chunks):
+            start = k * st.chunk_size
+            size = min(st.chunk_size, st.samples - start)
+            if k in done:
+                blocks.append(done[k])
+                continue
+            t0 = time.perf_counter()
+            rows = simulate_chunk(st, start, size)
+            t_sim += time.perf_counter() - t0
+            n_sim += size
+            if parts is not None and lead:
+                write_atomic(parts / f"chunk_{k:06d}.npy", lambda t, rows=rows: _save_npy(t, rows))
+            blocks.append(rows)
+            bar.update(size)
+    finally:
+        bar.close()
     table = np.concatenate(blocks, axis=0)
     return table, (n_sim / t_sim if t_sim > 0 else None)
 

@@ -416,6 +416,24 @@ def test_resume_after_kill_gives_the_same_table(cli_dir):
                            timeout=300)
     assert again.returncode == 0, again.stderr
     assert (d / "part.csv").read_bytes() == (d / "full.csv").read_bytes()
+    # Ctrl-C (SIGINT) part-way: exit status 130, one line that says how to continue, no table; then the same
+    proc = subprocess.Popen(args + ["-o", "int.csv"], cwd=d, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    first = d / "int.csv.parts" / "chunk_000000.npy"
+    t0 = time.time()
+    while not first.exists() and proc.poll() is None and time.time() - t0 < 240:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "interrupted" in lines[0] and "--resume" in lines[0] and "int.csv.parts" in lines[0], err
+    assert not (d / "int.csv").exists()
+    again = subprocess.run(args + ["-o", "int.csv", "--resume"], cwd=d, env=env, capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert (d / "int.csv").read_bytes() == (d / "full.csv").read_bytes()
+    (d / "int.csv").unlink()
     header = (d / "full.csv").read_text().splitlines()[0].split(",")
     assert header[:6] == ["E_dyn_l", "K_p", "s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N"]
     assert sorted(p.name for p in d.iterdir()) == ["cache", "full.csv", "mc.toml", "part.csv"]
