@@ -76,13 +76,18 @@ PARAMETRIZATIONS = {
                     ("mean", "cov", "low", "high"), ("mean", "cov", "low"), ("mean", "cov", "high")),
 }
 
+#: Other names of parameters, for every distribution (``sd = 1e7`` is ``std = 1e7``), and for the normal and
+#: the truncated normal (``mu`` and ``sigma``: their mean and std; a lognormal's are those of its logarithm).
+KEY_ALIASES = {"sd": "std", "min": "low", "max": "high"}
+NORMAL_KEY_ALIASES = {"mu": "mean", "sigma": "std"}
+
 #: Other names of the distributions (scipy.stats' among them).
 DIST_ALIASES = {"gaussian": "normal", "lognorm": "lognormal", "log-normal": "lognormal",
                 "truncnorm": "truncnormal", "truncated_normal": "truncnormal", "truncated-normal": "truncnormal"}
 
 #: How each distribution's parameters may be given, in words (the error messages).
-_TAKES = {"normal": "mean and std, or mean and cov", "lognormal": "median and cov, mean and cov, mean and std, or mu and sigma",
-          "uniform": "low and high", "truncnormal": "mean and std (or cov), with low, high or both"}
+_TAKES = {"normal": "mean and std (or mu and sigma), or mean and cov", "lognormal": "median and cov, mean and cov, mean and std, or mu and sigma",
+          "uniform": "low and high", "truncnormal": "mean and std (or mu and sigma, or mean and cov), with low, high or both"}
 
 #: The figures of every sample, in the order of the CSV columns after the varied parameters.
 OUTPUT_KEYS = ("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N") + tuple(
@@ -131,31 +136,43 @@ class Distribution:
         if kind not in DISTRIBUTIONS:
             raise ScenarioError(f"{field}.dist", f"must be one of: {', '.join(DISTRIBUTIONS)}; got {given_kind!r}")
         takes = f"(dist {kind!r} takes {_TAKES[kind]})"
-        given = [k for k in spec if k != "dist"]
+        # the keys as this kind names them (KEY_ALIASES), and the user's name of each, for the messages
+        aliases = {**KEY_ALIASES, **(NORMAL_KEY_ALIASES if kind in ("normal", "truncnormal") else {})}
+        named = {}
+        for key in spec:
+            if key == "dist":
+                continue
+            canon = aliases.get(key, key)
+            if canon in named:
+                raise ScenarioError(f"{field}.{key}", f"is the same parameter as {named[canon]} {takes}")
+            named[canon] = key
+        given = list(named)
+        name = lambda k: named.get(k, k)  # noqa: E731
         choices = PARAMETRIZATIONS[kind]
         known = {k for keys in choices for k in keys}
         for key in given:
             if key not in known:
-                raise ScenarioError(f"{field}.{key}", f"unknown key {takes}")
+                raise ScenarioError(f"{field}.{name(key)}", f"unknown key {takes}")
         # the parametrization the keys come closest to: most keys in common, then fewest missing
         keys = max(choices, key=lambda c: (len(set(c) & set(given)), -len(set(c) - set(given))))
         for key in given:
             if key not in keys:
-                raise ScenarioError(f"{field}.{key}", f"cannot be given with {' and '.join(k for k in keys if k in given)} {takes}")
+                raise ScenarioError(f"{field}.{name(key)}",
+                                    f"cannot be given with {' and '.join(name(k) for k in keys if k in given)} {takes}")
         for key in keys:
             if key not in given:
                 raise ScenarioError(f"{field}.{key}", f"is required {takes}")
-        p = {k: _num(f"{field}.{k}", spec[k]) for k in keys}
+        p = {k: _num(f"{field}.{name(k)}", spec[name(k)]) for k in keys}
 
         def positive(*names):
             for k in names:
                 if k in p and not p[k] > 0:
-                    raise ScenarioError(f"{field}.{k}", f"must be > 0, got {p[k]:g}")
+                    raise ScenarioError(f"{field}.{name(k)}", f"must be > 0, got {p[k]:g}")
 
         positive("std", "cov", "sigma")
         if "cov" in p and kind in ("normal", "truncnormal"):  # std = cov |mean|
             if p["mean"] == 0:
-                raise ScenarioError(f"{field}.mean", "must not be 0 where cov is given (std = cov |mean|)")
+                raise ScenarioError(f"{field}.{name('mean')}", "must not be 0 where cov is given (std = cov |mean|)")
             p["std"] = p.pop("cov") * abs(p["mean"])
         if kind == "lognormal":
             positive("median", "mean")
@@ -171,10 +188,10 @@ class Distribution:
         if kind in ("uniform", "truncnormal"):
             lo, hi = p.setdefault("low", -math.inf), p.setdefault("high", math.inf)
             if not hi > lo:
-                raise ScenarioError(f"{field}.high", f"must be > low = {lo:g}, got {hi:g}")
+                raise ScenarioError(f"{field}.{name('high')}", f"must be > {name('low')} = {lo:g}, got {hi:g}")
         dist = cls(kind, tuple(p[k] for k in DISTRIBUTIONS[kind]))
         if kind == "truncnormal" and not dist._truncation()[2] > 1e-300:
-            side = "low" if p["low"] > p["mean"] else "high"
+            side = name("low") if p["low"] > p["mean"] else name("high")
             raise ScenarioError(f"{field}.{side}", f"leaves the normal no probability in float64: [low, high] = "
                                 f"[{p['low']:g}, {p['high']:g}] lies more than about 37 std = {37 * p['std']:g} from mean = {p['mean']:g}")
         return dist
@@ -310,11 +327,18 @@ def _cholesky(corr, names):
     if not isinstance(corr, dict) or set(corr) - {"names", "matrix"} or "names" not in corr or "matrix" not in corr:
         raise ScenarioError(f, "must be a table { names = [\"soil.E_dyn_l\", ...], matrix = [[...], ...] }")
     cn = corr["names"]
-    if not isinstance(cn, list) or not all(isinstance(x, str) for x in cn) or len(set(cn)) != len(cn):
+    if not isinstance(cn, list) or not all(isinstance(x, str) for x in cn):
         raise ScenarioError(f"{f}.names", f"must be a list of distinct varied fields, got {cn!r}")
-    for x in cn:
-        if x not in names:
-            raise ScenarioError(f"{f}.names", f"{x!r} is not a varied field (varied: {', '.join(names)})")
+    resolved = []
+    for x in cn:  # "soil.E_dyn_l", or "E_dyn_l" where one section alone varies that key (the CSV column)
+        match = [x] if x in names else [n for n in names if n.split(".", 1)[1] == x]
+        if len(match) != 1:
+            why = "names two varied fields: give its section" if match else "is not a varied field"
+            raise ScenarioError(f"{f}.names", f"{x!r} {why} (varied: {', '.join(names)})")
+        resolved.append(match[0])
+    if len(set(resolved)) != len(resolved):
+        raise ScenarioError(f"{f}.names", f"must be a list of distinct varied fields, got {cn!r}")
+    cn = resolved
     try:
         R = np.array(corr["matrix"], dtype=float)
     except (TypeError, ValueError):

@@ -108,6 +108,10 @@ OTHER_PARAMETRIZATIONS = {
     "lognorm_mu_sigma": ({"dist": "lognorm", "mu": math.log(9e7), "sigma": 0.4},
                          lambda st: st.lognorm(s=0.4, scale=9e7)),
     "gaussian_mean_cov": ({"dist": "gaussian", "mean": 9e7, "cov": 0.1}, lambda st: st.norm(9e7, 9e6)),
+    "normal_mu_sigma": ({"dist": "normal", "mu": 9e7, "sigma": 9e6}, lambda st: st.norm(9e7, 9e6)),
+    "uniform_min_max": ({"dist": "uniform", "min": 4e7, "max": 2e8}, lambda st: st.uniform(4e7, 1.6e8)),
+    "truncnormal_mu_sd_min": ({"dist": "truncnormal", "mu": 8e7, "sd": 4e7, "min": 1e7},
+                              lambda st: st.truncnorm(-1.75, np.inf, loc=8e7, scale=4e7)),
     "truncnorm_low_only": ({"dist": "truncnorm", "mean": 8e7, "std": 4e7, "low": 1e7},
                            lambda st: st.truncnorm(-1.75, np.inf, loc=8e7, scale=4e7)),
     "truncated_normal_high_only": ({"dist": "truncated_normal", "mean": 8e7, "cov": 0.25, "high": 9e7},
@@ -128,6 +132,17 @@ def test_other_parametrizations_draw_the_same_distribution_as_scipy(name):
     lo, hi = dist.support()
     assert x.min() >= lo and x.max() <= hi
     assert abs(x.mean() / dist.mean() - 1) < 5 * dist.std() / dist.mean() / math.sqrt(len(x))
+
+
+def test_correlation_names_may_be_the_csv_columns():
+    """``E_dyn_l`` for ``soil.E_dyn_l`` where no other section varies that key: the same factor."""
+    vary = {"soil": {"E_dyn_l": {"dist": "normal", "mean": 8e7, "std": 1e7},
+                     "K_p": {"dist": "normal", "mean": 1e8, "std": 1e7}}}
+    full = study(scenario({"vary": vary, "correlation": CORR}))
+    short = study(scenario({"vary": vary, "correlation": {**CORR, "names": ["E_dyn_l", "K_p"]}}))
+    assert full.cholesky is not None and np.array_equal(full.cholesky, short.cholesky)
+    with pytest.raises(lf.ScenarioError, match="distinct"):
+        study(scenario({"vary": vary, "correlation": {**CORR, "names": ["E_dyn_l", "soil.E_dyn_l"]}}))
 
 
 def test_a_distribution_given_two_ways_is_one_study():
@@ -338,6 +353,9 @@ BAD = {
                                 "montecarlo.vary.device.buffer_precompression.mean"),
     "lognormal_mu_too_large": ({"soil": {"K_p": {"dist": "lognormal", "mu": 1e3, "sigma": 0.1}}}, None,
                                "montecarlo.vary.soil.K_p.mu"),
+    "same_parameter_twice": ({"soil": {"K_p": {"dist": "normal", "mean": 8e7, "std": 1e7, "sd": 1e7}}}, None,
+                             "montecarlo.vary.soil.K_p.sd"),
+    "max_below_min": ({"soil": {"K_p": {"dist": "uniform", "min": 2e8, "max": 4e7}}}, None, "montecarlo.vary.soil.K_p.max"),
     "dist_not_a_string": ({"soil": {"K_p": {"dist": ["normal"], "mean": 8e7, "std": 1e7}}}, None,
                           "montecarlo.vary.soil.K_p.dist"),
     "samples_out_of_model_range": ({"soil": {"E_dyn_l": {"dist": "normal", "mean": 1e7, "std": 1e7}}}, None,
