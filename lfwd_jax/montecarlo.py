@@ -1048,7 +1048,8 @@ class MonteCarloResult(JsonOutput, CsvOutput):
             e = self.elasticities()
         names = list(e)
         n = len(next(iter(e.values())))
-        rows = np.column_stack([np.arange(n, dtype=float)] + [np.asarray(e[k], float) for k in names])
+        # + 0.0: an elasticity that is exactly zero (Evd does not depend on E_dyn_u) is written 0, not -0
+        rows = np.column_stack([np.arange(n, dtype=float)] + [np.asarray(e[k], float) + 0.0 for k in names])
         with open(path, "w", newline="") as fh:
             fh.write(",".join(["sample"] + [ELASTICITY_PREFIX + k for k in names]) + "\n")
             np.savetxt(fh, rows, fmt=["%d"] + ["%.17g"] * len(names), delimiter=",")
