@@ -86,8 +86,12 @@ DIST_ALIASES = {"gaussian": "normal", "lognorm": "lognormal", "log-normal": "log
                 "truncnorm": "truncnormal", "truncated_normal": "truncnormal", "truncated-normal": "truncnormal"}
 
 #: How each distribution's parameters may be given, in words (the error messages).
-_TAKES = {"normal": "mean and std (or mu and sigma), or mean and cov", "lognormal": "median and cov, mean and cov, mean and std, or mu and sigma",
-          "uniform": "low and high", "truncnormal": "mean and std (or mu and sigma, or mean and cov), with low, high or both"}
+_TAKES = {
+    "normal": "mean and std (or mu and sigma), or mean and cov",
+    "lognormal": "median and cov, mean and cov, mean and std, or mu and sigma",
+    "uniform": "low and high",
+    "truncnormal": "mean and std (or mu and sigma, or mean and cov), with low, high or both",
+}
 
 #: The figures of every sample, in the order of the CSV columns after the varied parameters.
 OUTPUT_KEYS = ("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N") + tuple(
@@ -178,9 +182,11 @@ class Distribution:
             positive("median", "mean")
             if "mu" in p:  # the logarithm's mean and std: median exp(mu), cov sqrt(exp(sigma^2) - 1)
                 if not -700.0 < p["mu"] < 700.0:
-                    raise ScenarioError(f"{field}.mu", f"must be in (-700, 700) (exp(mu) is the median), got {p['mu']:g}")
+                    raise ScenarioError(f"{field}.mu",
+                                        f"must be in (-700, 700) (exp(mu) is the median), got {p['mu']:g}")
                 if not p["sigma"] < 26.0:
-                    raise ScenarioError(f"{field}.sigma", f"must be < 26 (cov = sqrt(exp(sigma^2) - 1)), got {p['sigma']:g}")
+                    raise ScenarioError(f"{field}.sigma",
+                                        f"must be < 26 (cov = sqrt(exp(sigma^2) - 1)), got {p['sigma']:g}")
                 p = {"median": math.exp(p["mu"]), "cov": math.sqrt(math.expm1(p["sigma"] ** 2))}
             elif "mean" in p:  # the variable's own mean and std or cov: median = mean / sqrt(1 + cov^2)
                 cov = p["cov"] if "cov" in p else p["std"] / p["mean"]
@@ -193,7 +199,8 @@ class Distribution:
         if kind == "truncnormal" and not dist._truncation()[2] > 1e-300:
             side = name("low") if p["low"] > p["mean"] else name("high")
             raise ScenarioError(f"{field}.{side}", f"leaves the normal no probability in float64: [low, high] = "
-                                f"[{p['low']:g}, {p['high']:g}] lies more than about 37 std = {37 * p['std']:g} from mean = {p['mean']:g}")
+                                f"[{p['low']:g}, {p['high']:g}] lies more than about 37 std = {37 * p['std']:g} "
+                                f"from mean = {p['mean']:g}")
         return dist
 
     def _truncation(self):
