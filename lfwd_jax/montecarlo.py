@@ -784,7 +784,11 @@ def _validate_values(st, lo, hi):
                 dataclasses.replace(device)  # runs the checks of __post_init__ on concrete values
                 dataclasses.replace(soil)
             except ParameterError as e:
-                raise ScenarioError(f"montecarlo.vary.{n}", f"samples reach {v:g}, outside the model's range: {e.message}") from None
+                hint = ""
+                if st.dists[j].kind == "normal":  # unbounded: the more samples, the further its tails reach
+                    hint = "; a normal reaches any value with enough samples: bound it (truncnormal) or use a lognormal"
+                raise ScenarioError(f"montecarlo.vary.{n}",
+                                    f"samples reach {v:g}, outside the model's range: {e.message}{hint}") from None
     # every corner is checked, and a failure reports the corner with the smallest dt limit: its error names
     # the dt that every corner accepts (reporting the first corner that failed named its own, larger limit,
     # and a rerun at it failed again)

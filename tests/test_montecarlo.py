@@ -375,6 +375,15 @@ def test_bad_input_names_the_field(name):
     assert "\n" not in str(exc.value)
 
 
+def test_a_normal_outside_the_models_range_is_told_how_to_bound_it():
+    st = study(scenario({"vary": BAD["samples_out_of_model_range"][0], "samples": 2000, "chunk_size": 2000}))
+    with pytest.raises(lf.ScenarioError, match="truncnormal") as exc:
+        check_samples(st)
+    assert exc.value.field == "montecarlo.vary.soil.E_dyn_l"
+    bounded = {"soil": {"E_dyn_l": {"dist": "truncnormal", "mean": 1e7, "std": 1e7, "low": 1e6}}}
+    check_samples(study(scenario({"vary": bounded, "samples": 2000, "chunk_size": 2000})))  # passes
+
+
 @pytest.mark.parametrize("samples", [0, -3])
 def test_samples_must_be_positive(samples):
     with pytest.raises(lf.ScenarioError, match="montecarlo.samples"):
