@@ -97,6 +97,20 @@ def test_distribution_moments_and_ranges():
     assert abs(x[:, 3].mean() - mean) < 5 * 200 * se
 
 
+def test_copula_acts_on_the_normals_before_the_marginals():
+    """Lognormal marginals: the Gaussian copula correlates ln x with the given coefficient (the normals
+    are correlated, then mapped); the variables themselves less, by the closed form
+    (exp(rho s1 s2) - 1) / sqrt((exp(s1^2) - 1)(exp(s2^2) - 1)) of correlated lognormals."""
+    vary = {"soil": {"E_dyn_l": {"dist": "lognormal", "median": 8e7, "cov": 0.6},
+                     "E_dyn_u": {"dist": "lognormal", "median": 1.6e8, "cov": 0.9}}}
+    corr = {"names": ["soil.E_dyn_l", "soil.E_dyn_u"], "matrix": [[1.0, 0.8], [0.8, 1.0]]}
+    x = _draw(vary, correlation=corr)
+    assert abs(np.corrcoef(np.log(x.T))[0, 1] - 0.8) < 0.01
+    s1, s2 = math.sqrt(math.log1p(0.36)), math.sqrt(math.log1p(0.81))
+    want = math.expm1(0.8 * s1 * s2) / math.sqrt(math.expm1(s1**2) * math.expm1(s2**2))
+    assert want < 0.79 and abs(np.corrcoef(x.T)[0, 1] - want) < 0.03
+
+
 # the other ways of giving a distribution: each against scipy.stats' own distribution of the same
 # parameters (Kolmogorov-Smirnov statistic below its 1 % critical value, 1.63 / sqrt(n)), through the study's
 # draw program
