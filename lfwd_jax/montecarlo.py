@@ -1009,12 +1009,8 @@ class MonteCarloResult(JsonOutput, CsvOutput):
         return self.summary()
 
     def write_csv_to(self, path) -> None:
-        """Write the samples table to ``path`` as it is (``%.17g``: round-trips float64)."""
-        names = list(self.table)
-        rows = np.column_stack([np.asarray(self.table[k], float) for k in names])
-        with open(path, "w", newline="") as fh:
-            fh.write(",".join(names) + "\n")
-            np.savetxt(fh, rows, fmt="%.17g", delimiter=",")
+        """Write the samples table to ``path`` as it is (:func:`_write_columns`)."""
+        _write_columns(path, self.table)
 
     def plot(self, path=None, keys=("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N")):
         """Histograms of the outputs; saved to ``path`` if given. Returns the figure."""
@@ -1057,13 +1053,19 @@ class MonteCarloResult(JsonOutput, CsvOutput):
         e = elasticities if elasticities is not None else self._elasticities
         if e is None:
             e = self.elasticities()
-        names = list(e)
         n = len(next(iter(e.values())))
         # + 0.0: an elasticity that is exactly zero (Evd does not depend on E_dyn_u) is written 0, not -0
-        rows = np.column_stack([np.arange(n, dtype=float)] + [np.asarray(e[k], float) + 0.0 for k in names])
-        with open(path, "w", newline="") as fh:
-            fh.write(",".join(["sample"] + [ELASTICITY_PREFIX + k for k in names]) + "\n")
-            np.savetxt(fh, rows, fmt=["%d"] + ["%.17g"] * len(names), delimiter=",")
+        _write_columns(path, {"sample": np.arange(n), **{ELASTICITY_PREFIX + k: np.asarray(v, float) + 0.0
+                                                          for k, v in e.items()}})
+
+
+def _write_columns(path, columns: dict) -> None:
+    """Write ``columns`` ({name: (N,) array}) to ``path`` as CSV, a header and one row per sample (``%.17g``:
+    round-trips float64, and writes integers as integers)."""
+    rows = np.column_stack([np.asarray(v, float) for v in columns.values()])
+    with open(path, "w", newline="") as fh:
+        fh.write(",".join(columns) + "\n")
+        np.savetxt(fh, rows, fmt="%.17g", delimiter=",")
 
 
 def _json(x):
