@@ -259,6 +259,9 @@ class Study:
     seed: int
     chunk_size: int
     options: Options
+    #: where options.dt came from: "scenario" (montecarlo.dt or the dt argument), "default" (DEFAULT_DT), or
+    #: "refined" (the default was too coarse for the sampled box; :func:`check_samples` chose DEFAULT_DT / k)
+    dt_source: str = "scenario"
 
     @property
     def columns(self) -> tuple:
@@ -323,7 +326,8 @@ def study(scenario, samples=None, seed=None, vary=None, correlation=None, chunk_
                           catch=scenario.options.catch, squarings=scenario.options.squarings)
     except ParameterError as e:
         raise ScenarioError(e.field.replace("simulation.", "montecarlo."), e.message) from None
-    return Study(scenario, tuple(names), tuple(dists), L, n, sd, cs, options)
+    return Study(scenario, tuple(names), tuple(dists), L, n, sd, cs, options,
+                 dt_source="scenario" if "dt" in sec else "default")
 
 
 def _cholesky(corr, names):
@@ -727,13 +731,16 @@ def _parameter_program(st: Study):
     return _PROGRAMS[key]
 
 
-def check_samples(st: Study) -> None:
+def check_samples(st: Study) -> Study:
     """Check every sample's parameters against the model's ranges before anything is simulated or written.
 
     The samples are drawn (cheap) chunk by chunk and passed through the Device/soil validation; a value out
     of range raises a ScenarioError naming ``montecarlo.vary.<section>.<key>``. dt is checked against the
     stiffest oscillation and the fastest decay at the corners of the sampled box (:func:`_corners`). A small
     study whose chunk programs are compiling (:func:`compile_ahead`) is drawn by the chunks' draw program.
+
+    Returns the study, with its dt refined where the scenario gives none and the default is too coarse for
+    some corner (:func:`_refined_dt`); a dt the user gave is checked, never changed.
     """
     lo = np.full(len(st.names), np.inf)
     hi = np.full(len(st.names), -np.inf)
@@ -752,7 +759,14 @@ def check_samples(st: Study) -> None:
         size = min(width, st.samples - start)
         theta = np.asarray(prog(np.arange(start, start + width, dtype=np.int64)))[:size]
         lo, hi = np.minimum(lo, theta.min(0)), np.maximum(hi, theta.max(0))
-    _validate_values(st, lo, hi)
+    _validate_fields(st, lo, hi)
+    checks = _corner_checks(st, lo, hi)
+    if st.dt_source == "default":
+        st = _refined_dt(st, checks)
+        if st.dt_source == "refined":
+            checks = _corner_checks(st, lo, hi)
+    _check_dt(checks)
+    return st
 
 
 #: Up to this many varied parameters every corner of the sampled box is checked for dt (2^d corners).
@@ -771,10 +785,9 @@ def _corners(lo, hi):
     return [lo, hi] + flips
 
 
-def _validate_values(st, lo, hi):
-    from .solver import resolution_check
-    from .system import assemble
-
+def _validate_fields(st, lo, hi):
+    """Every varied field at its lowest and highest sample (the others at their lowest) through the model's
+    validation; a value out of range raises a ScenarioError naming ``montecarlo.vary.<section>.<key>``."""
     for j, n in enumerate(st.names):
         for v in (lo[j], hi[j]):
             theta = np.array([lo[i] if i != j else v for i in range(len(st.names))])
@@ -789,15 +802,44 @@ def _validate_values(st, lo, hi):
                     hint = "; a normal reaches any value with enough samples: bound it (truncnormal) or use a lognormal"
                 raise ScenarioError(f"montecarlo.vary.{n}",
                                     f"samples reach {v:g}, outside the model's range: {e.message}{hint}") from None
+
+
+def _corner_checks(st, lo, hi) -> list:
+    """``(limit, error)`` of :func:`lfwd_jax.solver.resolution_check` at every corner of :func:`_corners`."""
+    from .solver import resolution_check
+    from .system import assemble
+
+    out = []
+    for corner in _corners(lo, hi):
+        device, soil = _models(st, [float(x) for x in corner])
+        out.append(resolution_check(assemble(device, soil.coefficients(device.plate_radius)), st.options))
+    return out
+
+
+def _refined_dt(st, checks) -> Study:
+    """The study at the largest DEFAULT_DT / k (k = 1, 2, 3, ...) that every corner accepts.
+
+    Used where the scenario gives no dt: a stiff soil or device (a period under 2 ms, a near field beyond
+    what the propagators resolve at 1e-4 s) then runs at a finer step instead of failing on a dt the user
+    never chose. A whole fraction of the default keeps the default duration a whole number of steps."""
+    limit = min(lim for lim, _ in checks)
+    if all(err is None for _, err in checks) or not np.isfinite(limit) or limit <= 0:
+        return st
+    k = max(2, math.ceil(st.options.dt / limit * (1 - 1e-12)))
+    try:
+        options = dataclasses.replace(st.options, dt=st.options.dt / k)
+    except ParameterError as e:  # beyond 5e6 steps per drop: the default cannot be refined that far
+        raise ScenarioError("montecarlo.dt", f"the stiffest samples need dt <= {limit:.3g} s, where "
+                            f"{e.message}; set montecarlo.duration or bound the varied fields") from None
+    return dataclasses.replace(st, options=options, dt_source="refined")
+
+
+def _check_dt(checks) -> None:
+    """Raise the error of the corner with the smallest dt limit, if any corner rejects the study's dt."""
     # every corner is checked, and a failure reports the corner with the smallest dt limit: its error names
     # the dt that every corner accepts (reporting the first corner that failed named its own, larger limit,
     # and a rerun at it failed again)
-    failed = []
-    for corner in _corners(lo, hi):
-        device, soil = _models(st, [float(x) for x in corner])
-        limit, error = resolution_check(assemble(device, soil.coefficients(device.plate_radius)), st.options)
-        if error is not None:
-            failed.append((limit, error))
+    failed = [(limit, error) for limit, error in checks if error is not None]
     if failed:
         e = min(failed, key=lambda f: f[0])[1]
         field = "montecarlo.dt" if e.field == "simulation.dt" else e.field
@@ -933,9 +975,11 @@ class MonteCarloResult(JsonOutput, CsvOutput):
 
     def summary_dict(self) -> dict:
         """Count, throughput, and for every output its mean, std, the standard error of the mean (``sem``,
-        std / sqrt(n) with n - 1 in the std) and percentiles (nan-aware)."""
+        std / sqrt(n) with n - 1 in the std) and percentiles (nan-aware); the step ``dt_s`` and where it came
+        from, ``dt_source`` (see :class:`Study`)."""
         out = {"count": self.count, "throughput_sims_per_s": self.throughput, "seed": self.study.seed,
-               "dt_s": self.study.options.dt, "duration_s": self.study.options.duration,
+               "dt_s": self.study.options.dt, "dt_source": self.study.dt_source,
+               "duration_s": self.study.options.duration,
                "varied": {c: d.describe() for c, d in zip(self.study.columns, self.study.dists)}, "outputs": {}}
         for k in OUTPUT_KEYS:
             x = np.asarray(self.table[k], float)
@@ -958,7 +1002,8 @@ class MonteCarloResult(JsonOutput, CsvOutput):
         """A readable table of the outputs' statistics."""
         d = self.summary_dict()
         rate = f", {d['throughput_sims_per_s']:,.0f} sims/s" if d["throughput_sims_per_s"] else ""
-        lines = [f"lfwd_jax Monte Carlo: {d['count']} samples, seed {d['seed']}, dt = {d['dt_s']:g} s{rate}",
+        how = f" (the default {DEFAULT_DT:g} s refined for the stiffest samples)" if d["dt_source"] == "refined" else ""
+        lines = [f"lfwd_jax Monte Carlo: {d['count']} samples, seed {d['seed']}, dt = {d['dt_s']:g} s{how}{rate}",
                  "varied: " + ", ".join(f"{k} ~ {v}" for k, v in d["varied"].items()),
                  f"{'output':<28} {'mean':>12} {'std':>12} {'p5':>12} {'p50':>12} {'p95':>12}"]
         for k in OUTPUT_KEYS:
@@ -1095,7 +1140,7 @@ def montecarlo(scenario, samples=None, seed=None, vary=None, correlation=None, c
                dt=dt, duration=duration)
     keep = check_keep_series(st, keep_series)
     compile_ahead(st)  # overlaps the checks
-    check_samples(st)
+    st = check_samples(st)  # may refine a default dt
     rows, rate = run_chunks(st, progress=progress)
     return _result(st, rows, rate, keep)
 
@@ -1151,7 +1196,7 @@ def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False
     wrt = check_wrt(st, elasticity_wrt, field="--wrt")
     if not resume:
         compile_ahead(st)  # overlaps the checks (a resumed run may have every chunk already)
-    check_samples(st)
+    st = check_samples(st)  # may refine a default dt
     want_elasticities = bool(elasticity_samples or tornado_path or elasticities_path)
     if want_elasticities:  # their programs compile while the chunks run
         compile_elasticities_ahead(st, samples=elasticity_samples or None, wrt=wrt)

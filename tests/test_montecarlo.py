@@ -257,7 +257,7 @@ def test_the_checks_of_a_small_study_use_the_chunks_draw(st, table, monkeypatch)
     monkeypatch.setattr(montecarlo, "_PROGRAMS", {})
     montecarlo.compile_ahead(st)
     seen = []
-    monkeypatch.setattr(montecarlo, "_validate_values", lambda s, lo, hi: seen.append((lo, hi)))
+    monkeypatch.setattr(montecarlo, "_validate_fields", lambda s, lo, hi: seen.append((lo, hi)))
     check_samples(st)
     d = len(st.names)
     np.testing.assert_array_equal(seen[0][0], table[:, :d].min(0))
@@ -765,7 +765,7 @@ def test_the_dt_error_names_the_limit_of_every_corner():
     base = study(scenario({"vary": vary, "samples": 4096, "seed": 1}))
 
     def check(dt):
-        check_samples(dataclasses.replace(base, options=base.options.replace(dt=dt)))
+        check_samples(dataclasses.replace(base, options=base.options.replace(dt=dt), dt_source="scenario"))
 
     limits = set()
     for dt in (5e-4, 3e-4):
@@ -777,3 +777,39 @@ def test_the_dt_error_names_the_limit_of_every_corner():
     check(0.99 * limit)
     with pytest.raises(lf.ScenarioError):
         check(1.01 * limit)
+
+
+def test_a_default_dt_too_coarse_for_the_box_is_refined():
+    """Stiff soils (periods under 2 ms) and no montecarlo.dt: the study runs at the largest 1e-4 s / k that
+    every corner accepts instead of failing on a step the user never chose; its figures agree with the
+    event-located reference solver. A dt the user gives is checked, never changed."""
+    stiff = {"soil": {"model": "sawtooth+nearfield", "E_dyn_l": 5e8, "E_dyn_u": 1e9, "K_p": 8e8}}
+    vary = {"soil": {"E_dyn_l": {"dist": "lognormal", "median": 5e8, "cov": 0.5},
+                     "K_p": {"dist": "uniform", "low": 6e8, "high": 1.2e9}}}  # needs dt <= 7.5e-5 s
+    st = study(lf.from_dict(stiff), vary=vary, samples=300, seed=2)
+    assert st.dt_source == "default" and st.options.dt == 1e-4
+    with pytest.raises(lf.ScenarioError) as exc:  # the same box at a given dt of 1e-4 s
+        check_samples(study(lf.from_dict(stiff), vary=vary, samples=300, seed=2, dt=1e-4))
+    assert exc.value.field == "montecarlo.dt"
+    limit = float(re.search(r"dt must be <= ([0-9.e+-]+) s", str(exc.value)).group(1))
+    refined = check_samples(st)
+    k = round(1e-4 / refined.options.dt)
+    assert refined.dt_source == "refined" and refined.options.dt == pytest.approx(1e-4 / k, rel=1e-15)
+    assert refined.options.dt <= limit * (1 + 1e-3) < 1e-4 / (k - 1)  # the largest such step
+    assert check_samples(refined) == refined  # passes its own check (and is no longer the default)
+    rows, _ = run_chunks(refined)
+    d = len(refined.names)
+    for i in (0, 1):
+        device, soil = _models(refined, [float(v) for v in rows[i, :d]])
+        device, soil = dataclasses.replace(device), dataclasses.replace(soil)
+        ref = reference(soil, device, refined.options)
+        got = dict(zip(OUTPUT_KEYS, rows[i, d:]))
+        assert abs(got["s_max_mm"] * 1e-3 / ref["s_max"] - 1) < 1e-6
+        assert abs(got["buffer_force_max_N"] / ref["Fb_max"] - 1) < 1e-6
+    res = lf.montecarlo(lf.from_dict(stiff), vary=vary, samples=300, seed=2)
+    summary = res.summary_dict()
+    assert summary["dt_s"] == refined.options.dt and summary["dt_source"] == "refined"
+    assert "refined" in res.summary().splitlines()[0]
+    np.testing.assert_array_equal(res.table["s_max_mm"], rows[:, d])
+    plain = lf.montecarlo(scenario({"vary": VARY, "seed": 5}), samples=3).summary_dict()
+    assert plain["dt_s"] == 1e-4 and plain["dt_source"] == "default"
