@@ -201,15 +201,17 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _int_at_least(option, low: int):
-    """A parser of an integer >= ``low`` for ``option`` (one-line ParameterError otherwise)."""
+def _int_at_least(option, low: int, high: int | None = None):
+    """A parser of an integer >= ``low`` (and <= ``high``) for ``option`` (one-line ParameterError otherwise)."""
+    allowed = f"an integer >= {low}" if high is None else f"an integer in [{low}, {high}]"
+
     def parse(text):
         try:
             v = int(text)
         except ValueError:
-            raise ParameterError(option, f"must be an integer >= {low}, got {text!r}") from None
-        if v < low:
-            raise ParameterError(option, f"must be an integer >= {low}, got {v}")
+            raise ParameterError(option, f"must be {allowed}, got {text!r}") from None
+        if v < low or (high is not None and v > high):
+            raise ParameterError(option, f"must be {allowed}, got {v}")
         return v
 
     return parse
@@ -255,7 +257,7 @@ def _join_processes(args) -> None:
 
 def cmd_montecarlo(args) -> int:
     from . import scenario as sc
-    from .montecarlo import run_to_files, study
+    from .montecarlo import MAX_SAMPLES, MAX_SEED, parts_dir, run_to_files, series_dir_for, study
 
     if args.num_processes is not None:
         args.num_processes = _positive_int("--num-processes")(args.num_processes)
@@ -266,11 +268,12 @@ def cmd_montecarlo(args) -> int:
     _check_output("--plot", args.plot, (".png", ".pdf", ".svg"))
     _check_output("--tornado", args.tornado, (".png", ".pdf", ".svg"))
     _check_output("--elasticities-csv", args.elasticities_csv, (".csv",))
-    _check_distinct(("-o/--output", args.output), ("--json", args.json), ("--plot", args.plot),
-                    ("--tornado", args.tornado), ("--elasticities-csv", args.elasticities_csv))
-    samples = None if args.samples is None else _positive_int("--samples")(args.samples)
+    outputs = [("-o/--output", args.output), ("--json", args.json), ("--plot", args.plot),
+               ("--tornado", args.tornado), ("--elasticities-csv", args.elasticities_csv)]
+    _check_distinct(*outputs)
+    samples = None if args.samples is None else _int_at_least("--samples", 1, MAX_SAMPLES)(args.samples)
     chunk = None if args.chunk_size is None else _positive_int("--chunk-size")(args.chunk_size)
-    seed = None if args.seed is None else _int_at_least("--seed", 0)(args.seed)
+    seed = None if args.seed is None else _int_at_least("--seed", 0, MAX_SEED)(args.seed)
     elast = 0
     if args.elasticities is not None:
         elast = _positive_int("--elasticities")(args.elasticities)
@@ -283,6 +286,15 @@ def cmd_montecarlo(args) -> int:
     if args.series_dir is not None and not keep:
         raise ParameterError("--series-dir", "needs --series (the sample indices whose time series to write)")
     _check_folder("--series-dir", args.series_dir)
+    series = Path(args.series_dir) if args.series_dir is not None else series_dir_for(args.output)
+    # the series files must not overwrite another output, and nothing may lie in the run's chunk folder,
+    # which is removed when the run is done
+    _check_distinct(*outputs, *((f"--series {i}", series / f"sample_{i}.csv") for i in keep))
+    parts = parts_dir(args.output).resolve()
+    for option, path in outputs[1:] + ([("--series-dir", series)] if keep else []):
+        if path is not None and (parts == Path(path).resolve() or parts in Path(path).resolve().parents):
+            raise ParameterError(option, f"lies inside {parts_dir(args.output)}, the folder of the run's finished "
+                                         "chunks, which is removed when the run is done")
     scen = sc.load(args.scenario)
     st = study(scen, samples=samples, seed=seed, chunk_size=chunk)
     _join_processes(args)
@@ -387,7 +399,7 @@ def main(argv=None) -> int:
         return EXIT_INPUT
     except OSError as e:  # writing the outputs failed (permissions, disk full): no traceback either
         where = f"{e.filename}: " if e.filename else ""
-        sys.stderr.write(f"lfwd: error: {where}{e.strerror or e}\n")
+        sys.stderr.write(f"lfwd: error: {where}{e.strerror or e}{_resume_hint(args)}\n")
         return 1
     except KeyboardInterrupt:
         sys.stderr.write(f"lfwd: interrupted{_resume_hint(args)}\n")

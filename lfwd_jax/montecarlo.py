@@ -40,6 +40,7 @@ import os
 import shutil
 import sys
 import types
+from collections.abc import Iterable
 from functools import lru_cache, partial
 from pathlib import Path
 
@@ -108,6 +109,11 @@ DEFAULT_DURATION = 0.04
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
 ELASTICITY_PREFIX = "dlnEvd_dln_"  # the columns of the per-sample elasticities' CSV (--elasticities-csv)
 MAX_KEPT_SERIES = 100  # full time series are for looking at a few samples, not for storing the study
+#: Sample i draws from fold_in(key, i), which takes i modulo 2^32: more samples would repeat the first ones.
+MAX_SAMPLES = 2**32
+MAX_SEED = 2**63 - 1  # PRNGKey takes a 64-bit seed
+#: A lognormal's cov below this keeps sigma = sqrt(ln(1 + cov^2)) < 26 (as for its mu/sigma form).
+MAX_LOGNORMAL_COV = 1e146
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -188,9 +194,14 @@ class Distribution:
                     raise ScenarioError(f"{field}.sigma",
                                         f"must be < 26 (cov = sqrt(exp(sigma^2) - 1)), got {p['sigma']:g}")
                 p = {"median": math.exp(p["mu"]), "cov": math.sqrt(math.expm1(p["sigma"] ** 2))}
-            elif "mean" in p:  # the variable's own mean and std or cov: median = mean / sqrt(1 + cov^2)
+            else:
+                spread = "cov" if "cov" in p else "std"
                 cov = p["cov"] if "cov" in p else p["std"] / p["mean"]
-                p = {"median": p["mean"] / math.sqrt(1.0 + cov * cov), "cov": cov}
+                if not cov < MAX_LOGNORMAL_COV:  # beyond, cov^2 overflows (and sigma > 26)
+                    raise ScenarioError(f"{field}.{name(spread)}", f"gives cov = {cov:g}: must be < "
+                                        f"{MAX_LOGNORMAL_COV:g} (sigma of the logarithm < 26)")
+                if "mean" in p:  # the variable's own mean and std or cov: median = mean / sqrt(1 + cov^2)
+                    p = {"median": p["mean"] / math.sqrt(1.0 + cov * cov), "cov": cov}
         if kind in ("uniform", "truncnormal"):
             lo, hi = p.setdefault("low", -math.inf), p.setdefault("high", math.inf)
             if not hi > lo:
@@ -279,28 +290,30 @@ class Study:
         return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _int(field, value, lo):
+def _int(field, value, lo, hi=None):
+    allowed = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ScenarioError(field, f"must be an integer >= {lo}, got {value!r}")
-    if value < lo:
-        raise ScenarioError(field, f"must be an integer >= {lo}, got {value}")
+        raise ScenarioError(field, f"must be {allowed}, got {value!r}")
+    if value < lo or (hi is not None and value > hi):
+        raise ScenarioError(field, f"must be {allowed}, got {value}")
     return int(value)
 
 
 def study(scenario, samples=None, seed=None, vary=None, correlation=None, chunk_size=None, dt=None,
           duration=None) -> Study:
     """Validate the ``[montecarlo]`` section of ``scenario`` (arguments given here override it)."""
-    sec = dict(scenario.extra.get("montecarlo", {}))
+    sec = scenario.extra.get("montecarlo", {})
     if not isinstance(sec, dict):
-        raise ScenarioError("montecarlo", "must be a table [montecarlo]")
+        raise ScenarioError("montecarlo", f"must be a table [montecarlo], got {sec!r}")
+    sec = dict(sec)
     for key in sec:
         if key not in SECTION_KEYS:
             raise ScenarioError(f"montecarlo.{key}", f"unknown key; allowed: {', '.join(SECTION_KEYS)}")
     over = dict(vary=vary, correlation=correlation, samples=samples, seed=seed, chunk_size=chunk_size, dt=dt,
                 duration=duration)
     sec.update({k: v for k, v in over.items() if v is not None})
-    n = _int("montecarlo.samples", sec.get("samples", DEFAULT_SAMPLES), 1)
-    sd = _int("montecarlo.seed", sec.get("seed", 0), 0)
+    n = _int("montecarlo.samples", sec.get("samples", DEFAULT_SAMPLES), 1, MAX_SAMPLES)
+    sd = _int("montecarlo.seed", sec.get("seed", 0), 0, MAX_SEED)
     cs = _int("montecarlo.chunk_size", sec.get("chunk_size", DEFAULT_CHUNK), 1)
     vary = sec.get("vary")
     if not isinstance(vary, dict) or not vary:
@@ -319,6 +332,9 @@ def study(scenario, samples=None, seed=None, vary=None, correlation=None, chunk_
                 raise ScenarioError(field, f"is not a field of {what} (it has: {', '.join(fields[section]) or 'none'})")
             names.append(f"{section}.{key}")
             dists.append(Distribution.parse(field, spec))
+    if not names:
+        raise ScenarioError("montecarlo.vary", "varies no field: give at least one, e.g. [montecarlo.vary.soil] "
+                            "E_dyn_l = { dist = \"lognormal\", median = 8e7, cov = 0.25 }")
     L = _cholesky(sec.get("correlation"), names)
     try:
         options = Options(dt=_num("montecarlo.dt", sec.get("dt", DEFAULT_DT)),
@@ -350,10 +366,14 @@ def _cholesky(corr, names):
     if len(set(resolved)) != len(resolved):
         raise ScenarioError(f"{f}.names", f"must be a list of distinct varied fields, got {cn!r}")
     cn = resolved
+    rows = corr["matrix"]
+    if not (isinstance(rows, list) and all(isinstance(r, list) for r in rows)
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for r in rows for x in r)):
+        raise ScenarioError(f"{f}.matrix", f"must be a square matrix of numbers (a list of rows), got {rows!r}")
     try:
-        R = np.array(corr["matrix"], dtype=float)
-    except (TypeError, ValueError):
-        raise ScenarioError(f"{f}.matrix", "must be a square matrix of numbers") from None
+        R = np.array(rows, dtype=float)
+    except ValueError:  # ragged rows
+        raise ScenarioError(f"{f}.matrix", f"must be a square matrix of numbers (a list of rows), got {rows!r}") from None
     k = len(cn)
     if R.shape != (k, k):
         raise ScenarioError(f"{f}.matrix", f"must be {k} x {k} (one row per name), got shape {R.shape}")
@@ -863,11 +883,16 @@ def run_chunks(st: Study, parts: Path | None = None, resume: bool = False, progr
     """Simulate all samples chunk by chunk; returns the (N, d + outputs) table and the sims/s achieved.
 
     With ``parts``, each finished chunk is written there (atomically, ``chunk_000000.npy`` ...) beside a
-    manifest of the run; with ``resume`` the chunks already there are reused (the manifest must match).
+    manifest of the run; with ``resume`` the chunks already there are reused (the manifest must match; a
+    chunk file that cannot be read or has another shape is simulated again). A run that stops (an error,
+    Ctrl-C) before its first chunk is on disk leaves no ``parts`` folder, and no folder it created for it.
     """
     import time
 
+    from ._io import missing_parents
+
     n_chunks = -(-st.samples // st.chunk_size)
+    width = len(st.columns) + len(OUTPUT_KEYS)
     manifest = dict(fingerprint=st.fingerprint(), seed=st.seed, samples=st.samples, chunk_size=st.chunk_size,
                     columns=list(st.columns) + list(OUTPUT_KEYS))
     done = {}
@@ -885,26 +910,32 @@ def run_chunks(st: Study, parts: Path | None = None, resume: bool = False, progr
                 for k in range(n_chunks):
                     f = parts / f"chunk_{k:06d}.npy"
                     if f.exists():
-                        done[k] = np.load(f)
+                        try:  # written atomically, so only damage or another program changes one
+                            rows = np.load(f)
+                        except (OSError, ValueError, EOFError):
+                            continue
+                        if rows.shape == (min(st.chunk_size, st.samples - k * st.chunk_size), width) \
+                                and rows.dtype == np.float64:
+                            done[k] = rows
         if _from_lead(np.array([int(foreign)], np.int32))[0]:
             raise ScenarioError("--resume", f"the parts in {parts} belong to a different run "
                                 "(scenario, seed, samples or chunk size differ); rerun without --resume")
+        created = missing_parents(parts) if lead else []
         if lead:
             if parts.exists() and not resume:
                 shutil.rmtree(parts)
             parts.mkdir(parents=True, exist_ok=True)
             write_atomic(parts / MANIFEST, lambda t: Path(t).write_text(json.dumps(manifest, indent=1)))
         # every process runs the chunks process 0 has not found, in step (one process: done as it is)
-        width = len(st.columns) + len(OUTPUT_KEYS)
         found = _from_lead(np.array([int(k in done) for k in range(n_chunks)], np.int32))
         done = {k: _from_lead(done[k] if lead else np.zeros((min(st.chunk_size, st.samples - k * st.chunk_size), width)))
                 for k in np.flatnonzero(found).tolist()}
-    if len(done) < n_chunks:
-        compiled_chunk(st)
     bar = _progress(st.samples, progress and lead)
     bar.update(sum(len(v) for v in done.values()))
     blocks, t_sim, n_sim = [], 0.0, 0
     try:  # the bar is closed (its line ended) also when the run is interrupted
+        if len(done) < n_chunks:
+            compiled_chunk(st)
         for k in range(n_chunks):
             start = k * st.chunk_size
             size = min(st.chunk_size, st.samples - start)
@@ -919,6 +950,15 @@ def run_chunks(st: Study, parts: Path | None = None, resume: bool = False, progr
                 write_atomic(parts / f"chunk_{k:06d}.npy", lambda t, rows=rows: _save_npy(t, rows))
             blocks.append(rows)
             bar.update(size)
+    except BaseException:
+        if parts is not None and lead and not any(parts.glob("chunk_*.npy")):  # nothing to resume: no trace
+            shutil.rmtree(parts, ignore_errors=True)
+            for d in reversed(created):
+                try:
+                    d.rmdir()
+                except OSError:
+                    pass
+        raise
     finally:
         bar.close()
     table = np.concatenate(blocks, axis=0)
@@ -1147,6 +1187,8 @@ def montecarlo(scenario, samples=None, seed=None, vary=None, correlation=None, c
 
 def check_keep_series(st: Study, keep_series, field: str = "keep_series") -> tuple:
     """The sample indices whose time series are kept, checked: at most MAX_KEPT_SERIES, each in [0, N - 1]."""
+    if isinstance(keep_series, (str, bytes)) or not isinstance(keep_series, Iterable):
+        raise ParameterError(field, f"must be a sequence of sample indices, such as (0, 17); got {keep_series!r}")
     keep = tuple(keep_series)
     if len(keep) > MAX_KEPT_SERIES:
         raise ParameterError(field, f"at most {MAX_KEPT_SERIES} samples' time series are kept, got {len(keep)}")
@@ -1194,10 +1236,13 @@ def run_to_files(st: Study, output, json_path=None, plot_path=None, resume=False
     """
     keep = check_keep_series(st, keep_series, field="--series")
     wrt = check_wrt(st, elasticity_wrt, field="--wrt")
+    want_elasticities = bool(elasticity_samples or tornado_path or elasticities_path)
+    if want_elasticities:
+        _check_settles(st, "--elasticities" if elasticity_samples else "--tornado" if tornado_path else
+                       "--elasticities-csv")
     if not resume:
         compile_ahead(st)  # overlaps the checks (a resumed run may have every chunk already)
     st = check_samples(st)  # may refine a default dt
-    want_elasticities = bool(elasticity_samples or tornado_path or elasticities_path)
     if want_elasticities:  # their programs compile while the chunks run
         compile_elasticities_ahead(st, samples=elasticity_samples or None, wrt=wrt)
     parts = parts_dir(output)
@@ -1294,7 +1339,11 @@ def check_wrt(st: Study, wrt=None, field: str = "wrt") -> tuple:
             raise ParameterError(field, f"must be 'all' or a list of fields such as soil.K_p, got {wrt!r}")
         others = tuple(f"{sec}.{k}" for sec, keys in fields.items() for k in keys)
         return st.names + tuple(n for n in others if n not in st.names and value(n) > 0)
-    wrt = tuple(wrt)
+    if not isinstance(wrt, Iterable):
+        raise ParameterError(field, f"must be 'all' or a list of fields such as soil.K_p, got {wrt!r}")
+    # a bare key (K_p, as in the CSV) stands for the one section that has it
+    owners = lambda k: [f"{sec}.{k}" for sec, keys in fields.items() if k in keys]  # noqa: E731
+    wrt = tuple(owners(n)[0] if isinstance(n, str) and "." not in n and len(owners(n)) == 1 else n for n in wrt)
     if not wrt:
         raise ParameterError(field, "names no field")
     twice = sorted({n for n in wrt if wrt.count(n) > 1})
@@ -1310,17 +1359,25 @@ def check_wrt(st: Study, wrt=None, field: str = "wrt") -> tuple:
     return wrt
 
 
+def _check_settles(st: Study, field: str) -> None:
+    """Elasticities of Evd need a finite Evd: not on a rigid soil."""
+    if st.scenario.soil.name == "rigid":
+        raise ParameterError(field, "a rigid soil does not settle (s_max = 0): its Evd is infinite and has no "
+                                    "elasticities")
+
+
 def _elasticity_count(st: Study, samples) -> int:
-    n = st.samples if samples is None else min(int(samples), st.samples)
-    if n < 1:
-        raise ParameterError("samples", f"must be >= 1, got {samples!r}")
-    return n
+    if samples is not None and (isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1):
+        raise ParameterError("samples", f"must be an integer >= 1 (or None: every sample), got {samples!r}")
+    return st.samples if samples is None else min(int(samples), st.samples)
 
 
 def _elasticity_compiles(st: Study, n: int, wrt: tuple, chunk_size: int):
     """Start compiling the two elasticity programs for the first ``n`` samples (:func:`_compiling`; the jvp
     program, the larger, first, so that the peak-step program is lowered and compiled meanwhile). Returns
     their keys and the layout (quick, devices, samples per call, and the widths of the two programs)."""
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ParameterError("chunk_size", f"must be an integer >= 1 (samples per call), got {chunk_size!r}")
     quick = _quick(n)
     devices = len(_devices(quick))
     per_call = min(chunk_size, n)
@@ -1353,6 +1410,7 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
     Only fields with positive values can be differentiated logarithmically (a zero precompression cannot).
     """
     wrt = check_wrt(st, wrt)
+    _check_settles(st, "elasticities")
     n = _elasticity_count(st, samples)
     key, key_s, (quick, devices, per_call, width_s, width) = _elasticity_compiles(st, n, wrt, chunk_size)
     d = len(wrt)
@@ -1375,20 +1433,24 @@ def elasticities(st: Study, samples=None, wrt=None, chunk_size: int = 1024) -> d
 
 
 def elasticity_summary(e: dict) -> dict:
-    """{parameter: {mean, std, p5, p50, p95}} of per-sample elasticities."""
+    """{parameter: {mean, std, p5, p50, p95, n}} of per-sample elasticities (the finite ones, ``n`` of them;
+    None where there are none)."""
     out = {}
     for k, v in e.items():
         v = np.asarray(v, float)
         v = v[np.isfinite(v)]
-        out[k] = {"mean": _json(v.mean()), "std": _json(v.std()), "p5": _json(np.percentile(v, 5)),
-                  "p50": _json(np.percentile(v, 50)), "p95": _json(np.percentile(v, 95)), "n": int(v.size)}
+        stat = lambda f: _json(f(v)) if v.size else None  # noqa: E731
+        out[k] = {"mean": stat(np.mean), "std": stat(np.std), "p5": stat(lambda x: np.percentile(x, 5)),
+                  "p50": stat(lambda x: np.percentile(x, 50)), "p95": stat(lambda x: np.percentile(x, 95)),
+                  "n": int(v.size)}
     return out
 
 
 def format_elasticities(summary: dict) -> str:
     lines = [f"{'d ln Evd / d ln':<28} {'mean':>10} {'p5':>10} {'p50':>10} {'p95':>10}"]
+    num = lambda x: f"{x:>10.4f}" if x is not None else f"{'n/a':>10}"  # noqa: E731 - no finite elasticity
     for k, s in sorted(summary.items(), key=lambda kv: -abs(kv[1]["mean"] or 0.0)):
-        lines.append(f"{k:<28} {s['mean']:>10.4f} {s['p5']:>10.4f} {s['p50']:>10.4f} {s['p95']:>10.4f}")
+        lines.append(f"{k:<28} {num(s['mean'])} {num(s['p5'])} {num(s['p50'])} {num(s['p95'])}")
     return "\n".join(lines)
 
 
@@ -1400,9 +1462,9 @@ def tornado_plot(e: dict, path=None):
     keys = sorted(s, key=lambda k: abs(s[k]["mean"] or 0.0))
     fig, ax = plt.subplots(figsize=(6, 0.5 * len(keys) + 1.5), constrained_layout=True)
     y = np.arange(len(keys))
-    means = np.array([s[k]["mean"] for k in keys])
-    lo = means - np.array([s[k]["p5"] for k in keys])
-    hi = np.array([s[k]["p95"] for k in keys]) - means
+    stat = lambda q: np.array([np.nan if s[k][q] is None else s[k][q] for k in keys], float)  # noqa: E731
+    means = stat("mean")
+    lo, hi = means - stat("p5"), stat("p95") - means
     ax.barh(y, means, color=np.where(means >= 0, "tab:blue", "tab:red"), alpha=0.8)
     ax.errorbar(means, y, xerr=[lo, hi], fmt="none", ecolor="k", capsize=3, lw=1)
     ax.axvline(0.0, color="k", lw=0.8)

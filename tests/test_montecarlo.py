@@ -374,6 +374,17 @@ BAD = {
                           "montecarlo.vary.soil.K_p.dist"),
     "samples_out_of_model_range": ({"soil": {"E_dyn_l": {"dist": "normal", "mean": 1e7, "std": 1e7}}}, None,
                                    "montecarlo.vary.soil.E_dyn_l"),
+    "lognormal_cov_overflows": ({"soil": {"K_p": {"dist": "lognormal", "median": 8e7, "cov": 1e160}}}, None,
+                                "montecarlo.vary.soil.K_p.cov"),
+    "lognormal_std_overflows": ({"soil": {"K_p": {"dist": "lognormal", "mean": 1e-10, "std": 1e150}}}, None,
+                                "montecarlo.vary.soil.K_p.std"),
+    "empty_section": ({"soil": {}}, None, "montecarlo.vary"),
+    "matrix_of_strings": (VARY, {"names": ["soil.E_dyn_l", "soil.K_p"], "matrix": [["1", "0.5"], ["0.5", "1"]]},
+                          "montecarlo.correlation.matrix"),
+    "matrix_of_booleans": (VARY, {"names": ["soil.E_dyn_l", "soil.K_p"], "matrix": [[True, False], [False, True]]},
+                           "montecarlo.correlation.matrix"),
+    "matrix_ragged": (VARY, {"names": ["soil.E_dyn_l", "soil.K_p"], "matrix": [[1.0, 0.5], [0.5]]},
+                      "montecarlo.correlation.matrix"),
 }
 
 
@@ -398,10 +409,69 @@ def test_a_normal_outside_the_models_range_is_told_how_to_bound_it():
     check_samples(study(scenario({"vary": bounded, "samples": 2000, "chunk_size": 2000})))  # passes
 
 
-@pytest.mark.parametrize("samples", [0, -3])
+@pytest.mark.parametrize("samples", [0, -3, 2**32 + 1])
 def test_samples_must_be_positive(samples):
+    """... and at most 2^32: sample i draws from fold_in(key, i), which takes i modulo 2^32."""
     with pytest.raises(lf.ScenarioError, match="montecarlo.samples"):
         study(scenario({"vary": VARY}), samples=samples)
+    k = jax.random.PRNGKey(1)
+    assert jax.random.normal(jax.random.fold_in(k, jnp.int64(5))) == jax.random.normal(jax.random.fold_in(k, jnp.int64(5 + 2**32)))
+
+
+def test_api_arguments_of_the_wrong_kind_name_themselves(st, table):
+    res = lf.MonteCarloResult(st, {k: table[:, j] for j, k in enumerate(list(st.columns) + list(OUTPUT_KEYS))}, None, {})
+    for kwargs, field in (({"chunk_size": 0}, "chunk_size"), ({"samples": 2.5}, "samples"), ({"samples": 0}, "samples"),
+                          ({"wrt": 3}, "wrt")):
+        with pytest.raises(lf.ParameterError) as exc:
+            res.elasticities(**kwargs)
+        assert exc.value.field == field, (kwargs, str(exc.value))
+    with pytest.raises(lf.ParameterError, match="keep_series"):
+        lf.montecarlo(st.scenario, samples=3, vary=VARY, keep_series=5)
+    with pytest.raises(lf.ScenarioError, match="montecarlo.seed"):
+        study(st.scenario, seed=2**63)
+    # a bare key names the section that has it, as in the CSV and the correlation's names
+    from lfwd_jax.montecarlo import check_wrt
+
+    assert check_wrt(st, ["K_p", "drop_height", "device.plate_mass"]) == ("soil.K_p", "device.drop_height",
+                                                                           "device.plate_mass")
+    rigid = study(lf.from_dict({"soil": {"model": "rigid"}}), samples=4,
+                  vary={"device": {"drop_height": {"dist": "uniform", "low": 0.5, "high": 0.7}}})
+    with pytest.raises(lf.ParameterError, match="rigid soil"):
+        elasticities(rigid)
+
+
+def test_elasticity_summary_without_a_finite_value():
+    from lfwd_jax.montecarlo import elasticity_summary, format_elasticities
+
+    s = elasticity_summary({"K_p": np.full(4, np.nan), "E_dyn_l": np.array([1.0, np.nan, 3.0])})
+    assert s["K_p"] == {"mean": None, "std": None, "p5": None, "p50": None, "p95": None, "n": 0}
+    assert s["E_dyn_l"]["mean"] == 2.0 and s["E_dyn_l"]["n"] == 2
+    assert "n/a" in format_elasticities(s)
+
+
+def test_a_damaged_chunk_is_simulated_again_on_resume(st, table, tmp_path):
+    """Chunks are written atomically, so only damage or another program changes one: a chunk that cannot be
+    read, or has another shape, is simulated again, and the table is the uninterrupted one."""
+    parts = tmp_path / "s.csv.parts"
+    run_chunks(st, parts=parts)
+    chunks = sorted(parts.glob("chunk_*.npy"))
+    assert len(chunks) == 3
+    chunks[0].write_bytes(chunks[0].read_bytes()[:100])  # truncated
+    np.save(chunks[1], np.zeros((3, table.shape[1])))  # another shape
+    rows, _ = run_chunks(st, parts=parts, resume=True)
+    np.testing.assert_array_equal(rows, table)
+
+
+def test_a_run_stopped_before_its_first_chunk_leaves_nothing(st, tmp_path, monkeypatch):
+    montecarlo = sys.modules["lfwd_jax.montecarlo"]
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(montecarlo, "simulate_chunk", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_chunks(st, parts=tmp_path / "new" / "sub" / "s.csv.parts")
+    assert list(tmp_path.iterdir()) == []
 
 
 # ---------------------------------------------------------------------------------------------- subprocesses
@@ -482,6 +552,19 @@ def test_resume_after_kill_gives_the_same_table(cli_dir):
 
 CLI_BAD = {
     "samples_zero": (["--samples", "0"], TOML, "--samples"),
+    "samples_beyond_the_draws": (["--samples", str(2**32 + 1)], TOML, "--samples"),
+    "seed_beyond_64_bits": (["--seed", str(2**63)], TOML, "--seed"),
+    "seed_beyond_64_bits_in_the_file": ([], TOML.replace("seed = 3", f"seed = {2**63}"), "montecarlo.seed"),
+    "montecarlo_not_a_table": ([], TOML.split("[montecarlo]")[0].replace("[soil]", "montecarlo = 3\n[soil]"), "montecarlo"),
+    "series_file_is_another_output": (["--elasticities-csv", "out/sample_0.csv", "--series", "0", "--series-dir", "out"],
+                                      TOML, "--series 0"),
+    "json_inside_the_chunk_folder": (["--plot", "out/s.csv.parts/h.png"], TOML, "--plot"),
+    "series_inside_the_chunk_folder": (["--series", "1", "--series-dir", "out/s.csv.parts/x"], TOML, "--series-dir"),
+    "elasticities_of_a_rigid_soil": (["--elasticities", "3"], TOML.replace('model = "sawtooth+nearfield"',
+                                     'model = "rigid"').replace("E_dyn_l = 8e7\nE_dyn_u = 1.6e8\nK_p = 8e7\n", "")
+                                     .split("[montecarlo.vary.soil]")[0]
+                                     + '[montecarlo.vary.device]\ndrop_height = { dist = "uniform", low = 0.5, high = 0.7 }\n',
+                                     "--elasticities"),
     "unknown_dist": ([], TOML.replace('dist = "uniform"', 'dist = "weibull"'), "montecarlo.vary.soil.K_p.dist"),
     "field_missing": ([], TOML.replace("K_p = { dist", "E_dyn = { dist"), "montecarlo.vary.soil.E_dyn"),
     "not_pd": ([], TOML + '[montecarlo.correlation]\nnames = ["soil.E_dyn_l", "soil.K_p"]\nmatrix = [[1, 2], [2, 1]]\n',
