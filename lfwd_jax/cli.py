@@ -125,6 +125,15 @@ def cmd_fit(args) -> int:
     _check_folder("--out-dir", args.out_dir)
     if args.plot and len(args.records) > 1:
         raise ParameterError("--plot", "needs a single record (use --out-dir for one figure per record)")
+    # every output its own file, and none of them a record (a --summary naming a record replaced it)
+    outputs = [("--json", args.json), ("--plot", args.plot), ("--summary", args.summary)]
+    if args.out_dir:
+        outputs += [("--out-dir", p) for p in _per_record_paths(args.out_dir, args.records)]
+    _check_distinct(*outputs)
+    records = {Path(r).resolve(): r for r in args.records}
+    for option, path in outputs:
+        if path is not None and Path(path).resolve() in records:
+            raise ParameterError(option, f"is the record {records[Path(path).resolve()]}: it would be overwritten")
     scen = sc.load(args.scenario) if args.scenario else None
     kw = _fit_kwargs(args)
     single = len(args.records) == 1
@@ -149,7 +158,7 @@ def cmd_fit(args) -> int:
         print(res.summary() if single else batch.summary())
     failed = [n for n, r in zip(batch.names, batch.results) if r is None or not r.converged]
     if single and failed:
-        sys.stderr.write(f"lfwd: error: {res.record}: the fit did not converge ({res.message})\n")
+        sys.stderr.write(f"lfwd: error: {res.record}: the fit failed ({res.message})\n")
         return EXIT_FAILED
     if failed:
         sys.stderr.write(f"lfwd: error: {len(failed)} of {len(batch.names)} records failed (see the summary)\n")
@@ -172,16 +181,25 @@ def _write_json_list(tmp, batch) -> None:
         fh.write("\n")
 
 
-def _per_record_writers(out_dir, batch) -> list:
-    import json
-
-    writers = [(Path(out_dir) / "summary.csv", batch.write_csv_to)]
-    used = set()
-    for n, r, e in zip(batch.names, batch.results, batch.errors):
+def _per_record_paths(out_dir, names) -> list:
+    """The files of ``--out-dir``: ``summary.csv``, then one ``<record stem>.json`` per record (``_`` appended
+    where two records share a stem)."""
+    paths, used = [Path(out_dir) / "summary.csv"], set()
+    for n in names:
         stem = Path(n).stem
         while stem in used:
             stem += "_"
         used.add(stem)
+        paths.append(Path(out_dir) / f"{stem}.json")
+    return paths
+
+
+def _per_record_writers(out_dir, batch) -> list:
+    import json
+
+    paths = _per_record_paths(out_dir, batch.names)
+    writers = [(paths[0], batch.write_csv_to)]
+    for n, r, e, path in zip(batch.names, batch.results, batch.errors, paths[1:]):
         doc = _record_doc(n, r, e)
 
         def write(tmp, doc=doc):
@@ -189,7 +207,7 @@ def _per_record_writers(out_dir, batch) -> list:
                 json.dump(doc, fh, indent=2)
                 fh.write("\n")
 
-        writers.append((Path(out_dir) / f"{stem}.json", write))
+        writers.append((path, write))
     return writers
 
 

@@ -68,7 +68,7 @@ from .errors import ParameterError
 from .records import CHANNELS, DRIVEN_MIN_RATE_HZ, Record, RecordError, check_rate, detect_drops, read_record
 from .soil import SOIL_MODELS, cone_stiffness
 from .units import split_unit
-from .solver import Options, check_resolution, simulate_shifted
+from .solver import Options, check_resolution, resolution_check, simulate_shifted
 from .system import assemble
 
 #: Default fitted parameters per soil model.
@@ -853,11 +853,14 @@ def _fit_core(spec: Spec, obs, soil, device, theta_starts, t_imp0, lo, hi):
 def _onset(x, fs: float, level: float = 0.1, noise_sd: float = 6.0):
     """(baseline, index of the first sample beyond the threshold, peak index) of a drop segment.
 
-    Threshold: ``level`` x the peak deviation from the baseline (the median of the first 2 ms). Where those
-    first 2 ms are quiet (all within that threshold: a pre-trigger, not a record that starts inside the
-    pulse), at least ``noise_sd`` x their noise sd (from the median absolute deviation), so that a noise
-    sample in a long pre-trigger is not taken for the impact (at 10 % of the peak a noise sd of 3 % of it
-    triggers within a few hundred samples).
+    Threshold: ``level`` x the peak deviation from the baseline (the median of the first 2 ms). Where the
+    segment starts quiet (a pre-trigger, not a record that starts inside the pulse: the first 2 ms, at least
+    5 samples, mostly within that threshold), at least ``noise_sd`` x the noise sd, so that a noise sample in a long
+    pre-trigger is not taken for the impact (at 10 % of the peak a noise sd of 3 % of it triggers within a
+    few hundred samples). The sd is the median absolute deviation of the whole quiet part, every sample up
+    to 5 ms before the signal first reaches half its peak (at least the first 2 ms): from the first 2 ms
+    alone (8 samples at 4 kHz) it came out low often enough that 3 % noise in a 0.3 s pre-trigger was taken
+    for the impact in a quarter of the records.
 
     A pre-trigger shorter than 2 ms (40 samples at 20 kHz hold only 2 ms) would put the pulse into that
     median: the baseline window ends where the signal first leaves the level of its first few samples."""
@@ -871,8 +874,12 @@ def _onset(x, fs: float, level: float = 0.1, noise_sd: float = 6.0):
     dev = np.abs(x - base)
     k_peak = int(np.argmax(dev))
     threshold = level * dev[k_peak]
-    if np.all(dev[:n_base] < threshold):
-        sd = 1.4826 * np.median(dev[:n_base])
+    # quiet: most of the first samples (at least 5, where the pulse is not within them) below the threshold;
+    # a noise sample beyond it is no pulse (at 1.2 kHz the first 2 ms are 3 samples)
+    half = int(np.flatnonzero(dev >= 0.5 * dev[k_peak])[0])
+    if np.mean(dev[: max(n_base, min(5, half))] < threshold) >= 0.6:
+        quiet = x[: max(n_base, half - int(0.005 * fs))]
+        sd = 1.4826 * np.median(np.abs(quiet - np.median(quiet)))
         threshold = min(max(threshold, noise_sd * sd), dev[k_peak])
     return base, int(np.flatnonzero(dev >= threshold)[0]), k_peak
 
@@ -926,6 +933,25 @@ def _quadratic_onset(x, fs: float, low: float = 0.1, high: float = 0.4) -> float
     t_a, t_b = crossing(low), crossing(high)
     ra, rb = math.sqrt(low), math.sqrt(high)
     return t_a - (t_b - t_a) * ra / (rb - ra)
+
+
+def _values_text(soil) -> str:
+    return ", ".join(f"{k} = {float(getattr(soil, k)):.3g}" for k in type(soil)._data_fields
+                     if k in ("E_dyn", "E_dyn_l", "E_dyn_u", "K_p", "K", "C"))
+
+
+def _resolvable_start(soil, device, options, tries: int = 40):
+    """A start estimated from the record, its moduli, stiffnesses and damping halved until the fit's step
+    resolves it (:func:`lfwd_jax.solver.resolution_check`). A start is only where the multi-start design is
+    centred; a record with two samples before the impact gave one 35 times too stiff (the baseline inside
+    the pulse), which the step check then rejected with an error about a dt the user never set."""
+    for _ in range(tries):
+        _, error = resolution_check(assemble(device, soil.coefficients(device.plate_radius)), options)
+        if error is None:
+            break
+        soil = _with_values(soil, {k: 0.5 * float(getattr(soil, k)) for k in type(soil)._data_fields
+                                   if k in ("E_dyn", "E_dyn_l", "E_dyn_u", "K_p", "K", "C")})
+    return soil
 
 
 def _record_start_soil(soil, device, x, fs, series):
@@ -1166,8 +1192,10 @@ def _settings(starts, refine, max_iter, window, dt_max):
     for name, val, lo, hi in (("starts", starts, 1, 4096), ("refine", refine, 1, 64), ("max_iter", max_iter, 1, 10000)):
         if isinstance(val, bool) or not isinstance(val, int) or not lo <= val <= hi:
             raise ParameterError(f"fit.{name}", f"must be an integer in [{lo}, {hi}], got {val!r}")
-    if window is not None and not (isinstance(window, (int, float)) and 0.01 <= window <= 10.0):
-        raise ParameterError("fit.window_s", f"must be in [0.01, 10] s, got {window!r}")
+    # at most 5 s: the fit simulates the window and its margins, within a simulation's 10 s (an impact lasts
+    # about 20 ms)
+    if window is not None and not (isinstance(window, (int, float)) and 0.01 <= window <= 5.0):
+        raise ParameterError("fit.window", f"must be in [0.01, 5] s, got {window!r}")
     if not (isinstance(dt_max, (int, float)) and 1e-6 <= dt_max <= 1e-3):
         raise ParameterError("fit.dt_max", f"must be in [1e-6, 1e-3] s, got {dt_max!r}")
 
@@ -1198,7 +1226,7 @@ def fit_section(scenario) -> dict:
         if key not in FIT_SECTION:
             raise ParameterError(f"fit.{key}", f"unknown key; allowed: {', '.join(FIT_SECTION)}")
         kind = FIT_SECTION[key][0]
-        bad = ParameterError(f"fit.{key}", f"must be a {kind}, got {value!r}")
+        bad = ParameterError(f"fit.{key}", f"must be {'an' if kind[0] in 'aeiou' else 'a'} {kind}, got {value!r}")
         if key == "parameters":
             if isinstance(value, str):
                 value = [v.strip() for v in value.split(",") if v.strip()]
@@ -1288,7 +1316,18 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
         soil = _record_start_soil(soil, device, x[a0:b0], fs, CHANNELS[channel])
     params = resolve_parameters(DEFAULT_FIT[soil.name] if parameters is None else parameters, soil, device, bounds)
     q = max(1, int(math.ceil(T / dt_max - 1e-9)))
-    check_inputs(device, soil, Options(dt=T / q, duration=0.04))
+    options = Options(dt=T / q, duration=0.04)
+    if from_record:
+        soil = _resolvable_start(soil, device, options)
+    try:
+        check_inputs(device, soil, options)
+    except ParameterError as e:
+        if e.field not in ("simulation.dt", "soil.K_p"):
+            raise
+        # the user's starting values are stiffer than the fit's step resolves: name what the fit is told
+        raise ParameterError("fit.dt_max", f"the starting soil ({_values_text(soil)}) needs a finer step than the "
+                             f"fit's {T / q:.3g} s ({e.message}): lower fit.dt_max in the scenario, or start "
+                             "from softer values") from None
 
     D = len(segs)
     n = max(b - a for _, a, b, _ in segs)
@@ -1723,11 +1762,14 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
                             "the impact probably precedes the record, which then starts inside the pulse and biases "
                             "the moduli; the fit failed: use a record with samples before the impact")
             converged = False
+            message = "the impact time ended at the record segment's first sample (the impact precedes the record)"
     if not np.isfinite(out["cost"]):
         converged = False
     if not (np.isfinite(r2) and r2 > 0):  # worse than the record's mean: converged or not, far from any fit (a
         # random sweep found lumped starts and band limits above fs/2 ending here; a record of noise alone)
         warnings.append(f"the fitted model explains none of the record (R^2 = {r2:.3g}): the fit failed; do not use its numbers")
+        if converged:
+            message = f"the fitted model explains none of the record (R^2 = {r2:.3g})"
         converged = False
     if converged and np.isfinite(r2) and r2 < 0.9:
         warnings.append(f"poor fit (R^2 = {r2:.3f}): the model or the channel/filter settings may not match the record")

@@ -78,7 +78,7 @@ class Record:
             raise RecordError(where, f"has no channel; expected one of: {', '.join(CHANNELS)}")
         t = np.asarray(self.time, dtype=np.float64)
         arrays = {c: np.asarray(v, dtype=np.float64) for c, v in self.channels.items()}
-        _validate(t, arrays, where)
+        t = _validate(t, arrays, where)
         object.__setattr__(self, "time", t)
         object.__setattr__(self, "channels", arrays)
 
@@ -147,9 +147,13 @@ def read_record(path, require: str | None = "plate_acceleration_m_s2") -> Record
     if path.is_dir():
         raise RecordError(where, f"is a directory, not a CSV file: {path}")
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
+        raw = path.read_bytes()
+    except OSError as e:
         raise RecordError(where, f"cannot read {path}: {e}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:  # device exports often write Latin-1 (a comment "# Ort = München")
+        text = raw.decode("latin-1")
     return parse_record(text, name, require)
 
 
@@ -223,9 +227,24 @@ def check_rate(where: str, fs: float, minimum: float = MIN_RATE_HZ, of: str = ""
         raise RecordError(f"{where}: time_s", f"sampling rate {fs:.0f} Hz is below the {minimum:.0f} Hz minimum{of}")
 
 
-def _validate(t, arrays: dict, where: str) -> None:
+def _quantum(t) -> float | None:
+    """The decimal resolution of the time stamps (1e-6 for times written to 6 decimals), or None where they
+    are not all multiples of a power of ten down to 1e-12 s."""
+    scale = np.max(np.abs(t))
+    for d in range(13):
+        q = 10.0 ** -d
+        if q < 1e-9 * scale:  # float64 cannot tell such a resolution at these times
+            return None
+        if np.all(np.abs(t / q - np.round(t / q)) < 1e-6):
+            return q
+    return None
+
+
+def _validate(t, arrays: dict, where: str) -> np.ndarray:
     """The rules of a record (docs/records.md): finite values, increasing and uniform time, a rate of at
-    least MIN_RATE_HZ, a span of at least MIN_DURATION_S; one-line RecordErrors naming the column."""
+    least MIN_RATE_HZ, a span of at least MIN_DURATION_S; one-line RecordErrors naming the column. Returns
+    the time: ``t`` itself, or where a logger rounded uniform time stamps to a decimal resolution (every
+    stamp within half of it, and of 0.1 % of the interval, from a uniform grid) that grid."""
     if t.ndim != 1:
         raise RecordError(f"{where}: time_s", f"must be 1-D, got shape {t.shape}")
     for c, a in arrays.items():
@@ -244,6 +263,13 @@ def _validate(t, arrays: dict, where: str) -> None:
         raise RecordError(f"{where}: time_s", f"must increase; it does not after sample {k} (t = {t[k]:g} s)")
     dt = (t[-1] - t[0]) / (len(t) - 1)
     jitter = np.max(np.abs(steps - dt)) / dt
+    q = _quantum(t) if jitter > UNIFORM_TOL else None
+    if q is not None and q <= 0.5 * dt:  # rounded stamps: compare them with the uniform grid they round
+        k = np.arange(len(t), dtype=np.float64)
+        slope, start = np.polyfit(k, t, 1)
+        off = np.max(np.abs(t - (start + slope * k)))
+        if off <= 0.5 * q + UNIFORM_TOL * slope:
+            t, jitter = start + slope * k, 0.0
     if jitter > UNIFORM_TOL:
         hint = ""
         if abs(t[0]) > 1e6 * dt:  # e.g. epoch time stamps: float64 keeps too few digits of the interval
@@ -252,6 +278,7 @@ def _validate(t, arrays: dict, where: str) -> None:
     check_rate(where, 1.0 / dt)
     if t[-1] - t[0] < MIN_DURATION_S:
         raise RecordError(where, f"is too short to hold an impact: {(t[-1] - t[0]) * 1e3:.1f} ms, needs >= {MIN_DURATION_S * 1e3:.0f} ms")
+    return t
 
 
 def write_record(path, time, channels: dict, comments: dict | None = None, atomic: bool = True) -> None:

@@ -47,6 +47,13 @@ def _fields(obj) -> dict:
     return out
 
 
+def _drops(numbers) -> str:
+    """``1, 2, 3`` (or ``1-6`` for a whole run of consecutive drops)."""
+    if len(numbers) > 2 and numbers == list(range(numbers[0], numbers[-1] + 1)):
+        return f"{numbers[0]}-{numbers[-1]}"
+    return ", ".join(map(str, numbers))
+
+
 def _num(x):
     """A JSON-safe float: None for nan/inf."""
     x = float(x)
@@ -98,7 +105,8 @@ class Result(JsonOutput, CsvOutput):
     def test_evaluation(self, preload: int = 3, measuring: int = 3):
         """Device-style result of the standard sequence: Evd from the mean s_max of the measuring drops.
 
-        Returns None when the run has fewer than ``preload + measuring`` drops.
+        Returns None when the run has fewer than ``preload + measuring`` drops. On a soil that does not settle
+        (rigid: s_mean = 0) Evd is inf and s/v nan, as for each drop (None in the JSON summary).
         """
         if self.drops < preload + measuring:
             return None
@@ -109,7 +117,8 @@ class Result(JsonOutput, CsvOutput):
             "preload_drops": preload,
             "measuring_drops": measuring,
             "s_mean_mm": s_mean,
-            "Evd_MN_m2": float(evd(s_mean * 1e-3, float(self.device.plate_radius))) / 1e6,
+            "Evd_MN_m2": float(evd(np.float64(s_mean * 1e-3), float(self.device.plate_radius))) / 1e6
+            if s_mean != 0 else math.inf,
             "s_over_v_ms": sv,
         }
 
@@ -120,7 +129,7 @@ class Result(JsonOutput, CsvOutput):
         out["drops"] = drops
         test = self.test_evaluation()
         if test is not None:
-            out["test"] = test
+            out["test"] = {k: _num(v) if isinstance(v, float) else v for k, v in test.items()}
         out["soil_model"] = self.soil.name
         out["soil"] = _fields(self.soil)
         out["device"] = _fields(self.device)
@@ -147,7 +156,7 @@ class Result(JsonOutput, CsvOutput):
                 f"Evd = {test['Evd_MN_m2']:.2f} MN/m2, s/v = {test['s_over_v_ms']:.3f} ms"
             )
         s = np.asarray(self.evaluation["s_max_mm"], float)
-        if self.drops > 1 and np.all(np.abs(s / s[0] - 1) < 1e-6):  # alike as printed
+        if self.drops > 1 and s[0] > 0 and np.all(np.abs(s / s[0] - 1) < 1e-6):  # alike as printed
             lines.append("(every drop alike: each starts at rest on the plastic offset the last one left, and the "
                          "model has no hardening; see docs/model.md, Drop sequences)")
         lines += [f"warning: {w}" for w in self.warnings]
@@ -155,10 +164,26 @@ class Result(JsonOutput, CsvOutput):
 
     @property
     def warnings(self) -> list:
-        """Plausibility warnings: values that suggest a unit slip or an unusual soil (the run itself is valid)."""
+        """Plausibility warnings: values that suggest a unit slip or an unusual soil, and a record too short
+        for its figures (the run itself is valid)."""
         out = []
         s = float(self.evaluation["s_max_mm"][0])
-        if math.isfinite(s) and not S_MAX_PLAUSIBLE_MM[0] <= s <= S_MAX_PLAUSIBLE_MM[1]:
+        slip = self.soil.name != "rigid" and math.isfinite(s) and not S_MAX_PLAUSIBLE_MM[0] <= s <= S_MAX_PLAUSIBLE_MM[1]
+        zp = self.series.get("zp") if isinstance(self.series, dict) else None
+        if zp is not None and self.soil.name != "rigid" and not slip:  # a unit slip explains a long settlement
+            zp = np.asarray(zp, float).reshape(self.drops, -1)
+            cut = [i + 1 for i in range(self.drops) if zp[i, -1] > 0 and zp[i, -1] >= (1 - 1e-9) * zp[i].max()]
+            if cut:
+                out.append(f"the settlement still grows at the end of the record in drop(s) {_drops(cut)} "
+                           f"(duration {self.options.duration:g} s): s_max, Evd and s/v are those of the last "
+                           "sample, not of the peak; increase simulation.duration")
+        n_up = np.asarray(self.evaluation.get("n_uplifts", np.ones(self.drops)), float)
+        no_up = [i + 1 for i in range(self.drops) if n_up[i] < 0.5]
+        if no_up and not slip:
+            out.append(f"the weight did not lift off within the record in drop(s) {_drops(no_up)} (duration "
+                       f"{self.options.duration:g} s): contact time and permanent set are not those of a whole "
+                       "impact; increase simulation.duration")
+        if slip:
             out.append(f"s_max = {s:.4g} mm is far outside the range of a load plate test "
                        f"({S_MAX_PLAUSIBLE_MM[0]:g}-{S_MAX_PLAUSIBLE_MM[1]:g} mm): moduli are in Pa (8e7, not 80) and "
                        "stiffnesses in N/m")

@@ -1067,6 +1067,15 @@ def mode_rates(system: System) -> tuple[float, float, float]:
     return omega, real, fastest
 
 
+def _down(x: float, digits: int = 3) -> float:
+    """``x`` rounded down to ``digits`` significant digits, so that a printed limit is itself accepted
+    (2.365e-4 -> 2.36e-4, where "%.3g" gives 2.37e-4)."""
+    if not (math.isfinite(x) and x > 0):
+        return x
+    unit = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
+    return math.floor(x / unit * (1 + 1e-12)) * unit
+
+
 def resolution_check(system: System, options: Options, samples_per_period: float = 20.0,
                      steps_per_decay: float = 1.0) -> tuple[float, ParameterError | None]:
     """The checks of :func:`check_resolution` for a system with concrete values, from one eigenvalue
@@ -1082,19 +1091,19 @@ def resolution_check(system: System, options: Options, samples_per_period: float
         error = ParameterError(
             "simulation.dt",
             f"{options.dt:g} s is too coarse for the stiffest mode (period {period * 1e3:.3g} ms): "
-            f"dt must be <= {limits[0]:.3g} s",
+            f"dt must be <= {_down(limits[0]):.3g} s",
         )
     elif real * options.dt > steps_per_decay * (1 + 1e-12):
         error = ParameterError(
             "simulation.dt",
             f"{options.dt:g} s is too coarse for the fastest decaying mode (rate {real:.3g} 1/s, an overdamped "
-            f"plate): dt must be <= {limits[1]:.3g} s",
+            f"plate): dt must be <= {_down(limits[1]):.3g} s",
         )
     elif rate * options.dt / 2.0**options.squarings > 0.5:
         error = ParameterError(
             "soil.K_p",
             f"the near-field node is too stiff for dt = {options.dt:g} s (rate {rate:.3g} 1/s); "
-            f"use dt <= {limits[2]:.3g} s or a smaller K_p",
+            f"use dt <= {_down(limits[2]):.3g} s or a smaller K_p",
         )
     return float(min(limits)), error
 

@@ -114,7 +114,8 @@ def test_bad_record_is_one_line_error_and_no_output(case, tmp_path, capsys):
     (["--band-limit", "100,8"], "--band-limit"),
     (["--band-limit", "8"], "--band-limit"),
     (["--drop", "4"], "--drop"),
-    (["--window", "0.001"], "fit.window_s"),
+    (["--window", "0.001"], "fit.window: must be in [0.01, 5] s"),
+    (["--window", "10"], "fit.window: must be in [0.01, 5] s"),
 ])
 def test_bad_arguments_are_one_line_errors(argv, expect, records, tmp_path, capsys):
     scen = tmp_path / "sawtooth.toml"
@@ -234,3 +235,84 @@ def test_fit_section_gives_defaults_that_options_override(tmp_path):
     args = build_parser().parse_args(["fit", "r.csv"])  # no scenario: the built-in defaults
     kw = _fit_kwargs(args, None)
     assert kw.get("window", window_default) == 0.04 and "parameters" not in kw and "band_limit" not in kw
+
+
+def test_rounded_time_stamps_and_a_latin_1_comment_are_read(tmp_path):
+    """A logger's time stamps rounded to a decimal resolution (12.8 kHz to 1 µs: the interval then varies by
+    1.1 %) are read as the uniform grid they round; a missing sample is still an error. A Latin-1 comment
+    (device exports) is read as such."""
+    fs, n = 12_800.0, 800
+    t = np.arange(n) / fs
+    x = np.sin(t * 300.0)
+    rows = "".join(f"{ti:.6f},{float(xi)!r}\n" for ti, xi in zip(t, x))
+    path = tmp_path / "rounded.csv"
+    path.write_bytes(("# Ort = München\ntime_s,plate_acceleration_m_s2\n" + rows).encode("latin-1"))
+    rec = lf.read_record(path)
+    k = np.arange(n)
+    assert np.max(np.abs(np.diff(rec.time) - rec.dt)) < 1e-15  # uniform, within the rounding of the truth:
+    np.testing.assert_allclose(rec.time, t, rtol=0, atol=0.5e-6)
+    assert rec.fs == pytest.approx(fs, rel=1e-4) and rec.time[0] + k[-1] * rec.dt == pytest.approx(rec.time[-1])
+    np.testing.assert_array_equal(rec.channels["plate_acceleration_m_s2"], x)
+    assert "München" in str(rec.metadata) or "Ort" in str(rec.metadata)
+    gap = "".join(f"{ti:.6f},{float(xi)!r}\n" for k, (ti, xi) in enumerate(zip(t, x)) if k != 400)
+    (tmp_path / "gap.csv").write_text("time_s,plate_acceleration_m_s2\n" + gap)
+    with pytest.raises(lf.RecordError, match="uniformly sampled"):
+        lf.read_record(tmp_path / "gap.csv")
+
+
+def test_outputs_must_not_overwrite_a_record_or_each_other(records, tmp_path, capsys):
+    victim = tmp_path / "victim.csv"
+    victim.write_bytes((records / "site0.csv").read_bytes())
+    before = victim.read_bytes()
+    cases = [
+        (["fit", str(victim), str(records / "site1.csv"), "--summary", str(victim)], "--summary"),
+        (["fit", str(records / "site0.csv"), str(records / "site1.csv"), "--json", str(tmp_path / "o" / "site0.json"),
+          "--out-dir", str(tmp_path / "o")], "--out-dir"),
+        (["fit", str(records / "site0.csv"), str(records / "site1.csv"), "--summary", str(tmp_path / "o" / "summary.csv"),
+          "--out-dir", str(tmp_path / "o")], "--out-dir"),
+    ]
+    for argv, option in cases:
+        rc, out, err = _run(argv + ["--scenario", str(SCENARIO), "-q"], capsys)
+        assert rc == 2 and err.startswith(f"lfwd: error: {option}:") and len(err.strip().splitlines()) == 1, err
+    assert victim.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["victim.csv"]
+
+
+def test_the_onset_is_found_in_a_long_noisy_pre_trigger():
+    """3 % noise (of the peak) in a 0.3 s pre-trigger, and in a 21 ms one, at 1.2, 4 and 12.8 kHz: the first
+    sample beyond the threshold lies at the impact (within 2 ms after it), not in the noise. With the noise
+    sd taken from the first 2 ms alone, 1-4 of 12 such records per case started the fit in the noise."""
+    from lfwd_jax.inverse import _onset
+
+    soil = lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=1.2e8)
+    res = lf.simulate(soil, options=lf.Options(duration=0.05, dt=1e-5))
+    t_sim, a_sim = res.time, res.series["ap"][0]
+    rng = np.random.default_rng(7)
+    for fs in (1_200.0, 4_000.0, 12_800.0):
+        for pre in (0.0213, 0.3013):
+            for _ in range(12):
+                t = np.arange(int((pre + 0.05) * fs)) / fs
+                a = np.interp(t - pre, t_sim, a_sim, left=0.0)
+                a = a + 0.05 * np.abs(a_sim).max() + 0.03 * np.abs(a_sim).max() * rng.standard_normal(t.size)
+                _, k1, _ = _onset(a, fs)
+                assert pre - 1e-9 < t[k1] < pre + 0.002, (fs, pre, t[k1])
+
+
+def test_a_start_from_the_record_is_made_resolvable_and_a_given_one_names_dt_max(tmp_path):
+    """Starting moduli estimated from the record are only where the starts are centred: one too stiff for
+    the fit's step (a baseline inside the pulse) is softened until the step resolves it. Starting values the
+    user gives that need a finer step get an error naming fit.dt_max, the fit's own setting."""
+    from lfwd_jax.inverse import _resolvable_start
+    from lfwd_jax.solver import resolution_check
+    from lfwd_jax.system import assemble
+
+    device, opts = lf.Device(), lf.Options(dt=1e-4, duration=0.04)
+    stiff = lf.SawToothNearField(E_dyn_l=3e9, E_dyn_u=6e9, K_p=6e9)
+    assert resolution_check(assemble(device, stiff.coefficients(device.plate_radius)), opts)[1] is not None
+    soft = _resolvable_start(stiff, device, opts)
+    assert resolution_check(assemble(device, soft.coefficients(device.plate_radius)), opts)[1] is None
+    assert soft.E_dyn_l < stiff.E_dyn_l and soft.E_dyn_u / soft.E_dyn_l == pytest.approx(2.0)
+    rec = reference_record(TRUTH, fs=5_000, seed=3)
+    with pytest.raises(lf.ParameterError) as exc:
+        lf.fit(rec, soil=stiff)
+    assert exc.value.field == "fit.dt_max" and "E_dyn_l = 3e+09" in str(exc.value), str(exc.value)

@@ -59,3 +59,30 @@ def test_unit_labels():
     assert split_unit("plate_displacement_m")[1:] == ("m", "m") and split_unit("buffer_force_N")[1:] == ("N", "N")
     assert split_unit("plate_velocity_m_s")[1:] == ("m_s", "m/s")
     assert display_unit("E_dyn_l") == ("MPa", 1e-6) and display_unit("device.drop_height") == ("m", 1.0)
+
+
+def test_a_rigid_soil_over_the_standard_sequence():
+    """A calibration stand (rigid ground) over 3 + 3 drops: s_max = 0 gives Evd = inf (null in the JSON) for
+    the test as for each drop, not a ZeroDivisionError in the summary."""
+    import json
+
+    res = lf.simulate(lf.Rigid(), lf.STANDARD_DEVICE, drops=6, options=lf.Options(duration=0.03, dt=2e-5))
+    test = res.test_evaluation()
+    assert test["s_mean_mm"] == 0 and test["Evd_MN_m2"] == np.inf
+    doc = json.loads(json.dumps(res.summary_dict(), allow_nan=False))  # valid JSON: no NaN or Infinity tokens
+    assert doc["test"]["Evd_MN_m2"] is None and doc["test"]["s_over_v_ms"] is None
+    assert "Evd = inf" in res.summary()
+    assert res.warnings == []  # no unit-slip advice for a soil that cannot settle
+
+
+def test_a_record_too_short_for_its_figures_is_warned():
+    """A duration that ends before the settlement's peak: s_max, Evd and s/v are those of the last sample,
+    and the weight has not lifted off. The same soil over 30 ms has its peak at about 8 ms and no warning."""
+    soil = lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=8e7)
+    short = lf.simulate(soil, options=lf.Options(duration=0.005, dt=2e-5))
+    w = short.warnings
+    assert any("still grows at the end of the record in drop(s) 1" in x for x in w), w
+    assert any("did not lift off" in x for x in w), w
+    full = lf.simulate(soil, options=lf.Options(duration=0.03, dt=2e-5))
+    assert full.warnings == []
+    assert full.evaluation["s_max_mm"][0] > 1.3 * short.evaluation["s_max_mm"][0]  # what the warning is about

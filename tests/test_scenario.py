@@ -179,3 +179,17 @@ def test_coarse_dt_is_rejected_before_compiling():
     with pytest.raises(lf.ParameterError) as info:
         lf.simulate(lf.Cone(E_dyn=8e7), dt=1e-3)
     assert info.value.field == "simulation.dt"
+
+
+@pytest.mark.parametrize("soil", [lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=8e7), lf.Lumped(K=2e7, C=1e7)])
+def test_the_dt_limit_an_error_names_is_itself_accepted(soil):
+    """The printed limit is rounded down (2.365e-4 s was printed as 2.37e-4, "%.3g", which failed again)."""
+    import re
+
+    for dt in (1e-3, 2.37e-4, 2e-6, 1.5e-6):
+        try:
+            lf.check_inputs(lf.Device(), soil, lf.Options(dt=dt))
+        except lf.ParameterError as e:
+            limit = float(re.search(r"dt (?:must be )?<= ([0-9.e+-]+) s", str(e)).group(1))
+            assert limit < dt
+            lf.check_inputs(lf.Device(), soil, lf.Options(dt=limit))  # passes
