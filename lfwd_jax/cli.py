@@ -97,6 +97,8 @@ def _fit_kwargs(args) -> dict:
     given = dict(parameters=args.fit, channel=args.channel, window=args.window, starts=args.starts, drop=args.drop)
     kw = {k: v for k, v in given.items() if v is not None}
     if args.joint:
+        if args.drop is not None:
+            raise ParameterError("--drop", "cannot be given with --joint, which fits every drop of the record")
         kw["joint"] = True
     kw["driven"] = args.driven
     if args.no_band_limit:
@@ -110,6 +112,10 @@ def _fit_kwargs(args) -> dict:
         if len(parts) != 2:
             raise ParameterError("--band-limit", f"must be LOW,HIGH in Hz, e.g. 8,100; got {args.band_limit!r}")
     if args.scenario is None:
+        from .inverse import DEFAULT_FIT
+
+        if args.model not in DEFAULT_FIT:
+            raise ParameterError("--model", f"must be one of {', '.join(DEFAULT_FIT)}, got {args.model!r}")
         kw["soil"] = args.model
     return kw
 

@@ -243,7 +243,13 @@ class Distribution:
         return jnp.clip(x, p["low"], p["high"])
 
     def describe(self) -> str:
-        return f"{self.kind}(" + ", ".join(f"{k}={v:g}" for k, v in zip(DISTRIBUTIONS[self.kind], self.params)) + ")"
+        """``lognormal(median=8e+07, cov=0.25)``: each parameter as "%g" where that is exact, else in full
+        (the study's fingerprint holds it: two studies that differ in the 7th digit must not share chunks)."""
+        def num(v):
+            short = f"{v:g}"
+            return short if float(short) == v else repr(float(v))
+
+        return f"{self.kind}(" + ", ".join(f"{k}={num(v)}" for k, v in zip(DISTRIBUTIONS[self.kind], self.params)) + ")"
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -211,6 +211,8 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
         for c in data:
             cell = row[cols[c]].strip()
             try:
+                if "_" in cell:  # Python's float() reads 1_000 as 1000; a record's number has no such digit groups
+                    raise ValueError(cell)
                 # with a semicolon or a tab between the fields a comma is a decimal comma (1,5e-3)
                 data[c].append(float(cell if delimiter == "," else cell.replace(",", ".")))
             except ValueError:

@@ -84,6 +84,7 @@ BAD_RECORDS = {
     "comments_only": ("# just a comment\n", "empty"),
     "rate_too_low": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 2e-3},0\n" for k in range(100)), "below the 1000 Hz"),
     "not_a_number": ("time_s,plate_acceleration_m_s2\n0,1\n1e-4,abc\n", "not a number"),
+    "digit_groups": ("time_s,plate_acceleration_m_s2\n0,1\n1e-4,1_000\n", "not a number: '1_000'"),
     "flat": ("time_s,plate_acceleration_m_s2\n" + "".join(f"{k * 1e-4},0\n" for k in range(400)), "no impact"),
     "duplicate_column": ("time_s,plate_acceleration_m_s2,plate_acceleration_m_s2\n"
                          + "".join(f"{k * 1e-4},{k % 7},{2 * (k % 7)}\n" for k in range(400)), "more than once"),
@@ -116,6 +117,7 @@ def test_bad_record_is_one_line_error_and_no_output(case, tmp_path, capsys):
     (["--drop", "4"], "--drop"),
     (["--window", "0.001"], "fit.window: must be in [0.01, 5] s"),
     (["--window", "10"], "fit.window: must be in [0.01, 5] s"),
+    (["--joint", "--drop", "0"], "--drop: cannot be given with --joint"),
 ])
 def test_bad_arguments_are_one_line_errors(argv, expect, records, tmp_path, capsys):
     scen = tmp_path / "sawtooth.toml"
@@ -316,3 +318,8 @@ def test_a_start_from_the_record_is_made_resolvable_and_a_given_one_names_dt_max
     with pytest.raises(lf.ParameterError) as exc:
         lf.fit(rec, soil=stiff)
     assert exc.value.field == "fit.dt_max" and "E_dyn_l = 3e+09" in str(exc.value), str(exc.value)
+
+
+def test_an_unknown_model_names_the_option(records, capsys):
+    rc, out, err = _run(["fit", str(records / "site0.csv"), "--model", "sawtooth+nearfeld"], capsys)
+    assert rc == 2 and err.startswith("lfwd: error: --model: must be one of") and "sawtooth+nearfield" in err, err

@@ -896,3 +896,13 @@ def test_a_default_dt_too_coarse_for_the_box_is_refined():
     np.testing.assert_array_equal(res.table["s_max_mm"], rows[:, d])
     plain = lf.montecarlo(scenario({"vary": VARY, "seed": 5}), samples=3).summary_dict()
     assert plain["dt_s"] == 1e-4 and plain["dt_source"] == "default"
+
+
+def test_studies_that_differ_in_the_seventh_digit_do_not_share_chunks():
+    """The fingerprint that --resume compares holds each distribution's parameters in full ("%g" kept six
+    digits: 8.123456e7 and 8.1234567e7 were one study)."""
+    def fp(median):
+        return study(scenario({"vary": {"soil": {"E_dyn_l": {"dist": "lognormal", "median": median, "cov": 0.25}}}}))
+
+    assert fp(8.123456e7).fingerprint() != fp(8.1234567e7).fingerprint()
+    assert fp(8e7).dists[0].describe() == "lognormal(median=8e+07, cov=0.25)"
