@@ -70,9 +70,10 @@ def concrete(value):
 
 
 def check(field: str, value, *, gt=None, ge=None, lt=None, le=None, unit: str = "") -> None:
-    """Raise ParameterError unless every element of a concrete ``value`` lies in the range."""
-    arr = concrete(value)
-    if arr is None:
+    """Raise ParameterError unless every element of a concrete ``value`` lies in the range; a value that is
+    not a real number or array of them (a string, None, a complex number, a bool) is an error too, where it
+    would only fail later inside the simulation. Tracers (inside jit/vmap/grad) are not checked."""
+    if isinstance(value, jax.core.Tracer):
         return
     parts = []
     if gt is not None:
@@ -84,8 +85,17 @@ def check(field: str, value, *, gt=None, ge=None, lt=None, le=None, unit: str = 
     if le is not None:
         parts.append(f"<= {le:g}")
     rng = " and ".join(parts) + (f" {unit}" if unit else "")
-    shown = f"{arr.item():g}" if arr.size == 1 else f"array with min {np.nanmin(arr):g}, max {np.nanmax(arr):g}"
+    arr = None
+    if not isinstance(value, (str, bytes, bool, np.bool_)) and not np.iscomplexobj(value):
+        arr = concrete(value)
+    if arr is None or arr.dtype == bool:
+        raise ParameterError(field, f"must be a number ({rng}), got {value!r}")
+    if arr.size == 0:
+        raise ParameterError(field, f"must be a number ({rng}), got an empty array")
+    shown = f"{arr.item():g}" if arr.size == 1 else (
+        f"array with min {np.nanmin(arr):g}, max {np.nanmax(arr):g}" if np.isfinite(arr).any() else "array")
     if not np.all(np.isfinite(arr)):
+        shown += " holding nan or inf" if arr.size > 1 else ""
         raise ParameterError(field, f"must be a finite number ({rng}), got {shown}")
     ok = np.ones(arr.shape, bool)
     if gt is not None:

@@ -33,7 +33,7 @@ Units: acceleration [m/s^2], fs [Hz], velocity [m/s], settlement [m] (positive d
 from __future__ import annotations
 
 import math
-from functools import partial
+from functools import partial, wraps
 
 import jax
 import jax.numpy as jnp
@@ -83,11 +83,29 @@ class BandLimit:
                 check(name, f, gt=0, lt=fs / 2.0, unit=f"Hz (below the Nyquist frequency fs / 2 of fs = {fs:g} Hz)")
 
 
-def check_fs(fs) -> None:
-    """Raise ParameterError unless ``fs`` is a positive, finite Python number [Hz]."""
+def check_fs(fs) -> float:
+    """``fs`` as a float [Hz]; ParameterError unless it is a positive, finite number (a 0-d array counts)."""
+    if isinstance(fs, (np.ndarray, jax.Array)) and fs.shape == () and not isinstance(fs, jax.core.Tracer):
+        fs = fs.item()
     if isinstance(fs, bool) or not isinstance(fs, (int, float, np.integer, np.floating)):
         raise ParameterError("sensor.fs", f"must be a number in Hz, got {type(fs).__name__}")
     check("sensor.fs", float(fs), gt=0, unit="Hz")
+    return float(fs)
+
+
+def _checked(fn):
+    """The public filters take ``(x, fs, band, ...)``: check ``fs`` and the band (its corners below fs / 2
+    where they are concrete) before the jitted ``fn``, which would return a finite but meaningless signal
+    for a corner above the Nyquist frequency (1e181 for 100 Hz at fs = 150 Hz)."""
+    @wraps(fn)
+    def checked(x, fs, band=BandLimit(), *args, **kwargs):
+        fs = check_fs(fs)
+        if not isinstance(band, BandLimit):
+            raise ParameterError("sensor.band", f"must be a lf.BandLimit(low_hz, high_hz), got {band!r}")
+        band.check_rate(fs)
+        return fn(x, fs, band, *args, **kwargs)
+
+    return checked
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -223,6 +241,7 @@ def free_responses(fs: float, band: BandLimit, n: int) -> np.ndarray:
     return out
 
 
+@_checked
 @partial(jax.jit, static_argnames=("fs", "axis", "part"))
 def band_limit(x, fs: float, band: BandLimit = BandLimit(), axis: int = -1, part: str = "both"):
     """Band-limit a sampled signal ``x`` (any unit) at sampling rate ``fs`` [Hz, Python float] along ``axis``.
@@ -249,11 +268,13 @@ def integrate(x, fs: float, axis: int = -1):
     return jnp.moveaxis(out, -1, axis)
 
 
+@_checked
 def displayed_velocity(acc, fs: float, band: BandLimit = BandLimit(), axis: int = -1):
     """Plate velocity [m/s] as the chain sees it: the band-limited acceleration [m/s^2] integrated once."""
     return integrate(band_limit(acc, fs, band, axis), fs, axis)
 
 
+@_checked
 @partial(jax.jit, static_argnames=("fs", "axis", "highpass_velocity"))
 def displayed_settlement(acc, fs: float, band: BandLimit = BandLimit(), axis: int = -1, highpass_velocity: bool = True):
     """Device-style displacement history [m] from the plate acceleration ``acc`` [m/s^2] sampled at fs [Hz].
@@ -271,6 +292,7 @@ def displayed_settlement(acc, fs: float, band: BandLimit = BandLimit(), axis: in
     return integrate(v, fs, axis)
 
 
+@_checked
 @partial(jax.jit, static_argnames=("fs", "axis", "highpass_velocity"))
 def displayed_s_max(acc, fs: float, band: BandLimit = BandLimit(), axis: int = -1, highpass_velocity: bool = True):
     """Maximum [m] of :func:`displayed_settlement` (the settlement amplitude the device displays)."""

@@ -112,6 +112,10 @@ class Options:
     def __post_init__(self):
         check("simulation.dt", self.dt, gt=0, le=1e-3, unit="s")
         check("simulation.duration", self.duration, gt=0, le=10.0, unit="s")
+        for name in ("dt", "duration"):  # static: they set the number of steps, one value for a whole vmap
+            if np.ndim(getattr(self, name)) != 0:
+                raise ParameterError(f"simulation.{name}", f"must be one number (a static option), got an array of "
+                                     f"shape {np.shape(getattr(self, name))}")
         if isinstance(self.drops, bool) or not isinstance(self.drops, (int, np.integer)) or not 1 <= self.drops <= 1000:
             raise ParameterError("simulation.drops", f"must be an integer in [1, 1000], got {self.drops!r}")
         if self.switching not in SWITCHING:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import sys
 
+import numpy as np
 import pytest
 
 import lfwd_jax as lf
@@ -193,3 +194,19 @@ def test_the_dt_limit_an_error_names_is_itself_accepted(soil):
             limit = float(re.search(r"dt (?:must be )?<= ([0-9.e+-]+) s", str(e)).group(1))
             assert limit < dt
             lf.check_inputs(lf.Device(), soil, lf.Options(dt=limit))  # passes
+
+
+@pytest.mark.parametrize("value", ["10", None, 1j, True, np.array([]), {"a": 1}])
+def test_a_field_that_is_not_a_number_is_rejected_when_built(value):
+    """Device and soil fields that are not real numbers were accepted and failed later inside the
+    simulation (a string as "can't multiply sequence by non-int of type 'float'")."""
+    with pytest.raises(lf.ParameterError) as info:
+        lf.Device(drop_mass=value)
+    assert info.value.field == "device.drop_mass" and "must be a number" in str(info.value)
+    with pytest.raises(lf.ParameterError, match="soil.E_dyn"):
+        lf.Cone(E_dyn=value)
+    with pytest.raises(lf.ParameterError, match="simulation.dt"):
+        lf.Options(dt=value)
+    with pytest.raises(lf.ParameterError, match="simulation.dt: must be one number"):
+        lf.Options(dt=np.array([1e-5, 2e-5]))
+    assert lf.Device(drop_mass=np.array([10.0, 12.0])).drop_mass.shape == (2,)  # arrays, for vmap, still are

@@ -203,3 +203,19 @@ def test_free_responses_span_what_the_filter_carries_into_a_segment(order):
     for y in targets:
         c, *_ = np.linalg.lstsq(B.T, y, rcond=None)
         assert np.max(np.abs(B.T @ c - y)) <= 1e-10 * max(np.max(np.abs(y)), 1e-300) + 1e-300
+
+
+def test_the_filters_check_the_rate_and_the_band():
+    """A corner above the Nyquist frequency gave a finite but meaningless signal (1e181 for 100 Hz at
+    fs = 150 Hz); fs <= 0, nan, or a band that is not a BandLimit gave nan or an AttributeError."""
+    acc = np.sin(np.arange(600) / 150.0 * 200.0)
+    for fn in (lf.displayed_settlement, lf.displayed_s_max, lf.band_limit):
+        with pytest.raises(lf.ParameterError, match="sensor.high_hz.*Nyquist"):
+            fn(acc, 150.0, lf.BandLimit(8.0, 100.0))
+        for fs in (0.0, -1e4, float("nan"), "1e4"):
+            with pytest.raises(lf.ParameterError, match="sensor.fs"):
+                fn(acc, fs)
+        with pytest.raises(lf.ParameterError, match="sensor.band"):
+            fn(acc, 5000.0, (8.0, 100.0))
+    a = np.asarray(lf.displayed_settlement(acc, np.array(5000.0)))  # a 0-d array is a number
+    np.testing.assert_array_equal(a, np.asarray(lf.displayed_settlement(acc, 5000.0)))
