@@ -302,6 +302,8 @@ def check_driven_inputs(soil, force, fs, device: Device, substeps, keep) -> tupl
         raise ParameterError("driven.fs", f"must be a finite number > 0 Hz, got {fs!r}")
     fs = float(fs)
     try:
+        if np.iscomplexobj(force):  # float() would drop the imaginary part with only a ComplexWarning
+            raise TypeError
         arr = np.asarray(force, dtype=float)
     except (TypeError, ValueError):
         raise ParameterError("driven.force", "must be a 1-D array of numbers in N") from None

@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from ._io import CsvOutput, JsonOutput
+from .errors import ParameterError
 from .evaluate import EVALUATION_KEYS, evd
 
 #: CSV columns after time_s: (column name, function of the series of one drop).
@@ -45,6 +46,11 @@ def _fields(obj) -> dict:
         except (TypeError, ValueError):
             continue
     return out
+
+
+def _check_drop(i, drops: int) -> None:
+    if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < drops:
+        raise ParameterError("drop", f"must be an integer in [0, {drops - 1}] (the run has {drops} drop(s)), got {i!r}")
 
 
 def _drops(numbers) -> str:
@@ -99,7 +105,8 @@ class Result(JsonOutput, CsvOutput):
         return self.options.drops
 
     def drop(self, i: int) -> dict:
-        """The evaluation of drop ``i`` as a dict of floats."""
+        """The evaluation of drop ``i`` (from 0) as a dict of floats."""
+        _check_drop(i, self.drops)
         return {k: float(self.evaluation[k][i]) for k in EVALUATION_KEYS}
 
     def test_evaluation(self, preload: int = 3, measuring: int = 3):
@@ -234,4 +241,5 @@ class Result(JsonOutput, CsvOutput):
         """Waveforms and the soil's force-displacement loop; saved to ``path`` if given. Returns the figure."""
         from .plotting import plot_result
 
+        _check_drop(drop, self.drops)
         return plot_result(self, path=path, drop=drop)

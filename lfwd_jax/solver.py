@@ -124,7 +124,7 @@ class Options:
             check("simulation.smooth_width", self.smooth_width, gt=0, le=1e-3, unit="s")
         if not isinstance(self.catch, (bool, np.bool_)):
             raise ParameterError("simulation.catch", f"must be true or false, got {self.catch!r}")
-        if isinstance(self.squarings, bool) or not isinstance(self.squarings, int) or not 0 <= self.squarings <= 40:
+        if isinstance(self.squarings, bool) or not isinstance(self.squarings, (int, np.integer)) or not 0 <= self.squarings <= 40:
             raise ParameterError("simulation.squarings", f"must be an integer in [0, 40], got {self.squarings!r}")
         if self.duration / self.dt > 5e6:
             raise ParameterError("simulation.duration", f"duration / dt must be <= 5e6 steps, got {self.duration / self.dt:.3g}")

@@ -282,6 +282,7 @@ def test_validation():
         (dict(force=[1.0]), "driven.force"),
         (dict(force=np.array([0.0, np.nan, 1.0])), "driven.force"),
         (dict(force="abc"), "driven.force"),
+        (dict(force=np.array([0.0, 1j, 1.0])), "driven.force"),  # not silently its real part
         (dict(fs=-1.0), "driven.fs"),
         (dict(fs=float("inf")), "driven.fs"),
         (dict(substeps=0), "driven.substeps"),

@@ -86,3 +86,13 @@ def test_a_record_too_short_for_its_figures_is_warned():
     full = lf.simulate(soil, options=lf.Options(duration=0.03, dt=2e-5))
     assert full.warnings == []
     assert full.evaluation["s_max_mm"][0] > 1.3 * short.evaluation["s_max_mm"][0]  # what the warning is about
+
+
+def test_a_drop_out_of_range_names_drop(results):
+    res = results["standard"]
+    for bad in (1, -1, 2.0, True):
+        with pytest.raises(lf.ParameterError, match="drop: must be an integer in \\[0, 0\\]"):
+            res.drop(bad)
+    with pytest.raises(lf.ParameterError, match="drop"):
+        res.plot(drop=5)
+    assert res.drop(np.int64(0))["s_max_mm"] > 0
