@@ -314,6 +314,9 @@ def check_driven_inputs(soil, force, fs, device: Device, substeps, keep) -> tupl
         raise ParameterError("driven.force", f"must be finite, got {arr[bad]} at sample {bad}")
     if substeps is None:
         substeps = default_substeps(fs)
+        if substeps > 100_000:  # the default, not a value the user gave: name the rate
+            raise ParameterError("driven.fs", f"{fs:g} Hz is too low: its default of steps <= 2e-5 s would take "
+                                 f"{substeps} substeps per force interval (at most 100000)")
     if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or not 1 <= substeps <= 100_000:
         raise ParameterError("driven.substeps", f"must be an integer in [1, 100000], got {substeps!r}")
     substeps = int(substeps)

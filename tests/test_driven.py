@@ -284,6 +284,7 @@ def test_validation():
         (dict(force="abc"), "driven.force"),
         (dict(force=np.array([0.0, 1j, 1.0])), "driven.force"),  # not silently its real part
         (dict(fs=-1.0), "driven.fs"),
+        (dict(fs=0.1), "driven.fs"),  # its default substeps (500000) were reported as driven.substeps
         (dict(fs=float("inf")), "driven.fs"),
         (dict(substeps=0), "driven.substeps"),
         (dict(fs=50.0, substeps=1), "driven.substeps"),  # 20 ms steps: coarser than the soil's period / 20
