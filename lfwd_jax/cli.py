@@ -316,7 +316,7 @@ def cmd_montecarlo(args) -> int:
     _check_distinct(*outputs, *((f"--series {i}", series / f"sample_{i}.csv") for i in keep))
     parts = parts_dir(args.output).resolve()
     for option, path in outputs[1:] + ([("--series-dir", series)] if keep else []):
-        if path is not None and (parts == Path(path).resolve() or parts in Path(path).resolve().parents):
+        if path is not None and parts in ((p := Path(path).resolve()), *p.parents):
             raise ParameterError(option, f"lies inside {parts_dir(args.output)}, the folder of the run's finished "
                                          "chunks, which is removed when the run is done")
     scen = sc.load(args.scenario)

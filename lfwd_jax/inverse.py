@@ -935,9 +935,13 @@ def _quadratic_onset(x, fs: float, low: float = 0.1, high: float = 0.4) -> float
     return t_a - (t_b - t_a) * ra / (rb - ra)
 
 
+#: The soil fields a start estimated from the record sets (:func:`_record_start_soil`): moduli, stiffnesses
+#: and the lumped damping.
+_START_FIELDS = ("E_dyn", "E_dyn_l", "E_dyn_u", "K_p", "K", "C")
+
+
 def _values_text(soil) -> str:
-    return ", ".join(f"{k} = {float(getattr(soil, k)):.3g}" for k in type(soil)._data_fields
-                     if k in ("E_dyn", "E_dyn_l", "E_dyn_u", "K_p", "K", "C"))
+    return ", ".join(f"{k} = {float(getattr(soil, k)):.3g}" for k in type(soil)._data_fields if k in _START_FIELDS)
 
 
 def _resolvable_start(soil, device, options, tries: int = 40):
@@ -950,7 +954,7 @@ def _resolvable_start(soil, device, options, tries: int = 40):
         if error is None:
             break
         soil = _with_values(soil, {k: 0.5 * float(getattr(soil, k)) for k in type(soil)._data_fields
-                                   if k in ("E_dyn", "E_dyn_l", "E_dyn_u", "K_p", "K", "C")})
+                                   if k in _START_FIELDS})
     return soil
 
 

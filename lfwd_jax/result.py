@@ -176,7 +176,7 @@ class Result(JsonOutput, CsvOutput):
         out = []
         s = float(self.evaluation["s_max_mm"][0])
         slip = self.soil.name != "rigid" and math.isfinite(s) and not S_MAX_PLAUSIBLE_MM[0] <= s <= S_MAX_PLAUSIBLE_MM[1]
-        zp = self.series.get("zp") if isinstance(self.series, dict) else None
+        zp = self.series.get("zp")  # a run may keep other series only
         if zp is not None and self.soil.name != "rigid" and not slip:  # a unit slip explains a long settlement
             zp = np.asarray(zp, float).reshape(self.drops, -1)
             cut = [i + 1 for i in range(self.drops) if zp[i, -1] > 0 and zp[i, -1] >= (1 - 1e-9) * zp[i].max()]
@@ -184,7 +184,7 @@ class Result(JsonOutput, CsvOutput):
                 out.append(f"the settlement still grows at the end of the record in drop(s) {_drops(cut)} "
                            f"(duration {self.options.duration:g} s): s_max, Evd and s/v are those of the last "
                            "sample, not of the peak; increase simulation.duration")
-        n_up = np.asarray(self.evaluation.get("n_uplifts", np.ones(self.drops)), float)
+        n_up = np.asarray(self.evaluation["n_uplifts"], float)
         no_up = [i + 1 for i in range(self.drops) if n_up[i] < 0.5]
         if no_up and not slip:
             out.append(f"the weight did not lift off within the record in drop(s) {_drops(no_up)} (duration "
