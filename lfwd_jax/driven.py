@@ -47,6 +47,7 @@ from .errors import ParameterError
 from .hermite import hermite_value
 from .soil import SOIL_MODELS, Rigid
 from .solver import (
+    REV_TOL,
     _coefficients,
     _keep,
     _located,
@@ -154,7 +155,7 @@ def _substep(s: System, split, h: float, carry, F0, S_k):
     d0 = _keep(_rates(s, y, 0.0, branch, force=F0), one)
     d1 = _keep(_rates(s, y1, 0.0, branch, force=F1), one)
     (a0, r0), (a1, r1) = _reversal_function(d0, branch), _reversal_function(d1, branch)
-    hit = a1 < 0
+    hit = a1 < -REV_TOL  # a sign flip of a node velocity at round-off is not a reversal (solver.REV_TOL)
     theta = _keep(jnp.where(hit, _located(hit, a0, r0 * h, a1, r1 * h), 1.0), one)
     yt = _keep(_state_at(theta, y, d0, y1, d1, h), one) + (y[5], y[6])
     d_t = _keep(_rates(s, yt, 0.0, branch, force=F0 + S_k * theta * h), one)

@@ -67,6 +67,13 @@ SWITCHING = ("masked", "smooth")
 #: Round-off tolerance [m] on the gap between weight and top plate before a re-contact is declared.
 GAP_TOL = 1e-13
 
+#: Round-off tolerance [m/s] on the node velocity before a saw-tooth reversal is declared. A plate at rest
+#: has a node velocity of round-off size (1e-18 to 1e-15 m/s) whose sign flips at random; such a flip is not
+#: a reversal, and taking it would push a real switch in the same step (a re-contact) into the next step.
+#: A real reversal that ends a step less than this beyond its crossing is taken at the start of the next
+#: one (moving the node by less than REV_TOL * dt on the old branch).
+REV_TOL = 1e-12
+
 #: Event codes of the ``event`` series (0 = no event in the step ending at that sample).
 EVENTS = ("none", "uplift_force", "uplift_stop", "recontact", "reversal")
 
@@ -647,6 +654,8 @@ def _detect(s: System, options: Options, y, y1, contact, branch, delta, nsep):
     for q, ((a0, _), (a1, _), act) in enumerate(zip(sw0, sw1, active)):
         if q == 2:  # the gap opens only at second order after a zero-force uplift: ignore round-off
             hits.append(act & (a1 < -GAP_TOL) & (a1 < a0))
+        elif q == 3:  # the node velocity of a plate at rest flips sign at round-off: ignore it
+            hits.append(act & (a1 < -REV_TOL))
         else:
             hits.append(act & (a1 < 0))
     return d0, d1, delta1, sw0, sw1, tuple(hits)

@@ -143,6 +143,25 @@ def test_agreement_second_impact_on_a_plate_at_rest():
     assert 1.7 < both / first < 2.0
 
 
+@pytest.mark.parametrize("dt", [4e-5, 2e-5])
+def test_recontact_on_a_plate_at_rest_is_not_delayed_by_round_off(dt):
+    """A saw-tooth soil without near field, 5 cm drop: the weight lands again 0.18 s after its uplift on a plate
+    at rest, whose node velocity flips sign at round-off (1e-18 m/s). At dt = 2e-5 s such a flip fell in the
+    landing's step and was taken as a reversal first, the re-contact a step late: the permanent set was then
+    2.5e-5 (relative) off the reference, 1.4e-6 at 4e-5 s. Flips below solver.REV_TOL are not reversals."""
+    device = lf.Device(drop_height=0.05)
+    soil = lf.SawTooth(E_dyn_l=8e7, E_dyn_u=1.6e8)
+    opt = lf.Options(dt=dt, duration=0.3)
+    ref = reference(soil, device, lf.Options(dt=2e-5, duration=0.3), stride=50)
+    t_land = [t for t, k in ref["events"] if k == "recontact"]
+    assert len(t_land) == 1
+    res = simulate(soil, device, opt)
+    ev = res.series["event"][0]
+    landed = np.flatnonzero(ev == EVENT_CODE["recontact"]) * dt
+    assert len(landed) == 1 and landed[0] - dt - 1e-12 <= t_land[0] <= landed[0] + 1e-12  # in its own step
+    assert rel(res.evaluation["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) <= 1e-7
+
+
 def test_agreement_catch():
     """catch=True: the operator catches the weight after its first rebound, so it never lands again."""
     opt = BOUNCE_OPT.replace(catch=True)
