@@ -20,18 +20,38 @@ def _soil_types():
 
 
 @partial(jax.jit, static_argnames=("keep",))
-def run(device: Device, soil, options: Options, keep: tuple = SERIES):
-    """Pure, differentiable simulation: ``(series, evaluation)`` as dicts of (drops, ...) arrays.
-
-    No validation beyond what the pytrees did when they were built; use :func:`simulate` for checked input.
-    Works under ``jax.vmap`` over batched Device/soil leaves and under ``jax.grad``/``jax.jacfwd``.
-    """
+def _run(device: Device, soil, options: Options, keep: tuple):
     system = assemble(device, soil.coefficients(device.plate_radius))
     need = tuple(dict.fromkeys(tuple(keep) + tuple(x for pair in PEAKS for x in pair) + ("contact", "event")
                                + tuple(f"{x}_event" for x, _ in PEAKS)))
     series, info = simulate_system(system, options, keep=need)
     evaluation = evaluate_drops(series, info, options.dt, device.plate_radius)
     return {k: series[k] for k in keep}, evaluation
+
+
+def _series_names(keep) -> tuple:
+    """``keep`` as the tuple of series names the jitted program takes (a static argument must be hashable, so
+    a list or a single name is converted here), each checked against ``SERIES``."""
+    names = (keep,) if isinstance(keep, str) else keep
+    try:
+        names = tuple(names)
+    except TypeError:
+        raise ParameterError("keep", f"expected series names from {', '.join(SERIES)}, got {keep!r}") from None
+    for k in names:
+        if k not in SERIES:
+            raise ParameterError("keep", f"unknown series {k!r}; allowed: {', '.join(SERIES)}")
+    return names
+
+
+def run(device: Device, soil, options: Options, keep=SERIES):
+    """Pure, differentiable simulation: ``(series, evaluation)`` as dicts of (drops, ...) arrays.
+
+    No validation beyond what the pytrees did when they were built; use :func:`simulate` for checked input.
+    Works under ``jax.jit``, under ``jax.vmap`` over batched Device/soil leaves and under
+    ``jax.grad``/``jax.jacfwd`` (it is a jitted program; ``keep``, the series to return, is static: a tuple,
+    a list or one name from ``lfwd_jax.solver.SERIES``).
+    """
+    return _run(device, soil, options, keep=_series_names(keep))
 
 
 @jax.jit

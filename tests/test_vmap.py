@@ -68,3 +68,24 @@ def test_vmap_over_devices_equals_loop():
     batched = jax.vmap(lambda dev: lf.run(dev, soil, OPT, keep=KEEP))(_stack(devices))
     looped = [lf.run(d, soil, OPT, keep=KEEP) for d in devices]
     _assert_batch_equals_loop(batched, looped)
+
+
+def test_run_takes_keep_as_a_list_or_one_name_and_names_an_unknown_series():
+    """``keep`` is a static argument of the jitted program: a list (unhashable) or a single name is converted
+    before the call, so ``lf.run(..., keep=["zp"])`` returns what the tuple does; an unknown name is an error
+    that names ``keep`` and the allowed series."""
+    device, soil = lf.Device(), lf.Cone(E_dyn=8e7)
+    ref, ev_ref = lf.run(device, soil, OPT, keep=("zp", "Fb"))
+    for keep in (["zp", "Fb"], "zp"):
+        series, ev = lf.run(device, soil, OPT, keep=keep)
+        assert sorted(series) == sorted([keep] if isinstance(keep, str) else keep)
+        for k, v in series.items():
+            np.testing.assert_array_equal(np.asarray(v), np.asarray(ref[k]))
+        np.testing.assert_array_equal(np.asarray(ev["s_max_mm"]), np.asarray(ev_ref["s_max_mm"]))
+    for bad, what in ((["zp", "zz"], "unknown series 'zz'"), (3, "expected series names")):
+        try:
+            lf.run(device, soil, OPT, keep=bad)
+        except lf.ParameterError as err:
+            assert err.field == "keep" and what in str(err) and "zp_event" in str(err)
+        else:
+            raise AssertionError(f"keep={bad!r} accepted")
