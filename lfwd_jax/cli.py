@@ -51,12 +51,36 @@ def _check_output(option: str, path: str | None, suffixes: tuple) -> None:
     existing = (missing[0] if missing else p.absolute()).parent
     if not existing.is_dir():
         raise ParameterError(option, f"cannot create a file below {existing}: it is not a directory")
+    _check_writable(option, existing)
+
+
+def _check_writable(option: str, folder: Path) -> None:
+    """Before anything is computed: can a file be created in ``folder``, the deepest existing folder of an
+    output? (A read-only or special file system failed only after the simulation, naming no option.)"""
+    import tempfile
+
+    try:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".lfwd-probe-"):
+            pass
+    except OSError as e:
+        raise ParameterError(option, f"cannot write a file in {folder}: {e.strerror or e}") from None
 
 
 def _check_folder(option: str, path: str | None) -> None:
-    """An output folder may be missing (it is created) but must not be a file."""
-    if path is not None and Path(path).exists() and not Path(path).is_dir():
+    """An output folder may be missing (it is created) but must not be a file, and files must be creatable
+    in it (or in its deepest existing parent)."""
+    if path is None:
+        return
+    if Path(path).exists() and not Path(path).is_dir():
         raise ParameterError(option, f"exists and is not a directory: {path}")
+    from ._io import missing_parents
+
+    p = Path(path).absolute()
+    missing = missing_parents(p / "x")
+    existing = missing[0].parent if missing else p
+    if not existing.is_dir():
+        raise ParameterError(option, f"cannot create a folder below {existing}: it is not a directory")
+    _check_writable(option, existing)
 
 
 def _report(result, quiet: bool) -> None:
@@ -114,10 +138,21 @@ def _fit_kwargs(args) -> dict:
     if args.scenario is None:
         from .inverse import DEFAULT_FIT
 
-        if args.model not in DEFAULT_FIT:
-            raise ParameterError("--model", f"must be one of {', '.join(DEFAULT_FIT)}, got {args.model!r}")
-        kw["soil"] = args.model
+        model = DEFAULT_MODEL if args.model is None else args.model
+        if model not in DEFAULT_FIT:
+            raise ParameterError("--model", f"must be one of {', '.join(DEFAULT_FIT)}, got {model!r}")
+        kw["soil"] = model
+    elif args.model is not None:
+        raise ParameterError("--model", "cannot be given with --scenario, whose [soil] section names the model")
     return kw
+
+
+#: The soil model ``lfwd fit`` fits without a scenario.
+DEFAULT_MODEL = "sawtooth+nearfield"
+
+#: The command-line options of the fit's keyword arguments, as errors name them (inverse.option_names).
+FIT_OPTIONS = dict(parameters="--fit", channel="--channel", drop="--drop", joint="--joint", band_limit="--band-limit",
+                   window="--window", starts="--starts", driven="--driven", dt_max="fit.dt_max", soil="--scenario")
 
 
 def cmd_fit(args) -> int:
@@ -143,11 +178,12 @@ def cmd_fit(args) -> int:
     scen = sc.load(args.scenario) if args.scenario else None
     kw = _fit_kwargs(args)
     single = len(args.records) == 1
-    if single:
-        res = inverse.fit(args.records[0], scen, **kw)
-        batch = inverse.BatchResult([res.record], [res], [None])
-    else:
-        batch = inverse.fit_many(args.records, scen, progress=not args.quiet and sys.stderr.isatty(), **kw)
+    with inverse.option_names(FIT_OPTIONS):
+        if single:
+            res = inverse.fit(args.records[0], scen, **kw)
+            batch = inverse.BatchResult([res.record], [res], [None])
+        else:
+            batch = inverse.fit_many(args.records, scen, progress=not args.quiet and sys.stderr.isatty(), **kw)
     writers = []
     if args.json:  # one record: its object; several: a list
         writers.append((args.json, res.write_json_to if single else (lambda tmp: _write_json_list(tmp, batch))))
@@ -167,7 +203,15 @@ def cmd_fit(args) -> int:
         sys.stderr.write(f"lfwd: error: {res.record}: the fit failed ({res.message})\n")
         return EXIT_FAILED
     if failed:
-        sys.stderr.write(f"lfwd: error: {len(failed)} of {len(batch.names)} records failed (see the summary)\n")
+        if not args.quiet:
+            where = "see the summary above"
+        elif args.summary or args.out_dir:
+            where = "see the summary CSV"
+        elif args.json:
+            where = "see the JSON"
+        else:
+            where = "rerun without -q for the reasons"
+        sys.stderr.write(f"lfwd: error: {len(failed)} of {len(batch.names)} records failed ({where})\n")
         return EXIT_FAILED
     return 0
 
@@ -321,7 +365,12 @@ def cmd_montecarlo(args) -> int:
                                          "chunks, which is removed when the run is done")
     scen = sc.load(args.scenario)
     st = study(scen, samples=samples, seed=seed, chunk_size=chunk)
+    if elast > st.samples:
+        raise ParameterError("--elasticities", f"must be in [1, {st.samples}] (the study's samples), got {elast}")
     _join_processes(args)
+    parts_folder = parts_dir(args.output)
+    if args.resume and not args.quiet and not (parts_folder.is_dir() and any(parts_folder.glob("chunk_*.npy"))):
+        sys.stderr.write(f"lfwd: note: --resume found no finished chunks in {parts_folder}: starting from the first\n")
     progress = not args.quiet and sys.stderr.isatty()
     res = run_to_files(st, args.output, json_path=args.json, plot_path=args.plot, resume=args.resume,
                        progress=progress, elasticity_samples=elast, tornado_path=args.tornado,
@@ -353,13 +402,14 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fit", help="back-calculate soil parameters from record CSV files (plate acceleration etc.)")
     f.add_argument("records", nargs="+", help="record CSV file(s): time_s and a channel column (docs/records.md)")
     f.add_argument("--scenario", help="scenario TOML: soil model, starting values and device (else --model)")
-    f.add_argument("--model", default="sawtooth+nearfield", help="soil model without a scenario; starting values from the record")
+    f.add_argument("--model", help=f"soil model without a scenario (default {DEFAULT_MODEL}); starting values from the record")
     f.add_argument("--fit", help="comma-separated parameters to fit (default for sawtooth+nearfield: E_dyn_l,E_dyn_u,K_p)")
     f.add_argument("--channel", help="record column to fit (default plate_acceleration_m_s2)")
     f.add_argument("--drop", type=int, help="which drop of a multi-drop record (0-based; default 0)")
     f.add_argument("--joint", action="store_true", help="fit all drops of the record together")
-    f.add_argument("--band-limit", help="LOW,HIGH [Hz]: apply the device's band-limiting filter to the model (default: as the record's metadata says)")
-    f.add_argument("--no-band-limit", action="store_true", help="do not filter the model, whatever the record says")
+    band = f.add_mutually_exclusive_group()
+    band.add_argument("--band-limit", help="LOW,HIGH [Hz]: apply the device's band-limiting filter to the model (default: as the record's metadata says)")
+    band.add_argument("--no-band-limit", action="store_true", help="do not filter the model, whatever the record says")
     f.add_argument("--driven", action="store_true", help="load-driven mode: the record's buffer_force_N drives the plate; fit a motion channel")
     f.add_argument("--window", type=float, help="seconds fitted after the impact onset (default 0.04; 10 ms before it are kept)")
     f.add_argument("--starts", type=int, help="size of the multi-start design (default 24)")

@@ -49,6 +49,8 @@ same loop, with the gradient J^T r of the Levenberg-Marquardt's own evaluation.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import inspect
 import math
@@ -65,6 +67,7 @@ from .api import check_inputs
 from .constants import EVD_STRESS
 from .device import Device
 from .errors import ParameterError
+from .sensor import BandLimit
 from .records import CHANNELS, DRIVEN_MIN_RATE_HZ, Record, RecordError, check_rate, detect_drops, read_record
 from .soil import SOIL_MODELS, cone_stiffness
 from .units import split_unit
@@ -160,23 +163,23 @@ def resolve_parameters(names, soil, device, bounds: dict | None = None) -> tuple
         names = [n for n in names.split(",")]
     names = [n.strip() for n in names]
     if not names or any(not n for n in names):
-        raise ParameterError("--fit", "must be a comma-separated list of parameter names, e.g. E_dyn_l,E_dyn_u,K_p")
+        raise ParameterError("parameters", "must be a comma-separated list of parameter names, e.g. E_dyn_l,E_dyn_u,K_p")
     soil_fields, dev_fields = _numeric_fields(soil), _numeric_fields(device)
     out, seen = [], set()
     for raw in names:
         section, _, name = raw.rpartition(".")
         if section and section not in ("soil", "device"):
-            raise ParameterError("--fit", f"unknown section in {raw!r}; use soil.<name> or device.<name>")
+            raise ParameterError("parameters", f"unknown section in {raw!r}; use soil.<name> or device.<name>")
         if not section:
             section = "soil" if name in soil_fields else "device" if name in dev_fields else ""
         if section == "soil" and name not in soil_fields or section == "" and name in _all_soil_fields():
             raise ParameterError(
-                "--fit", f"soil model {soil.name!r} has no parameter {name!r} (it has: {', '.join(soil_fields) or 'none'})")
+                "parameters", f"soil model {soil.name!r} has no parameter {name!r} (it has: {', '.join(soil_fields) or 'none'})")
         if section == "device" and name not in dev_fields or not section:
             allowed = ", ".join(soil_fields + dev_fields)
-            raise ParameterError("--fit", f"unknown parameter {raw!r}; allowed: {allowed}")
+            raise ParameterError("parameters", f"unknown parameter {raw!r}; allowed: {allowed}")
         if (section, name) in seen:
-            raise ParameterError("--fit", f"parameter {name!r} is listed twice")
+            raise ParameterError("parameters", f"parameter {name!r} is listed twice")
         seen.add((section, name))
         start = float(getattr(soil if section == "soil" else device, name))
         transform = "logit_half" if name == "poisson" else "log"
@@ -186,12 +189,12 @@ def resolve_parameters(names, soil, device, bounds: dict | None = None) -> tuple
         if transform == "log" and start <= 0:
             raise ParameterError(f"{section}.{name}", f"cannot be fitted from the start value {start:g}: give a positive start")
         if not (lo < hi) or (transform == "log" and lo <= 0) or (transform == "logit_half" and not 0 < lo < hi < 0.5):
-            raise ParameterError(f"fit.bounds.{name}", f"must be low < high (positive; Poisson's ratio in (0, 0.5)), got {lo!r}, {hi!r}")
+            raise ParameterError(f"bounds.{name}", f"must be low < high (positive; Poisson's ratio in (0, 0.5)), got {lo!r}, {hi!r}")
         if not lo <= start <= hi:
             raise ParameterError(f"{section}.{name}", f"start value {start:g} lies outside the bounds [{lo:g}, {hi:g}]")
         out.append(Param(section, name, transform, float(lo), float(hi)))
     if bounds:
-        raise ParameterError("fit.bounds", f"names parameters that are not fitted: {', '.join(bounds)}")
+        raise ParameterError("bounds", f"names parameters that are not fitted: {', '.join(bounds)}")
     return tuple(out)
 
 
@@ -1131,12 +1134,16 @@ def _resolve_band(band_limit, record: Record):
         return record.band_limit
     if band_limit is True:
         return record.band_limit or (8.0, 100.0)
+    if isinstance(band_limit, BandLimit):  # its order is taken by prepare (band_order)
+        if band_limit.low_hz is None or band_limit.high_hz is None:
+            raise ParameterError("band_limit", f"a BandLimit of a fit needs both corners, got {band_limit!r}")
+        band_limit = (band_limit.low_hz, band_limit.high_hz)
     try:
         lo, hi = (float(b) for b in band_limit)
     except (TypeError, ValueError):
-        raise ParameterError("--band-limit", f"must be 'low,high' in Hz, got {band_limit!r}") from None
+        raise ParameterError("band_limit", f"must be 'low,high' in Hz, got {band_limit!r}") from None
     if not (0 < lo < hi < 0.5 / record.dt):
-        raise ParameterError("--band-limit", f"must satisfy 0 < low < high < fs/2 = {0.5 / record.dt:g} Hz, got {lo:g}, {hi:g}")
+        raise ParameterError("band_limit", f"must satisfy 0 < low < high < fs/2 = {0.5 / record.dt:g} Hz, got {lo:g}, {hi:g}")
     return (lo, hi)
 
 
@@ -1152,7 +1159,7 @@ def _segments(record: Record, column: str, drop, joint: bool, window: float | No
         chosen = [0]  # the first drop unless told otherwise
     else:
         if not isinstance(drop, int) or not 0 <= drop < len(ranges):
-            raise ParameterError("--drop", f"must be an integer in [0, {len(ranges) - 1}] (the record holds {len(ranges)} drop(s)), got {drop!r}")
+            raise ParameterError("drop", f"must be an integer in [0, {len(ranges) - 1}] (the record holds {len(ranges)} drop(s)), got {drop!r}")
         chosen = [drop]
     segs = []
     for i in chosen:
@@ -1195,26 +1202,26 @@ class Prepared:
 def _settings(starts, refine, max_iter, window, dt_max):
     for name, val, lo, hi in (("starts", starts, 1, 4096), ("refine", refine, 1, 64), ("max_iter", max_iter, 1, 10000)):
         if isinstance(val, bool) or not isinstance(val, int) or not lo <= val <= hi:
-            raise ParameterError(f"fit.{name}", f"must be an integer in [{lo}, {hi}], got {val!r}")
+            raise ParameterError(name, f"must be an integer in [{lo}, {hi}], got {val!r}")
     # at most 5 s: the fit simulates the window and its margins, within a simulation's 10 s (an impact lasts
     # about 20 ms)
     if window is not None and not (isinstance(window, (int, float)) and 0.01 <= window <= 5.0):
-        raise ParameterError("fit.window", f"must be in [0.01, 5] s, got {window!r}")
+        raise ParameterError("window", f"must be in [0.01, 5] s, got {window!r}")
     if not (isinstance(dt_max, (int, float)) and 1e-6 <= dt_max <= 1e-3):
-        raise ParameterError("fit.dt_max", f"must be in [1e-6, 1e-3] s, got {dt_max!r}")
+        raise ParameterError("dt_max", f"must be in [1e-6, 1e-3] s, got {dt_max!r}")
 
 
 #: Keys of a scenario's [fit] section (defaults of :func:`fit`, :func:`fit_many` and
 #: ``lfwd fit``; keyword arguments and command-line options override them): key -> (type, help).
 FIT_SECTION = {
-    "parameters": ("list of names", "parameters to fit, as --fit"),
+    "parameters": ("list of names", "parameters to fit, as --fit (or one comma-separated string)"),
     "channel": ("string", "record column, as --channel"),
     "drop": ("integer >= 0", "drop of a multi-drop record, as --drop"),
-    "joint": ("true/false", "fit all drops together, as --joint"),
-    "band_limit": ("[low, high] Hz or false", "as --band-limit / --no-band-limit"),
-    "window": ("number > 0 [s]", "as --window"),
-    "starts": ("integer >= 1", "as --starts"),
-    "dt_max": ("number [s]", "largest simulation step of the fit (default 1e-4 s)"),
+    "joint": ("boolean (true or false)", "fit all drops together, as --joint"),
+    "band_limit": ("[low, high] pair in Hz, or false", "as --band-limit / --no-band-limit"),
+    "window": ("number in [0.01, 5] s", "as --window"),
+    "starts": ("integer in [1, 4096]", "as --starts"),
+    "dt_max": ("number in [1e-6, 1e-3] s", "largest simulation step of the fit (default 1e-4 s)"),
 }
 
 
@@ -1244,7 +1251,7 @@ def fit_section(scenario) -> dict:
         elif key in ("drop", "starts"):
             if isinstance(value, bool) or not isinstance(value, int) or value < (0 if key == "drop" else 1):
                 raise bad
-        elif key in ("window", "dt_max"):
+        elif key in ("window", "dt_max"):  # their ranges: _settings (the error then names fit.<key> too)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise bad
             value = float(value)
@@ -1260,9 +1267,46 @@ def fit_section(scenario) -> dict:
     return kw
 
 
-def fit_options(scenario, kwargs: dict) -> dict:
-    """The keyword arguments of a fit: those given, over the scenario's [fit] section (then prepare's defaults)."""
-    return {**fit_section(scenario), **kwargs}
+def fit_options(scenario, kwargs: dict, caller: str = "fit") -> tuple:
+    """The keyword arguments of a fit: those given, over the scenario's [fit] section (then prepare's
+    defaults); and the keys that came from the section (for :func:`_named`). An unknown keyword is a
+    TypeError that names ``caller`` and the allowed keywords."""
+    allowed = tuple(inspect.signature(prepare).parameters)[2:]
+    for key in kwargs:
+        if key not in allowed:
+            raise TypeError(f"{caller}() got an unexpected keyword argument {key!r}; allowed: {', '.join(allowed)}")
+    section = fit_section(scenario)
+    return {**section, **kwargs}, frozenset(section) - frozenset(kwargs)
+
+
+#: How the fit's keyword arguments are named in errors: by default the keyword itself (``parameters``,
+#: ``window``); ``lfwd fit`` sets its options here (:func:`option_names`). A key that came from the
+#: scenario's [fit] section is always named ``fit.<key>``.
+_OPTION_NAMES = contextvars.ContextVar("lfwd_fit_option_names", default={})
+
+
+@contextlib.contextmanager
+def option_names(names: dict):
+    """Within the block, errors about a fit keyword ``key`` name ``names[key]`` instead (the command line's
+    ``--fit`` for ``parameters``)."""
+    token = _OPTION_NAMES.set(dict(names))
+    try:
+        yield
+    finally:
+        _OPTION_NAMES.reset(token)
+
+
+def _named(err: ParameterError, from_section) -> ParameterError:
+    """``err`` with its field named as the user gave the value: ``fit.<key>`` where the scenario's [fit]
+    section gave it, the command-line option under ``lfwd fit``, else the keyword argument."""
+    key, dot, rest = err.field.partition(".")
+    if key not in inspect.signature(prepare).parameters or key in ("soil", "device") and dot:
+        return err  # not a keyword of the fit, or a model's own field (soil.K_p)
+    if key in from_section:
+        field = f"fit.{err.field}"
+    else:
+        field = _OPTION_NAMES.get().get(key, key) + dot + rest
+    return err if field == err.field else type(err)(field, err.message)
 
 
 def _model_setup(scenario, soil, device):
@@ -1302,10 +1346,10 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
             raise RecordError(f"record {rec.name}", f"has no motion channel to fit (columns: {', '.join(rec.channels)})")
         channel = motion[0]
     if channel not in CHANNELS:
-        raise ParameterError("--channel", f"must be one of {', '.join(CHANNELS)}, got {channel!r}")
+        raise ParameterError("channel", f"must be one of {', '.join(CHANNELS)}, got {channel!r}")
     if driven:
         if channel == DRIVING_CHANNEL:
-            raise ParameterError("--channel", f"the load-driven mode fits a motion channel; {DRIVING_CHANNEL} drives the plate")
+            raise ParameterError("channel", f"the load-driven mode fits a motion channel; {DRIVING_CHANNEL} drives the plate")
         rec.channel(DRIVING_CHANNEL)  # RecordError when the record has no force
         check_rate(f"record {rec.name}", rec.fs, DRIVEN_MIN_RATE_HZ, " of the load-driven mode")
         if from_record:
@@ -1314,6 +1358,8 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     fs, T = rec.fs, rec.dt
     refine = min(refine, starts)
     band = _resolve_band(band_limit, rec)
+    if isinstance(band_limit, BandLimit):
+        band_order = band_limit.order
     segs = _segments(rec, channel, drop, joint, window)
     if from_record:
         a0, b0 = segs[0][1], segs[0][2]
@@ -1329,8 +1375,8 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
         if e.field not in ("simulation.dt", "soil.K_p"):
             raise
         # the user's starting values are stiffer than the fit's step resolves: name what the fit is told
-        raise ParameterError("fit.dt_max", f"the starting soil ({_values_text(soil)}) needs a finer step than the "
-                             f"fit's {T / q:.3g} s ({e.message}): lower fit.dt_max in the scenario, or start "
+        raise ParameterError("dt_max", f"the starting soil ({_values_text(soil)}) needs a finer step than the "
+                             f"fit's {T / q:.3g} s ({e.message}): lower dt_max (fit.dt_max in a scenario), or start "
                              "from softer values") from None
 
     D = len(segs)
@@ -1462,7 +1508,8 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
     poisson, density and device fields such as device.drop_height).
     channel: the record column to fit (default: plate acceleration, else the first channel present).
     drop: which drop of a multi-drop record (default the first); ``joint=True`` fits all drops together.
-    band_limit: "record" (apply the filter the record's metadata names), a (low, high) pair in Hz, True
+    band_limit: "record" (apply the filter the record's metadata names), a (low, high) pair in Hz or a
+    :class:`~lfwd_jax.sensor.BandLimit` (its order then replaces band_order), True
     (the paper's 8-100 Hz unless the record names one) or None. window [s]: fitted span after the impact
     onset (None: the whole segment). dt_max [s]: largest simulation step (q = ceil(T / dt_max) substeps).
     starts / refine: size of the global design and number of Levenberg-Marquardt chains (twice that run:
@@ -1480,8 +1527,12 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
 
     The scenario's ``[fit]`` section (:data:`FIT_SECTION`) gives defaults for these arguments.
     """
-    kwargs = fit_options(scenario, kwargs)
-    return _run_batch([prepare(record, scenario, **kwargs)])[0]
+    kwargs, from_section = fit_options(scenario, kwargs)
+    try:
+        prepared = prepare(record, scenario, **kwargs)
+    except ParameterError as e:
+        raise _named(e, from_section) from None
+    return _run_batch([prepared])[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1506,6 +1557,7 @@ class BatchResult(CsvOutput):
                     row[f"{k}_ci95_low"], row[f"{k}_ci95_high"] = res.ci95[k]
                 row["impact_time_s"] = res.impact_time_s[0]
                 row["rms_residual"] = res.rms_residual
+                row["rms_residual_unit"] = res.unit
                 row["r_squared"] = res.r_squared
                 row["iterations"] = res.iterations
                 row["warnings"] = " | ".join(res.warnings)
@@ -1554,24 +1606,27 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
     """
     from tqdm.auto import tqdm
 
-    kwargs = fit_options(scenario, kwargs)
+    kwargs, from_section = fit_options(scenario, kwargs, caller="fit_many")
     names = [r.name if isinstance(r, Record) else str(r) for r in records]
     results, errors = [None] * len(names), [None] * len(names)
     # settings that do not depend on a record are checked once: a bad one is not a bad record
     defaults = inspect.signature(prepare).parameters
-    _settings(*(kwargs.get(k, defaults[k].default) for k in ("starts", "refine", "max_iter", "window", "dt_max")))
-    soil, device, from_record = _model_setup(scenario, kwargs.get("soil"), kwargs.get("device"))
-    if not from_record:
-        fitted = kwargs.get("parameters")
-        resolve_parameters(DEFAULT_FIT[soil.name] if fitted is None else fitted, soil, device, kwargs.get("bounds"))
-    if kwargs.get("channel") is not None and kwargs["channel"] not in CHANNELS:
-        raise ParameterError("--channel", f"must be one of {', '.join(CHANNELS)}, got {kwargs['channel']!r}")
+    try:
+        _settings(*(kwargs.get(k, defaults[k].default) for k in ("starts", "refine", "max_iter", "window", "dt_max")))
+        soil, device, from_record = _model_setup(scenario, kwargs.get("soil"), kwargs.get("device"))
+        if not from_record:
+            fitted = kwargs.get("parameters")
+            resolve_parameters(DEFAULT_FIT[soil.name] if fitted is None else fitted, soil, device, kwargs.get("bounds"))
+        if kwargs.get("channel") is not None and kwargs["channel"] not in CHANNELS:
+            raise ParameterError("channel", f"must be one of {', '.join(CHANNELS)}, got {kwargs['channel']!r}")
+    except ParameterError as e:
+        raise _named(e, from_section) from None
     prepared = {}
     for i, r in enumerate(records):
         try:
             prepared[i] = prepare(r, scenario, **kwargs)
         except ParameterError as e:
-            errors[i] = str(e)
+            errors[i] = str(_named(e, from_section))
     groups = {}
     for i, p in prepared.items():
         key = dataclasses.replace(p.spec, n=0)
@@ -1794,12 +1849,12 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         est_dev = jax.tree.map(float, est_dev)
         check_resolution(assemble(est_dev, est_soil.coefficients(est_dev.plate_radius)), spec.options())
     except ParameterError as e:
-        warnings.append(f"the fit's time step is too coarse for the fitted soil ({e.message}); lower dt_max")
+        warnings.append(f"the fit's time step is too coarse for the fitted soil ({e.message}); lower dt_max (fit.dt_max in the scenario)")
     co = est_soil.coefficients(est_dev.plate_radius)
     h = spec.T / spec.q
     if co.nearfield and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and h > STIFF_DT * (1 + 1e-9):
         warnings.append(f"stiff near field (K_p = {float(co.K_p) / float(co.K_l):.0f} x the cone's K): the samples right "
-                        f"after each switch need a finer step; refit with dt_max <= {STIFF_DT:g} s")
+                        f"after each switch need a finer step; refit with dt_max <= {STIFF_DT:g} s (fit.dt_max in the scenario)")
     fitted = data + r_plain.reshape(D, -1)
     times = np.array([t_start[d] + np.arange(spec.n) * spec.T for d in range(D)])
     return FitResult(

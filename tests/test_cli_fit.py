@@ -33,7 +33,10 @@ def records(tmp_path_factory):
 
 
 def _run(argv, capsys):
-    rc = main(argv)
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's own errors (our parser's: one line, status 2)
+        rc = e.code
     out, err = capsys.readouterr()
     return rc, out, err
 
@@ -63,13 +66,39 @@ def test_fit_batch_writes_a_list_a_table_and_one_json_per_record(records, tmp_pa
     rc, out, err = _run(["fit", *files, "--scenario", str(SCENARIO), "--json", str(js), "--summary", str(table),
                          "--out-dir", str(outdir), "-q"], capsys)
     assert rc == 3  # one record failed; the others are still fitted
-    assert "1 of 4 records failed" in err
+    assert "1 of 4 records failed (see the summary CSV)" in err
     docs = json.loads(js.read_text())
     assert [d["converged"] for d in docs] == [True, True, True, False]
     assert "too short" in docs[3]["error"]
     assert sorted(p.name for p in outdir.iterdir()) == ["broken.json", "site0.json", "site1.json", "site2.json", "summary.csv"]
-    rows = table.read_text().splitlines()
+    rows = table.read_text(encoding="utf-8").splitlines()
     assert rows[0].startswith("record,status") and len(rows) == 5
+    header = rows[0].split(",")
+    unit = header.index("rms_residual_unit")
+    assert header[unit - 1] == "rms_residual" and [r.split(",")[unit] for r in rows[1:4]] == ["m/s²"] * 3
+
+
+def test_fit_keywords_are_checked_and_a_band_limit_object_is_taken(tmp_path):
+    """A misspelt keyword of lf.fit names fit() and the allowed keywords (not an internal function); a
+    sensor.BandLimit is taken for band_limit with its order, as by synthetic_record, whose record then
+    equals the one filtered by the (low, high) pair."""
+    from lfwd_jax.inverse import prepare
+
+    rec = reference_record(TRUTH, fs=5_000, seed=40)
+    with pytest.raises(TypeError, match=r"^fit\(\) got an unexpected keyword argument 'windw'; allowed: .*window"):
+        lf.fit(rec, soil=TRUTH, windw=0.04)
+    with pytest.raises(TypeError, match=r"^fit_many\(\) got an unexpected keyword argument 'chanel'"):
+        lf.fit_many([rec], soil=TRUTH, chanel="plate_velocity_m_s")
+    p = prepare(rec, soil=TRUTH, band_limit=lf.BandLimit(8.0, 100.0, order=3))
+    assert p.spec.band == (8.0, 100.0) and p.spec.band_order == 3
+    with pytest.raises(lf.ParameterError, match="^band_limit: a BandLimit of a fit needs both corners"):
+        prepare(rec, soil=TRUTH, band_limit=lf.BandLimit(None, 100.0))
+    a = lf.synthetic_record(TRUTH, band_limit=lf.BandLimit(8.0, 100.0), noise=0.0, duration=0.05)
+    b = lf.synthetic_record(TRUTH, band_limit=(8.0, 100.0), noise=0.0, duration=0.05)
+    np.testing.assert_array_equal(a.channel("plate_acceleration_m_s2"), b.channel("plate_acceleration_m_s2"))
+    assert a.metadata["band_limit_hz"] == "8, 100"
+    with pytest.raises(lf.ParameterError, match="^band_limit: a BandLimit here needs both corners and order 2"):
+        lf.synthetic_record(TRUTH, band_limit=lf.BandLimit(8.0, 100.0, order=4))
 
 
 BAD_RECORDS = {
@@ -115,8 +144,11 @@ def test_bad_record_is_one_line_error_and_no_output(case, tmp_path, capsys):
     (["--band-limit", "100,8"], "--band-limit"),
     (["--band-limit", "8"], "--band-limit"),
     (["--drop", "4"], "--drop"),
-    (["--window", "0.001"], "fit.window: must be in [0.01, 5] s"),
-    (["--window", "10"], "fit.window: must be in [0.01, 5] s"),
+    (["--window", "0.001"], "--window: must be in [0.01, 5] s"),
+    (["--window", "10"], "--window: must be in [0.01, 5] s"),
+    (["--starts", "0"], "--starts: must be an integer in [1, 4096]"),
+    (["--model", "cone"], "--model: cannot be given with --scenario"),
+    (["--band-limit", "8,100", "--no-band-limit"], "not allowed with argument"),
     (["--joint", "--drop", "0"], "--drop: cannot be given with --joint"),
 ])
 def test_bad_arguments_are_one_line_errors(argv, expect, records, tmp_path, capsys):
@@ -195,6 +227,11 @@ def test_record_round_trip(tmp_path):
     ("parameters = 5", "fit.parameters"),
     ("window = -1", "fit.window"),
     ('band_limit = [8]', "fit.band_limit"),
+    ('band_limit = [100.0, 8.0]', "fit.band_limit: must satisfy 0 < low < high"),
+    ('parameters = ["E_dyn_l", "Kp"]', "fit.parameters: unknown parameter 'Kp'"),
+    ('channel = "plate_accel"', "fit.channel: must be one of"),
+    ("starts = 5000", "fit.starts: must be an integer in [1, 4096]"),
+    ("dt_max = 0", "fit.dt_max: must be a number in [1e-6, 1e-3] s"),
     ("joint = 1", "fit.joint"),
 ])
 def test_bad_fit_section_is_a_one_line_error(section, expect, records, tmp_path, capsys):
@@ -218,7 +255,7 @@ def test_fit_section_gives_defaults_that_options_override(tmp_path):
     from lfwd_jax.scenario import load
 
     def _fit_kwargs(args, scen):
-        return inverse.fit_options(scen, given(args))
+        return inverse.fit_options(scen, given(args))[0]
 
     window_default = inspect.signature(inverse.prepare).parameters["window"].default
 
@@ -317,7 +354,7 @@ def test_a_start_from_the_record_is_made_resolvable_and_a_given_one_names_dt_max
     rec = reference_record(TRUTH, fs=5_000, seed=3)
     with pytest.raises(lf.ParameterError) as exc:
         lf.fit(rec, soil=stiff)
-    assert exc.value.field == "fit.dt_max" and "E_dyn_l = 3e+09" in str(exc.value), str(exc.value)
+    assert exc.value.field == "dt_max" and "E_dyn_l = 3e+09" in str(exc.value), str(exc.value)  # the keyword
 
 
 def test_an_unknown_model_names_the_option(records, capsys):

@@ -319,7 +319,7 @@ def test_several_drops_by_index_and_jointly():
     for k, tol in TOL.items():
         assert abs(joint.parameters[k] / getattr(truth, k) - 1) < tol, k
         assert joint.std[k] < one.std[k]  # three drops determine the soil better than one
-    with pytest.raises(lf.ParameterError, match="--drop"):
+    with pytest.raises(lf.ParameterError, match="^drop: must be an integer in"):  # the keyword, in Python
         lf.fit(rec, soil=START, drop=3)
 
 

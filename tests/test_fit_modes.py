@@ -183,7 +183,7 @@ def test_batch_keeps_going_past_broken_records(tmp_path):
     assert batch.results[3] is None and "not found" in batch.errors[3]
     rows = batch.rows()
     assert [r["status"] for r in rows] == ["ok", "error", "error", "error"]
-    with pytest.raises(lf.ParameterError, match="--fit"):
+    with pytest.raises(lf.ParameterError, match="^parameters: unknown parameter"):
         lf.fit_many(files, soil=START, parameters="E_dyn_l,nonsense", progress=False)
 
 
@@ -312,7 +312,7 @@ def test_load_driven_mode_recovers_the_soil(fs):
     plt.close(fig)
     assert np.all(zp[t_ms < res.impact_time_s[0] * 1e3] == 0.0) and zp.max() > 0.1, zp
     rec = recs[1]
-    with pytest.raises(lf.ParameterError, match="--channel"):
+    with pytest.raises(lf.ParameterError, match="^channel: the load-driven mode"):
         lf.fit(rec, soil=START, driven=True, channel="buffer_force_N")
     # the force is taken piecewise linear between samples: below 2 kHz the mode refuses the record (a drop
     # fit of the same record takes it: records.MIN_RATE_HZ is 1 kHz)
