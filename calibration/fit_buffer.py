@@ -1,6 +1,6 @@
 """Fit the standard device's buffer stiffness k and damping c to the published calibration record.
 
-Record (MODEL_NOTES.md, a commercial 10 kg device, 2019): drop height 72.0 cm on rigid ground; three series
+Record (the project's model notes, reference figures: a commercial 10 kg device, 2019): drop height 72.0 cm on rigid ground; three series
 with mean peak forces 7,072 / 7,085 / 7,091 N and pulse lengths 16.08 / 16.11 / 16.14 ms.
 
 The fit matches the means of the three series (peak 7,082.7 N, pulse 16.11 ms) with the package's own
@@ -8,7 +8,12 @@ rigid-ground simulation (Gauss-Newton on log k, log c with jax.jacfwd), checks t
 closed-form damped SDOF, writes it to lfwd_jax/data/standard_device.json (where Device reads its defaults)
 and prints how well each series is matched.
 
-Run:  python calibration/fit_buffer.py [--check]   (--check: fit and compare, do not write)
+Run:  python calibration/fit_buffer.py [--check] [--force]   (--check: fit and compare, do not write)
+
+The defaults file is rewritten only where the fitted k or c differ from the stored ones by more than
+REWRITE_TOL (relative; the fit converges to about 1e-10, so a rerun on another machine or JAX version
+reproduces the stored values to that and leaves the tracked file, and the package's defaults, as they are);
+``--force`` rewrites it anyway.
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ from lfwd_jax.constants import GRAVITY
 SERIES_PEAK_N = (7072.0, 7085.0, 7091.0)
 SERIES_PULSE_S = (16.08e-3, 16.11e-3, 16.14e-3)
 DROP_HEIGHT_M = 0.720
+REWRITE_TOL = 1e-6
 OUT = Path(__file__).resolve().parents[1] / "lfwd_jax" / "data" / "standard_device.json"
 BASE = dict(drop_mass=10.0, guide_rod_mass=5.0, plate_mass=15.0, plate_radius=0.15, drop_height=DROP_HEIGHT_M,
             buffer_precompression=0.0)
@@ -82,6 +88,7 @@ def fit(target):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="fit and report only; do not write the defaults file")
+    ap.add_argument("--force", action="store_true", help="rewrite the defaults file even where it agrees with the fit")
     args = ap.parse_args()
     target = (float(np.mean(SERIES_PEAK_N)), float(np.mean(SERIES_PULSE_S)))
     (k, c), (peak, pulse), iters = fit(target)
@@ -98,10 +105,16 @@ def main():
               f"pulse {Tp * 1e3:.2f} ms ({rows[-1]['pulse_error_percent']:+.2f} %)")
     if args.check:
         return
+    stored = json.loads(OUT.read_text())["device"] if OUT.exists() else {}
+    change = max(abs(float(stored.get(key, math.inf)) / v - 1) for key, v in (("buffer_stiffness", k), ("buffer_damping", c)))
+    if change <= REWRITE_TOL and not args.force:
+        print(f"{OUT.relative_to(OUT.parents[2])} agrees with the fit (k and c within {change:.1e} relative, "
+              f"<= {REWRITE_TOL:g}): not rewritten (--force rewrites it)")
+        return
     data = {
         "device": {**BASE, "buffer_stiffness": float(k), "buffer_damping": float(c)},
         "calibration": {
-            "source": "published calibration record of a commercial 10 kg LFWD (2019), see shared/MODEL_NOTES.md",
+            "source": "published calibration record of a commercial 10 kg LFWD (2019), the project's model notes (reference figures)",
             "command": "python calibration/fit_buffer.py",
             "date": datetime.date.today().isoformat(),
             "target_peak_N": target[0],

@@ -1,7 +1,7 @@
 """Parametric study: the effect of eps_k = K_p / K, the near-field spring against the cone's static stiffness.
 
 K = soil.cone_stiffness(E_dyn, nu, r) (eq 1). As eps_k grows the near field stiffens and the model tends to
-the cone without near field (MODEL_NOTES item 6); the dashed line is that limit (lf.Cone).
+the cone without near field (model notes item 6, restated in docs/departures.md); the dashed line is that limit (lf.Cone).
 
 Run from the repository root:  python examples/study_eps_k.py   (writes examples/figures/eps_k.png)
 """

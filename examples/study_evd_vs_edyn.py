@@ -1,7 +1,7 @@
 """Parametric study: Evd against the soil's constrained modulus E_dyn, for both Poisson branches of the cone.
 
 nu <= 1/3 ("non-cohesive"): eq (2), no trapped mass; 1/3 < nu < 1/2 ("cohesive"): eq (3) and the trapped
-mass of eq (4a) (MODEL_NOTES item 1). One drop on Wolf's cone, vmapped over E_dyn with lf.run_reduced.
+mass of eq (4a) (model notes item 1, restated in docs/departures.md). One drop on Wolf's cone, vmapped over E_dyn with lf.run_reduced.
 
 Run from the repository root:  python examples/study_evd_vs_edyn.py   (writes examples/figures/evd_vs_edyn.png)
 """

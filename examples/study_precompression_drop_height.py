@@ -1,7 +1,7 @@
 """Parametric study: the effect of the buffer precompression z_0pre and of the drop height h0.
 
-Saw-tooth soil with near field (E_dyn_l = 80, E_dyn_u = 160, K_p = 80 MN/m2 ...), one drop, vmapped with
-lf.run_reduced. Precompression raises the force at first touch (k z_0pre + c v1, MODEL_NOTES item 4) and
+Saw-tooth soil with near field (E_dyn_l = 80, E_dyn_u = 160 MN/m2, K_p = 80 MN/m ...), one drop, vmapped with
+lf.run_reduced. Precompression raises the force at first touch (k z_0pre + c v1, model notes item 4, restated in docs/departures.md) and
 lets the stop end the contact (eq 17); a higher drop raises the impact velocity sqrt(2 g h0).
 
 Run from the repository root:  python examples/study_precompression_drop_height.py

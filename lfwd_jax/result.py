@@ -177,10 +177,11 @@ class Result(JsonOutput, CsvOutput):
         s = float(self.evaluation["s_max_mm"][0])
         slip = self.soil.name != "rigid" and math.isfinite(s) and not S_MAX_PLAUSIBLE_MM[0] <= s <= S_MAX_PLAUSIBLE_MM[1]
         zp = self.series.get("zp")  # a run may keep other series only
-        if zp is not None and self.soil.name != "rigid" and not slip:  # a unit slip explains a long settlement
+        cut = []
+        if zp is not None and self.soil.name != "rigid":
             zp = np.asarray(zp, float).reshape(self.drops, -1)
             cut = [i + 1 for i in range(self.drops) if zp[i, -1] > 0 and zp[i, -1] >= (1 - 1e-9) * zp[i].max()]
-            if cut:
+            if cut and not slip:  # a unit slip explains a long settlement: its line says so
                 out.append(f"the settlement still grows at the end of the record in drop(s) {_drops(cut)} "
                            f"(duration {self.options.duration:g} s): s_max, Evd and s/v are those of the last "
                            "sample, not of the peak; increase simulation.duration")
@@ -191,9 +192,11 @@ class Result(JsonOutput, CsvOutput):
                        f"{self.options.duration:g} s): contact time and permanent set are not those of a whole "
                        "impact; increase simulation.duration")
         if slip:
+            sinking = (f" (the plate still sinks at the end of the record in drop(s) {_drops(cut)}: s_max is that "
+                       "of the last sample)") if cut else ""
             out.append(f"s_max = {s:.4g} mm is far outside the range of a load plate test "
                        f"({S_MAX_PLAUSIBLE_MM[0]:g}-{S_MAX_PLAUSIBLE_MM[1]:g} mm): moduli are in Pa (8e7, not 80) and "
-                       "stiffnesses in N/m")
+                       f"stiffnesses in N/m{sinking}")
         El, Eu = getattr(self.soil, "E_dyn_l", None), getattr(self.soil, "E_dyn_u", None)
         if El is not None and Eu is not None and float(Eu) < float(El):
             out.append(f"E_dyn_u = {float(Eu):.4g} Pa < E_dyn_l = {float(El):.4g} Pa: the unloading branch is softer "

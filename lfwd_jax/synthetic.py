@@ -27,7 +27,8 @@ def synthetic_record(soil, device: Device | None = None, *, fs: float = 10_000.0
 
     impact_time [s]: the first impact after the trigger (t = 0); noise: standard deviation as a fraction of
     each channel's peak; offset: constant added to every channel; band_limit: (low, high) Hz to filter the
-    channels with :func:`lfwd_jax.sensor.band_limit` (recorded in the metadata).
+    channels with :func:`lfwd_jax.sensor.band_limit` (recorded in the metadata), or a
+    :class:`~lfwd_jax.sensor.BandLimit` with both corners and the order 2 that a record's metadata implies.
     """
     device = Device() if device is None else device
     if not fs >= MIN_RATE_HZ:
@@ -67,7 +68,15 @@ def synthetic_record(soil, device: Device | None = None, *, fs: float = 10_000.0
     if band_limit is not None:
         from .sensor import BandLimit, band_limit as apply
 
-        lo, hi = band_limit
+        if isinstance(band_limit, BandLimit):
+            if band_limit.low_hz is None or band_limit.high_hz is None or band_limit.order != 2:
+                raise ParameterError("band_limit", "a BandLimit here needs both corners and order 2 (what a record's "
+                                     f"band_limit_hz metadata means), got {band_limit!r}")
+            band_limit = (band_limit.low_hz, band_limit.high_hz)
+        try:
+            lo, hi = (float(b) for b in band_limit)
+        except (TypeError, ValueError):
+            raise ParameterError("band_limit", f"must be (low, high) in Hz or a BandLimit, got {band_limit!r}") from None
         for c in channels:
             out[c] = np.asarray(apply(out[c], fs, BandLimit(low_hz=lo, high_hz=hi)))
         meta["band_limit_hz"] = f"{lo:g}, {hi:g}"

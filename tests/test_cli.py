@@ -246,3 +246,24 @@ def test_enable_compilation_cache_sets_jax_cache_folder(tmp_path):
     out = subprocess.run([sys.executable, "-c", "import lfwd_jax as lf; print(lf.enable_compilation_cache())"],
                          capture_output=True, text=True, env=env, timeout=120)
     assert out.stdout.strip() == "None", out.stderr
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, where no file can be created")
+@pytest.mark.parametrize("option", ["-o", "--json", "--plot"])
+def test_an_output_where_no_file_can_be_made_is_named_before_anything_runs(option, tmp_path, capsys):
+    """An output in a folder where files cannot be created (here /proc; elsewhere a read-only file system)
+    failed only after the simulation, naming no option. The outputs are probed first: one line naming the
+    option and the folder, exit 2, nothing written."""
+    from lfwd_jax.cli import main
+
+    scen = tmp_path / "s.toml"
+    scen.write_text(CONE_ONE_DROP)
+    names = {"-o": "run.csv", "--json": "run.json", "--plot": "run.png"}
+    argv = ["simulate", str(scen), "-o", str(tmp_path / "run.csv")]
+    bad = f"/proc/lfwd-no-such-folder/{names[option]}"
+    argv = argv + [option, bad] if option != "-o" else ["simulate", str(scen), "-o", bad]
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert err.startswith(f"lfwd: error: {'-o/--output' if option == '-o' else option}: cannot write a file in /proc"), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]

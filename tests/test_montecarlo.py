@@ -553,6 +553,8 @@ def test_resume_after_kill_gives_the_same_table(cli_dir):
 CLI_BAD = {
     "samples_zero": (["--samples", "0"], TOML, "--samples"),
     "samples_beyond_the_draws": (["--samples", str(2**32 + 1)], TOML, "--samples"),
+    "elasticities_beyond_the_samples": (["--samples", "10", "--elasticities", "11"], TOML,
+                                        "--elasticities: must be in [1, 10] (the study's samples), got 11"),
     "seed_beyond_64_bits": (["--seed", str(2**63)], TOML, "--seed"),
     "seed_beyond_64_bits_in_the_file": ([], TOML.replace("seed = 3", f"seed = {2**63}"), "montecarlo.seed"),
     "montecarlo_not_a_table": ([], TOML.split("[montecarlo]")[0].replace("[soil]", "montecarlo = 3\n[soil]"), "montecarlo"),

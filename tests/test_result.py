@@ -25,6 +25,9 @@ def test_plausibility_warnings(results):
     w = results["mpa"].warnings
     assert len(w) == 1 and "outside the range of a load plate test" in w[0]
     assert results["mpa"].evaluation["s_max_mm"][0] > 20  # what the warning is about
+    # the plate sinks through the whole record: the one line says s_max is then the last sample's
+    zp = np.asarray(results["mpa"].series["zp"])[0]
+    assert zp[-1] == zp.max() and "still sinks at the end of the record in drop(s) 1" in w[0], w
     w = results["softer_unloading"].warnings
     assert len(w) == 1 and "E_dyn_u" in w[0]
     assert results["softer_unloading"].evaluation["permanent_set_mm"][0] < 0  # the plate heaves back
