@@ -45,20 +45,21 @@ def _check_output(option: str, path: str | None, suffixes: tuple) -> None:
         raise ParameterError(option, f"must end in {' or '.join(suffixes)}, got {path!r}")
     if p.is_dir():
         raise ParameterError(option, f"is a directory: {path}")
-    from ._io import missing_parents
-
-    missing = missing_parents(p)
-    existing = (missing[0] if missing else p.absolute()).parent
-    if not existing.is_dir():
-        raise ParameterError(option, f"cannot create a file below {existing}: it is not a directory")
-    _check_writable(option, existing)
+    _check_creatable(option, p, "file")
 
 
-def _check_writable(option: str, folder: Path) -> None:
-    """Before anything is computed: can a file be created in ``folder``, the deepest existing folder of an
-    output? (A read-only or special file system failed only after the simulation, naming no option.)"""
+def _check_creatable(option: str, path: Path, what: str) -> None:
+    """Before anything is computed: can ``path`` (a file, or a folder's first file) be created? Its deepest
+    existing parent must be a folder in which a file can be made (a read-only or special file system failed
+    only after the simulation, naming no option); the missing parents are created when the outputs are."""
     import tempfile
 
+    from ._io import missing_parents
+
+    missing = missing_parents(path)
+    folder = (missing[0] if missing else path.absolute()).parent
+    if not folder.is_dir():
+        raise ParameterError(option, f"cannot create a {what} below {folder}: it is not a directory")
     try:
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".lfwd-probe-"):
             pass
@@ -73,14 +74,7 @@ def _check_folder(option: str, path: str | None) -> None:
         return
     if Path(path).exists() and not Path(path).is_dir():
         raise ParameterError(option, f"exists and is not a directory: {path}")
-    from ._io import missing_parents
-
-    p = Path(path).absolute()
-    missing = missing_parents(p / "x")
-    existing = missing[0].parent if missing else p
-    if not existing.is_dir():
-        raise ParameterError(option, f"cannot create a folder below {existing}: it is not a directory")
-    _check_writable(option, existing)
+    _check_creatable(option, Path(path) / "x", "folder")
 
 
 def _report(result, quiet: bool) -> None:
@@ -325,7 +319,7 @@ def _join_processes(args) -> None:
 
 def cmd_montecarlo(args) -> int:
     from . import scenario as sc
-    from .montecarlo import MAX_SAMPLES, MAX_SEED, parts_dir, run_to_files, series_dir_for, study
+    from .montecarlo import MAX_SAMPLES, MAX_SEED, finished_chunks, parts_dir, run_to_files, series_dir_for, study
 
     if args.num_processes is not None:
         args.num_processes = _positive_int("--num-processes")(args.num_processes)
@@ -368,9 +362,9 @@ def cmd_montecarlo(args) -> int:
     if elast > st.samples:
         raise ParameterError("--elasticities", f"must be in [1, {st.samples}] (the study's samples), got {elast}")
     _join_processes(args)
-    parts_folder = parts_dir(args.output)
-    if args.resume and not args.quiet and not (parts_folder.is_dir() and any(parts_folder.glob("chunk_*.npy"))):
-        sys.stderr.write(f"lfwd: note: --resume found no finished chunks in {parts_folder}: starting from the first\n")
+    if args.resume and not args.quiet and not finished_chunks(parts_dir(args.output)):
+        sys.stderr.write(f"lfwd: note: --resume found no finished chunks in {parts_dir(args.output)}: starting from "
+                         "the first\n")
     progress = not args.quiet and sys.stderr.isatty()
     res = run_to_files(st, args.output, json_path=args.json, plot_path=args.plot, resume=args.resume,
                        progress=progress, elasticity_samples=elast, tornado_path=args.tornado,
@@ -484,10 +478,10 @@ def _resume_hint(args) -> str:
     """For an interrupted ``lfwd montecarlo``: where its finished chunks are and how to continue."""
     if getattr(args, "command", None) != "montecarlo":
         return ""
-    from .montecarlo import parts_dir
+    from .montecarlo import finished_chunks, parts_dir
 
     parts = parts_dir(args.output)
-    done = len(list(parts.glob("chunk_*.npy"))) if parts.is_dir() else 0
+    done = len(finished_chunks(parts))
     if not done:
         return ""
     return f"; {done} finished chunk{'s' if done > 1 else ''} kept in {parts}: rerun the same command with --resume"

@@ -67,7 +67,7 @@ from .api import check_inputs
 from .constants import EVD_STRESS
 from .device import Device
 from .errors import ParameterError
-from .sensor import BandLimit
+from .sensor import BandLimit, band_corners
 from .records import CHANNELS, DRIVEN_MIN_RATE_HZ, Record, RecordError, check_rate, detect_drops, read_record
 from .soil import SOIL_MODELS, cone_stiffness
 from .units import split_unit
@@ -1134,14 +1134,7 @@ def _resolve_band(band_limit, record: Record):
         return record.band_limit
     if band_limit is True:
         return record.band_limit or (8.0, 100.0)
-    if isinstance(band_limit, BandLimit):  # its order is taken by prepare (band_order)
-        if band_limit.low_hz is None or band_limit.high_hz is None:
-            raise ParameterError("band_limit", f"a BandLimit of a fit needs both corners, got {band_limit!r}")
-        band_limit = (band_limit.low_hz, band_limit.high_hz)
-    try:
-        lo, hi = (float(b) for b in band_limit)
-    except (TypeError, ValueError):
-        raise ParameterError("band_limit", f"must be 'low,high' in Hz, got {band_limit!r}") from None
+    lo, hi = band_corners(band_limit, "band_limit", "of a fit")  # a BandLimit's order: prepare's band_order
     if not (0 < lo < hi < 0.5 / record.dt):
         raise ParameterError("band_limit", f"must satisfy 0 < low < high < fs/2 = {0.5 / record.dt:g} Hz, got {lo:g}, {hi:g}")
     return (lo, hi)

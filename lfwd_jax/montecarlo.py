@@ -885,6 +885,11 @@ def parts_dir(output) -> Path:
     return p.with_name(p.name + ".parts")
 
 
+def finished_chunks(parts: Path) -> list:
+    """The chunk files of a run's ``parts`` folder (:func:`parts_dir`), in order; none where it is missing."""
+    return sorted(parts.glob("chunk_*.npy")) if parts.is_dir() else []
+
+
 def run_chunks(st: Study, parts: Path | None = None, resume: bool = False, progress: bool = False):
     """Simulate all samples chunk by chunk; returns the (N, d + outputs) table and the sims/s achieved.
 
@@ -957,7 +962,7 @@ def run_chunks(st: Study, parts: Path | None = None, resume: bool = False, progr
             blocks.append(rows)
             bar.update(size)
     except BaseException:
-        if parts is not None and lead and not any(parts.glob("chunk_*.npy")):  # nothing to resume: no trace
+        if parts is not None and lead and not finished_chunks(parts):  # nothing to resume: no trace
             shutil.rmtree(parts, ignore_errors=True)
             for d in reversed(created):
                 try:

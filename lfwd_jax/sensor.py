@@ -83,6 +83,20 @@ class BandLimit:
                 check(name, f, gt=0, lt=fs / 2.0, unit=f"Hz (below the Nyquist frequency fs / 2 of fs = {fs:g} Hz)")
 
 
+def band_corners(band, field: str, where: str) -> tuple:
+    """(low, high) [Hz] of a band given as a :class:`BandLimit` with both corners or as a (low, high) pair of
+    numbers; ParameterError on ``field`` otherwise (``where``: what needs it, e.g. "of a fit")."""
+    if isinstance(band, BandLimit):
+        if band.low_hz is None or band.high_hz is None:
+            raise ParameterError(field, f"a BandLimit {where} needs both corners, got {band!r}")
+        band = (band.low_hz, band.high_hz)
+    try:
+        lo, hi = (float(b) for b in band)
+    except (TypeError, ValueError):
+        raise ParameterError(field, f"must be (low, high) in Hz or a BandLimit, got {band!r}") from None
+    return lo, hi
+
+
 def check_fs(fs) -> float:
     """``fs`` as a float [Hz]; ParameterError unless it is a positive, finite number (a 0-d array counts)."""
     if isinstance(fs, (np.ndarray, jax.Array)) and fs.shape == () and not isinstance(fs, jax.core.Tracer):

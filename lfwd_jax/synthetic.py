@@ -66,17 +66,13 @@ def synthetic_record(soil, device: Device | None = None, *, fs: float = 10_000.0
         prev_stop = stop
     meta = {"source": f"lfwd_jax synthetic record ({soil.name})"}
     if band_limit is not None:
-        from .sensor import BandLimit, band_limit as apply
+        from .sensor import BandLimit, band_corners, band_limit as apply
 
-        if isinstance(band_limit, BandLimit):
-            if band_limit.low_hz is None or band_limit.high_hz is None or band_limit.order != 2:
-                raise ParameterError("band_limit", "a BandLimit here needs both corners and order 2 (what a record's "
-                                     f"band_limit_hz metadata means), got {band_limit!r}")
-            band_limit = (band_limit.low_hz, band_limit.high_hz)
-        try:
-            lo, hi = (float(b) for b in band_limit)
-        except (TypeError, ValueError):
-            raise ParameterError("band_limit", f"must be (low, high) in Hz or a BandLimit, got {band_limit!r}") from None
+        if isinstance(band_limit, BandLimit) and (band_limit.low_hz is None or band_limit.high_hz is None
+                                                  or band_limit.order != 2):
+            raise ParameterError("band_limit", "a BandLimit here needs both corners and order 2 (what a record's "
+                                 f"band_limit_hz metadata means), got {band_limit!r}")
+        lo, hi = band_corners(band_limit, "band_limit", "here")
         for c in channels:
             out[c] = np.asarray(apply(out[c], fs, BandLimit(low_hz=lo, high_hz=hi)))
         meta["band_limit_hz"] = f"{lo:g}, {hi:g}"
