@@ -36,10 +36,14 @@ time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
    sample interval, where the cost is smooth, and the neighbouring interval is tried once
    (:func:`_lm_chain`).
 3. Uncertainty: Gauss-Newton covariance sigma^2 (J^T J)^-1 in u, with sigma^2 = SSR / (n - p) estimated
-   from the residuals; where the residuals are correlated (an autoregressive model of them, order chosen by
-   BIC, :func:`residual_autocorrelation`: noise that went through the band limit, a systematic misfit) the
-   sandwich sigma_c^2 (J^T J)^-1 J^T R J (J^T J)^-1 instead. 95 % intervals are u +- 1.96 sd mapped back (so
-   they stay positive), the correlation matrix is that of u.
+   from the residuals. A band-limited record's noise is modelled as the chain makes it: sensor noise through
+   the filter plus independent noise after it, their variances from moment equations that account for what
+   the fit absorbs (:func:`chain_noise`), and the covariance is the sandwich (J^T J)^-1 (a J^T R_f J + b J^T J)
+   (J^T J)^-1. Otherwise, where the residuals are correlated (an autoregressive model of them, order chosen by
+   BIC, :func:`residual_autocorrelation`: a systematic misfit), the sandwich
+   sigma_c^2 (J^T J)^-1 J^T R J (J^T J)^-1. 95 % intervals are u +- t sd mapped back (so they stay positive),
+   t Student's for the variance estimate's degrees of freedom (:func:`effective_dof`); the correlation matrix
+   is that of u.
 Stopping (MINPACK-like, per chain): relative cost decrease < ``ftol``, largest scaled step < ``xtol``
 (1e-5 in log units for parameters, in samples for impact times), or scaled gradient < ``gtol``: converged;
 ``max_iter`` reached or the damping grew without bound: not converged, reported as a failure.
@@ -67,7 +71,7 @@ from .api import check_inputs
 from .constants import EVD_STRESS
 from .device import Device
 from .errors import ParameterError
-from .sensor import BandLimit, band_corners
+from .sensor import BandLimit, band_corners, noise_autocorrelation
 from .records import CHANNELS, DRIVEN_MIN_RATE_HZ, Record, RecordError, check_rate, detect_drops, read_record
 from .soil import SOIL_MODELS, cone_stiffness
 from .units import split_unit
@@ -1078,8 +1082,12 @@ class FitResult(JsonOutput):
         lines.append(f"  RMS residual {self.rms_residual:.4g} {self.unit}, R^2 = {self.r_squared:.6f}")
         rn = self.residual_noise or {}
         if rn.get("interval_factor", 1.0) > 1.0:
-            lines.append(f"  residuals correlated (AR({rn['ar_order']}), lag-1 autocorrelation {rn['lag1']:+.2f}): "
-                         f"intervals up to {rn['interval_factor']:.2g} x wider than for independent noise")
+            if rn.get("chain_fraction") is not None:
+                what = f"noise through the band limit, {rn['chain_fraction']:.0%} of its variance"
+            else:
+                what = f"residuals correlated, AR({rn['ar_order']}), lag-1 autocorrelation {rn['lag1']:+.2f}"
+            lines.append(f"  {what}: sd up to {rn['interval_factor']:.2g} x that for independent noise, "
+                         f"intervals of Student's t with {rn['dof']:.3g} degrees of freedom")
         names = list(self.parameters)
         if len(names) > 1:
             lines.append("  correlation: " + ", ".join(
@@ -1702,20 +1710,130 @@ def residual_autocorrelation(r, mask, max_order: int = AR_MAX_ORDER):
     return order, rho
 
 
-def correlated_information(J, drops: int, rho):
-    """J^T R J for residuals correlated as rho (:func:`residual_autocorrelation`) within each drop and
-    independent between drops: R is the Toeplitz matrix rho[|i - j|] of a drop's n samples, J is (drops n, p).
-    R J is the convolution of each column with rho over lags -(n - 1) .. n - 1, taken by FFT on a grid of at
-    least 2 n - 1 points (no wrap-around), so no n x n matrix is formed."""
+def _correlate(J, drops: int, rho):
+    """R J, (drops, n, p), for R the Toeplitz matrix rho[|i - j|] of a drop's n samples (independent drops):
+    each column convolved with rho over lags -(n - 1) .. n - 1 by FFT on a grid of at least 2 n - 1 points
+    (no wrap-around), so no n x n matrix is formed."""
     n = len(rho)
     Jd = np.asarray(J, float).reshape(drops, n, -1)
     L = 1 << (2 * n - 1).bit_length()
     kernel = np.zeros(L)
     kernel[:n] = rho
     kernel[L - n + 1:] = rho[:0:-1]  # negative lags
-    RJ = np.fft.irfft(np.fft.rfft(kernel)[None, :, None] * np.fft.rfft(Jd, n=L, axis=1), n=L, axis=1)[:, :n]
-    B = np.einsum("dti,dtj->ij", Jd, RJ)
+    return np.fft.irfft(np.fft.rfft(kernel)[None, :, None] * np.fft.rfft(Jd, n=L, axis=1), n=L, axis=1)[:, :n]
+
+
+def correlated_information(J, drops: int, rho):
+    """J^T R J for residuals correlated as rho (:func:`residual_autocorrelation`) within each drop and
+    independent between drops: R is the Toeplitz matrix rho[|i - j|] of a drop's n samples, J is (drops n, p)
+    (R J by :func:`_correlate`)."""
+    Jd = np.asarray(J, float).reshape(drops, len(rho), -1)
+    B = np.einsum("dti,dtj->ij", Jd, _correlate(J, drops, rho))
     return 0.5 * (B + B.T)
+
+
+def chain_noise(r, J, mask, G, rho_f):
+    """``(a, b)``: the variances of noise that went through the band limit (autocorrelation rho_f,
+    :func:`lfwd_jax.sensor.noise_autocorrelation`) and of independent noise added after it, in the residuals
+    r (drops, n) of a least-squares fit with Jacobian J (drops n, p), G = (J^T J)^-1 and fitted samples mask.
+
+    The fit absorbs part of the noise: to first order the residual is (M - H) e, with H = J G J^T the hat
+    matrix and M the mask, so its autocovariance at lag k summed over the fitted pairs is, for noise of
+    covariance a R_f + b I,  E[c_k] = a alpha_k + b beta_k  with  alpha_k = sum of the k-th diagonal of
+    (M - H) R_f (M - H)  and  beta_k that of (M - H) (M - H), both of J alone (lagged cross products of J and
+    R_f J). a and b >= 0 are the least-squares solution of these moment equations over the lags 0 .. L
+    (L: where rho_f has fallen to 0.5, at least 1). The residuals' own autocorrelation would not do: band-
+    limited noise has few degrees of freedom in a record (its band times the record's length), the fit takes
+    a large share of them (its pulse lies in the same band), and what is left decorrelates faster than the
+    noise did (docs/fit.md, Uncertainty)."""
+    r = np.where(mask, np.asarray(r, float), 0.0)
+    D, n = r.shape
+    Jd = np.asarray(J, float).reshape(D, n, -1)
+    Q = _correlate(J, D, rho_f) * mask[:, :, None]  # M R_f J
+    W_f = G @ np.einsum("dti,dtj->ij", Jd, Q) @ G
+    W_i = G @ np.einsum("dti,dtj->ij", Jd, Jd) @ G
+    L = int(min(max(np.sum(rho_f[1:] >= 0.5), 1), n - 1))
+    m = mask.astype(float)
+    rows, c = [], []
+    for k in range(L + 1):
+        def lag(A, B):  # sum_i A_i^T B_(i+k) over the pairs of each drop, (p, p)
+            return np.einsum("dti,dtj->ij", A[:, : n - k], B[:, k:])
+        JJ = lag(Jd, Jd)
+        pairs = float(np.sum(m[:, : n - k] * m[:, k:]))
+        alpha = pairs * rho_f[k] - np.sum(G * lag(Jd, Q)) - np.sum(G * lag(Q, Jd)) + np.sum(W_f * JJ)
+        beta = (pairs if k == 0 else 0.0) - 2.0 * np.sum(G * JJ) + np.sum(W_i * JJ)
+        rows.append((alpha, beta))
+        c.append(float(np.sum(r[:, : n - k] * r[:, k:])))
+    A, c = np.array(rows), np.array(c)
+    best = (np.inf, 0.0, 0.0)
+    sol = np.linalg.lstsq(A, c, rcond=None)[0]
+    candidates = [tuple(sol)] if np.all(sol >= 0) else []
+    for j in (0, 1):  # the boundaries a = 0 or b = 0
+        col = A[:, j]
+        v = max(float(col @ c) / float(col @ col), 0.0) if col @ col > 0 else 0.0
+        candidates.append((v, 0.0) if j == 0 else (0.0, v))
+    for a, b in candidates:
+        res = float(np.sum((A @ np.array([a, b]) - c) ** 2))
+        if res < best[0]:
+            best = (res, float(a), float(b))
+    return best[1], best[2]
+
+
+def effective_dof(J, mask, G, rho) -> float:
+    """Satterthwaite's degrees of freedom nu = tr(P S)^2 / tr((P S)^2) of the residual sum of squares, for noise
+    correlated as rho (Toeplitz within each drop, independent drops) and P = M - J G J^T the residual maker
+    of the fit (M the mask of fitted samples, G = (J^T J)^-1). The variance estimate then scatters like
+    sigma^2 chi^2_nu / nu, and the intervals use Student's t with nu degrees of freedom. Independent noise
+    gives nu = N - p; band-limited noise far fewer: its band times the record's length, less what the fit
+    takes (about 4-12 for the 8-100 Hz chain and a 70 ms record). All traces are of p x p matrices or sums over
+    lags, with M S J by FFT (:func:`_correlate`):  tr(P S) = sum(M) - tr(G B),  tr((P S)^2) = sum_(ij)
+    m_i m_j rho_(i-j)^2 - 2 tr(G Q^T Q) + tr(G B G B),  with Q = M S J and B = J^T S J."""
+    D, n = mask.shape
+    Jd = np.asarray(J, float).reshape(D, n, -1)
+    Q = _correlate(J, D, rho) * mask[:, :, None]
+    B = np.einsum("dti,dtj->ij", Jd, Q)
+    m = mask.astype(float)
+    L = 1 << (2 * n - 1).bit_length()
+    pairs = np.sum(np.fft.irfft(np.abs(np.fft.rfft(m, n=L, axis=1)) ** 2, n=L, axis=1)[:, :n], axis=0)
+    weights = np.where(np.arange(n) == 0, 1.0, 2.0) * np.maximum(pairs, 0.0)
+    GB = G @ B
+    first = float(np.sum(m)) - float(np.trace(GB))
+    second = float(weights @ rho ** 2) - 2.0 * float(np.sum(G * (np.einsum("dti,dtj->ij", Q, Q)))) + float(np.sum(GB * GB.T))
+    return first * first / second if second > 0 and first > 0 else 1.0
+
+
+def student_t_quantile(prob: float, nu: float) -> float:
+    """The quantile of Student's t distribution with nu > 0 degrees of freedom (nu need not be an integer):
+    Newton's method on its distribution function, the density integrated by Simpson's rule. Above nu = 1e7 the
+    normal quantile."""
+    z = math.sqrt(2.0) * _erfinv(2.0 * prob - 1.0)
+    if nu > 1e7:
+        return z
+    c = math.exp(math.lgamma(0.5 * (nu + 1)) - math.lgamma(0.5 * nu)) / math.sqrt(nu * math.pi)
+
+    def density(x):
+        return c * (1.0 + x * x / nu) ** (-0.5 * (nu + 1))
+
+    t = z
+    for _ in range(60):
+        x = np.linspace(0.0, t, 2001)
+        f = density(x)
+        cdf = 0.5 + (t / 6000.0) * (f[0] + f[-1] + 4 * np.sum(f[1:-1:2]) + 2 * np.sum(f[2:-1:2]))
+        step = (cdf - prob) / float(density(t))
+        t = max(t - step, 0.5 * t)
+        if abs(step) < 1e-12 * t:
+            break
+    return float(t)
+
+
+def _erfinv(y: float) -> float:
+    """The inverse error function, by Newton's method on math.erf from Winitzki's approximation."""
+    a = 0.147
+    ln = math.log(1.0 - y * y)
+    x = math.copysign(math.sqrt(math.sqrt((2 / (math.pi * a) + ln / 2) ** 2 - ln / a) - (2 / (math.pi * a) + ln / 2)), y)
+    for _ in range(5):
+        x -= (math.erf(x) - y) / (2 / math.sqrt(math.pi) * math.exp(-x * x))
+    return x
 
 
 def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band, force=None, load=None) -> FitResult:
@@ -1736,27 +1854,51 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     # correlated residuals (a band-limited record's filtered noise, a systematic misfit): the covariance of the
     # least-squares estimate is the sandwich sigma^2 (J^T J)^-1 J^T R J (J^T J)^-1, R the residuals' correlation
     ar_order, rho = residual_autocorrelation(np.reshape(r, (D, -1)), mask)
+    chain = None
     try:
         cond = float(np.linalg.cond(Hs))
         Hinv = np.linalg.pinv(Hs, rcond=1e-15)
         cov_white = Hinv / np.outer(dscale, dscale) * sigma2
-        if ar_order > 0:
+        if spec.band is not None:
+            # a band-limited record: sensor noise before the chain plus independent noise after it, its two
+            # variances from the residuals' autocovariance corrected for what the fit absorbs (chain_noise)
+            rho_f = noise_autocorrelation(1.0 / spec.T, BandLimit(spec.band[0], spec.band[1], spec.band_order), spec.n)
+            G = Hinv / np.outer(dscale, dscale)
+            a, b = chain_noise(np.reshape(r, (D, -1)), J, mask, G, rho_f)
+            if a > 0:
+                chain = a / (a + b)
+                part_f = a * (Hinv @ (correlated_information(J, D, rho_f) / np.outer(dscale, dscale)) @ Hinv)
+                part_w = b * Hinv
+                cov = (part_f + part_w) / np.outer(dscale, dscale)
+                # each part's variance estimate has its own degrees of freedom: the filtered noise's few, the
+                # independent noise's n - p; a parameter's variance combines them (Welch-Satterthwaite)
+                vf, vw = np.diag(part_f), np.diag(part_w)
+                nu_f = effective_dof(J, mask, G, rho_f)
+                nu = (vf + vw) ** 2 / np.maximum(vf ** 2 / nu_f + vw ** 2 / dof, 1e-300)
+        if chain is not None:
+            pass
+        elif ar_order > 0:
             Bs = correlated_information(J, D, rho) / np.outer(dscale, dscale)
             # E[SSR] = sigma^2 (m - tr(H R)) with H the hat matrix: the fit absorbs more of correlated noise
             dof_c = max(m - float(np.trace(Hinv @ Bs)), 1.0)
             sigma2_c = ssr / dof_c
             cov = Hinv @ Bs @ Hinv / np.outer(dscale, dscale) * sigma2_c
+            nu = np.full(p_all, effective_dof(J, mask, Hinv / np.outer(dscale, dscale), rho))
         else:
             cov = cov_white
+            nu = np.full(p_all, float(dof))
     except np.linalg.LinAlgError:
         cond, cov = float("inf"), np.full((p_all, p_all), np.nan)
-        cov_white = cov
+        cov_white, nu = cov, np.full(p_all, float(dof))
     with np.errstate(invalid="ignore", divide="ignore"):
         widen = np.sqrt(np.diag(cov)[:P] / np.diag(cov_white)[:P])
     if P and not np.any(widen >= 1.0):  # never narrower than for independent noise (spurious negative correlation)
-        cov, widen = cov_white, np.ones(P)
+        cov, widen, nu, chain = cov_white, np.ones(P), np.full(p_all, float(dof)), None
+    nu = np.where(np.isfinite(nu), np.maximum(nu, 1.0), float(dof))
+    q95 = np.array([student_t_quantile(0.975, v) for v in nu])  # per unknown
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    noise = dict(ar_order=int(ar_order), lag1=float(rho[1]) if len(rho) > 1 else 0.0,
+    noise = dict(ar_order=int(ar_order), lag1=float(rho[1]) if len(rho) > 1 else 0.0, chain_fraction=chain,
+                 dof=float(np.min(nu[:P])) if P else float(dof),
                  interval_factor=float(np.nanmax(widen)) if P and np.any(np.isfinite(widen)) else 1.0)
     names = [p.name for p in spec.params]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -1765,13 +1907,13 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     for i, p in enumerate(spec.params):
         val = float(p.decode(u[i]))
         params[p.name] = val
-        ci[p.name] = (float(p.decode(u[i] - Z95 * sd[i])), float(p.decode(u[i] + Z95 * sd[i])))
+        ci[p.name] = (float(p.decode(u[i] - q95[i] * sd[i])), float(p.decode(u[i] + q95[i] * sd[i])))
         deriv = val if p.transform == "log" else val * (1 - val / 0.5)
         std[p.name] = float(abs(deriv) * sd[i])
     corr = {a: {b: float(corr_u[i, j]) for j, b in enumerate(names)} for i, a in enumerate(names)}
     Dt = spec.n_time
     t_imp = [float(t_start[d] + u[P + d]) for d in range(D)]
-    t_ci = [(t_imp[d] - Z95 * sd[P + d], t_imp[d] + Z95 * sd[P + d]) for d in range(D)]
+    t_ci = [(t_imp[d] - q95[P + d] * sd[P + d], t_imp[d] + q95[P + d] * sd[P + d]) for d in range(D)]
     offset = [float(u[P + Dt + d]) for d in range(D)]
     offset_std = [float(sd[P + Dt + d]) for d in range(D)]
     mean = np.sum(data * mask) / m
@@ -1791,7 +1933,7 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
                 warnings.append(f"{names[i]} and {names[j]} are strongly correlated (r = {c:+.3f}): "
                                 "not separately identifiable from this record")
     # 95 % of chi-square(1) as a cost difference, scaled as the parameter's variance for correlated residuals
-    threshold = 0.5 * 3.841 * sigma2 * np.where(np.isfinite(widen), np.maximum(widen, 1.0), 1.0) ** 2
+    threshold = 0.5 * q95[:P] ** 2 * sigma2 * np.where(np.isfinite(widen), np.maximum(widen, 1.0), 1.0) ** 2
     edge = out.get("edge_costs")
     for i, p in enumerate(spec.params):
         if edge is not None and np.isfinite(out["cost"]):

@@ -217,8 +217,10 @@ def test_noise_that_went_through_the_filter_widens_the_intervals_to_its_scatter(
     """Sensor noise before the device's 8-100 Hz chain comes out of it coloured: neighbouring residuals are
     correlated over tens of samples, and the independent-noise covariance made the intervals 4-6 times too
     narrow (the estimates scattered over seeds 4-6 x their reported sd, the 95 % intervals held the truth in
-    about a third of the fits). With the residuals' AR model (inverse.residual_autocorrelation) the sandwich
-    covariance must match the scatter over 16 noise seeds and cover the truth at about the nominal rate."""
+    about a third of the fits). With the chain's noise model (inverse.chain_noise: all of the variance found to
+    be filtered) and Student's t for its few degrees of freedom, the intervals must match the scatter over 16
+    noise seeds and cover the truth at about the nominal rate (scatter 1.03-1.12 x the sd, 15 of 16 covered;
+    with the residuals' AR model, used until 2026-12-24, 1.0-1.34 x and 14 of 16)."""
     truth, fs = SOILS["medium"], 5_000.0
     recs = []
     for seed in range(16):
@@ -227,14 +229,41 @@ def test_noise_that_went_through_the_filter_widens_the_intervals_to_its_scatter(
         recs.append(lf.Record(raw.time, {"plate_acceleration_m_s2": y}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
     fits = lf.fit_many(recs, soil=START, progress=False, chunk=len(recs)).results
     assert all(r is not None and r.converged for r in fits)
-    assert all(r.residual_noise["ar_order"] > 0 and r.residual_noise["interval_factor"] > 2 for r in fits)
-    assert "residuals correlated" in fits[0].summary()
+    noise = [r.residual_noise for r in fits]
+    assert all(x["chain_fraction"] > 0.75 and x["interval_factor"] > 2 and x["dof"] < 20 for x in noise)
+    assert np.median([x["chain_fraction"] for x in noise]) > 0.93  # all of the noise went through the filter
+    assert "noise through the band limit" in fits[0].summary()
     for k in TOL:
         vals = np.array([r.parameters[k] for r in fits])
         sd = np.median([r.std[k] for r in fits])
-        assert 0.6 < np.std(vals) / sd < 1.8, (k, np.std(vals) / sd)
         inside = np.mean([r.ci95[k][0] <= getattr(truth, k) <= r.ci95[k][1] for r in fits])
-        assert inside >= 0.75, (k, inside)  # binomial(16, 0.95): 12 of 16 is 3.7 sd below the mean
+        assert 0.6 < np.std(vals) / sd < 1.6, (k, np.std(vals) / sd)
+        assert inside >= 0.8, (k, inside)  # binomial(16, 0.95): 13 of 16 is 2.6 sd below the mean
+
+
+def test_noise_before_and_after_the_filter_is_told_apart():
+    """Sensor noise before the chain and as much independent noise after it (1 % of the peak each, 5 kHz, 16
+    seeds). The residuals' AR model alone (until 2026-12-24) made these intervals up to 1.9 times too narrow:
+    the estimates scattered 1.33-1.87 times their sd and the intervals held the truth in 10-13 of 16 fits,
+    because the band-limited part, most of which the fit absorbs, hardly shows in the residuals. The chain's
+    noise model (inverse.chain_noise) finds the filtered share of the variance and gives honest intervals."""
+    truth, fs = SOILS["medium"], 5_000.0
+    recs = []
+    for seed in range(16):
+        raw = reference_record(truth, fs=fs, impact_time=_impact(seed), seed=300 + seed, offset=0.0, name=f"mixed{seed}")
+        y = _device_chain(raw.channels["plate_acceleration_m_s2"], fs)
+        y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(seed).standard_normal(len(y))
+        recs.append(lf.Record(raw.time, {"plate_acceleration_m_s2": y}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
+    fits = lf.fit_many(recs, soil=START, progress=False, chunk=len(recs)).results
+    assert all(r is not None and r.converged for r in fits)
+    share = np.median([r.residual_noise["chain_fraction"] or 0.0 for r in fits])
+    assert 0.05 < share < 0.5, share  # of the variance; the filtered noise varies less from sample to sample
+    for k in TOL:
+        vals = np.array([r.parameters[k] for r in fits])
+        sd = np.median([r.std[k] for r in fits])
+        inside = np.mean([r.ci95[k][0] <= getattr(truth, k) <= r.ci95[k][1] for r in fits])
+        assert 0.6 < np.std(vals) / sd < 1.5, (k, np.std(vals) / sd)
+        assert inside >= 0.8, (k, inside)
 
 
 def test_residual_noise_model_against_known_processes():
@@ -264,6 +293,60 @@ def test_residual_noise_model_against_known_processes():
     R = rho[np.abs(np.subtract.outer(np.arange(n), np.arange(n)))]
     dense = sum(J[d * n:(d + 1) * n].T @ R @ J[d * n:(d + 1) * n] for d in range(drops))
     assert np.allclose(inverse.correlated_information(J, drops, rho), dense, rtol=1e-12, atol=1e-9)
+
+
+def _linear_fit_setup(n=400, drops=2, fs=5_000.0):
+    """A linear least-squares problem shaped like a fit's: a pulse and a 30 Hz wave shared by the drops, an
+    offset and a slope per drop, the first 30 samples of each drop not fitted."""
+    t = np.arange(n) / fs
+    mask = np.ones((drops, n), bool)
+    mask[:, :30] = False
+    J = np.zeros((drops, n, 2 + 2 * drops))
+    for d in range(drops):
+        J[d, :, 0] = np.exp(-((t - 0.02) / 0.006) ** 2) * (1 + d)
+        J[d, :, 1] = np.sin(2 * np.pi * 30 * t) * (t > 0.01)
+        J[d, :, 2 + 2 * d], J[d, :, 3 + 2 * d] = 1.0, t
+    J = (J * mask[:, :, None]).reshape(drops * n, -1)
+    G = np.linalg.inv(J.T @ J)
+    P = np.diag(mask.ravel().astype(float)) - J @ G @ J.T  # the residual maker
+    return J, G, P, mask
+
+
+@pytest.mark.parametrize("a, b", [(1.0, 0.2), (0.0, 1.0)])
+def test_chain_noise_moments_and_degrees_of_freedom_against_monte_carlo(a, b):
+    """Noise of covariance a R_f + b I (R_f: white noise through the 8-100 Hz chain at 5 kHz) in a linear fit:
+    the moment estimate of (a, b) from the residuals (inverse.chain_noise) is unbiased over 600 draws, although
+    the residuals' own variance is smaller than a + b (the fit absorbs a share of the band-limited noise),
+    and Satterthwaite's degrees of freedom (inverse.effective_dof) give the scatter of the residuals' sum of
+    squares, var(SSR) = 2 E[SSR]^2 / nu. Independent noise gives nu = N - p exactly."""
+    rng = np.random.default_rng(5)
+    n, drops = 400, 2
+    J, G, P, mask = _linear_fit_setup(n, drops)
+    rho_f = lf.sensor.noise_autocorrelation(5_000.0, lf.BandLimit(8.0, 100.0), n)
+    chol = np.linalg.cholesky(rho_f[np.abs(np.subtract.outer(np.arange(n), np.arange(n)))] + 1e-12 * np.eye(n))
+    est, ssr = [], []
+    for _ in range(600):
+        e = math.sqrt(a) * (chol @ rng.standard_normal((n, drops))).T.ravel() + math.sqrt(b) * rng.standard_normal(drops * n)
+        r = P @ e
+        est.append(inverse.chain_noise(r.reshape(drops, n), J, mask, G, rho_f))
+        ssr.append(r @ r)
+    est, ssr = np.array(est), np.array(ssr)
+    assert abs(est[:, 0].mean() - a) < 0.05 * (a + b) and abs(est[:, 1].mean() - b) < 0.02 * (a + b), est.mean(axis=0)
+    if a > 0:
+        assert ssr.mean() < 0.95 * (a + b) * mask.sum()  # the fit absorbed a share of the noise
+    rho = (a * rho_f + b * (np.arange(n) == 0)) / (a + b)
+    nu = inverse.effective_dof(J, mask, G, rho)
+    assert abs(nu / (2 * ssr.mean() ** 2 / ssr.var()) - 1) < 0.2, (nu, 2 * ssr.mean() ** 2 / ssr.var())
+    white = inverse.effective_dof(J, mask, G, (np.arange(n) == 0).astype(float))
+    assert white == pytest.approx(mask.sum() - J.shape[1], rel=1e-12)
+
+
+def test_student_t_quantile_against_scipy():
+    from scipy.stats import t
+
+    for nu in (1.0, 1.7, 3.0, 8.3, 40.0, 1e4):
+        assert inverse.student_t_quantile(0.975, nu) == pytest.approx(t.ppf(0.975, nu), rel=1e-9)
+    assert inverse.student_t_quantile(0.975, 1e9) == pytest.approx(inverse.Z95, rel=1e-12)
 
 
 @pytest.mark.parametrize("fs", [2_000.0, 5_000.0])

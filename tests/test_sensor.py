@@ -219,3 +219,21 @@ def test_the_filters_check_the_rate_and_the_band():
             fn(acc, 5000.0, (8.0, 100.0))
     a = np.asarray(lf.displayed_settlement(acc, np.array(5000.0)))  # a 0-d array is a number
     np.testing.assert_array_equal(a, np.asarray(lf.displayed_settlement(acc, 5000.0)))
+
+
+@pytest.mark.parametrize("fs, band", [(10_000.0, lf.BandLimit(8.0, 100.0)), (2_000.0, lf.BandLimit(None, 100.0, order=3)),
+                                      (20_000.0, lf.BandLimit(8.0, None, order=1)), (1_000.0, lf.BandLimit(8.0, 100.0, order=4))])
+def test_noise_autocorrelation_is_that_of_white_noise_through_scipys_filter(fs, band):
+    """The chain's noise autocorrelation (from |H|^2) against the autocorrelation of the impulse response of
+    scipy's Butterworth sections, summed over 40 s; without a band it is that of independent noise."""
+    n = 500
+    parts = ([ss.butter(band.order, band.low_hz, "highpass", fs=fs, output="sos")] if band.low_hz else []) \
+        + ([ss.butter(band.order, band.high_hz, "lowpass", fs=fs, output="sos")] if band.high_hz else [])
+    impulse = np.zeros(int(40 * fs))
+    impulse[0] = 1.0
+    h = ss.sosfilt(np.vstack(parts), impulse)
+    ac = np.array([h[: len(h) - k] @ h[k:] for k in range(n)])
+    rho = sensor.noise_autocorrelation(fs, band, n)
+    assert rho[0] == 1.0 and np.max(np.abs(rho - ac / ac[0])) < 1e-11
+    white = sensor.noise_autocorrelation(fs, lf.BandLimit(None, None), 4)
+    assert list(white) == [1.0, 0.0, 0.0, 0.0]
