@@ -21,21 +21,20 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import butter, sosfilt
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import lfwd_jax as lf  # noqa: E402
 from records_ref import reference_record  # noqa: E402
 from test_fit import SOILS, START, _impact  # noqa: E402
+from test_fit_modes import _device_chain  # noqa: E402 (scipy's 8-100 Hz sections)
 
 
 def records(soil, fs: float, seeds: int, noise: str) -> list:
-    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
     out = []
     for seed in range(seeds):
         raw = reference_record(soil, fs=fs, impact_time=_impact(seed), seed=300 + seed, offset=0.0,
                                noise=0.0 if noise == "after" else 0.01, name=f"{noise}{seed}")
-        y = sosfilt(sos, raw.channels["plate_acceleration_m_s2"])
+        y = _device_chain(raw.channels["plate_acceleration_m_s2"], fs)
         if noise in ("after", "mix"):
             y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(seed).standard_normal(len(y))
         out.append(lf.Record(raw.time, {"plate_acceleration_m_s2": y}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))

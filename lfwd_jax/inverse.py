@@ -58,6 +58,7 @@ import contextvars
 import dataclasses
 import inspect
 import math
+import statistics
 import warnings
 from functools import lru_cache, partial
 
@@ -1806,7 +1807,7 @@ def student_t_quantile(prob: float, nu: float) -> float:
     """The quantile of Student's t distribution with nu > 0 degrees of freedom (nu need not be an integer):
     Newton's method on its distribution function, the density integrated by Simpson's rule. Above nu = 1e7 the
     normal quantile."""
-    z = math.sqrt(2.0) * _erfinv(2.0 * prob - 1.0)
+    z = statistics.NormalDist().inv_cdf(prob)
     if nu > 1e7:
         return z
     c = math.exp(math.lgamma(0.5 * (nu + 1)) - math.lgamma(0.5 * nu)) / math.sqrt(nu * math.pi)
@@ -1824,16 +1825,6 @@ def student_t_quantile(prob: float, nu: float) -> float:
         if abs(step) < 1e-12 * t:
             break
     return float(t)
-
-
-def _erfinv(y: float) -> float:
-    """The inverse error function, by Newton's method on math.erf from Winitzki's approximation."""
-    a = 0.147
-    ln = math.log(1.0 - y * y)
-    x = math.copysign(math.sqrt(math.sqrt((2 / (math.pi * a) + ln / 2) ** 2 - ln / a) - (2 / (math.pi * a) + ln / 2)), y)
-    for _ in range(5):
-        x -= (math.erf(x) - y) / (2 / math.sqrt(math.pi) * math.exp(-x * x))
-    return x
 
 
 def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band, force=None, load=None) -> FitResult:
@@ -1858,12 +1849,12 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     try:
         cond = float(np.linalg.cond(Hs))
         Hinv = np.linalg.pinv(Hs, rcond=1e-15)
-        cov_white = Hinv / np.outer(dscale, dscale) * sigma2
+        G = Hinv / np.outer(dscale, dscale)  # (J^T J)^-1
+        cov_white = G * sigma2
         if spec.band is not None:
             # a band-limited record: sensor noise before the chain plus independent noise after it, its two
             # variances from the residuals' autocovariance corrected for what the fit absorbs (chain_noise)
             rho_f = noise_autocorrelation(1.0 / spec.T, BandLimit(spec.band[0], spec.band[1], spec.band_order), spec.n)
-            G = Hinv / np.outer(dscale, dscale)
             a, b = chain_noise(np.reshape(r, (D, -1)), J, mask, G, rho_f)
             if a > 0:
                 chain = a / (a + b)
@@ -1875,16 +1866,14 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
                 vf, vw = np.diag(part_f), np.diag(part_w)
                 nu_f = effective_dof(J, mask, G, rho_f)
                 nu = (vf + vw) ** 2 / np.maximum(vf ** 2 / nu_f + vw ** 2 / dof, 1e-300)
-        if chain is not None:
-            pass
-        elif ar_order > 0:
+        if chain is None and ar_order > 0:
             Bs = correlated_information(J, D, rho) / np.outer(dscale, dscale)
             # E[SSR] = sigma^2 (m - tr(H R)) with H the hat matrix: the fit absorbs more of correlated noise
             dof_c = max(m - float(np.trace(Hinv @ Bs)), 1.0)
             sigma2_c = ssr / dof_c
             cov = Hinv @ Bs @ Hinv / np.outer(dscale, dscale) * sigma2_c
-            nu = np.full(p_all, effective_dof(J, mask, Hinv / np.outer(dscale, dscale), rho))
-        else:
+            nu = np.full(p_all, effective_dof(J, mask, G, rho))
+        elif chain is None:
             cov = cov_white
             nu = np.full(p_all, float(dof))
     except np.linalg.LinAlgError:
@@ -1895,7 +1884,8 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     if P and not np.any(widen >= 1.0):  # never narrower than for independent noise (spurious negative correlation)
         cov, widen, nu, chain = cov_white, np.ones(P), np.full(p_all, float(dof)), None
     nu = np.where(np.isfinite(nu), np.maximum(nu, 1.0), float(dof))
-    q95 = np.array([student_t_quantile(0.975, v) for v in nu])  # per unknown
+    quantiles = {v: student_t_quantile(0.975, v) for v in set(nu.tolist())}  # often one nu for all
+    q95 = np.array([quantiles[v] for v in nu.tolist()])  # per unknown
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     noise = dict(ar_order=int(ar_order), lag1=float(rho[1]) if len(rho) > 1 else 0.0, chain_fraction=chain,
                  dof=float(np.min(nu[:P])) if P else float(dof),

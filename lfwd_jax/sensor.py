@@ -204,28 +204,22 @@ def noise_autocorrelation(fs: float, band: BandLimit, n: int) -> np.ndarray:
     enough that the filter's memory does not wrap around (the slowest pole pair decays as exp(-zeta 2 pi f t)).
     This is how sensor noise that entered before the chain looks in a record. ``fs`` and the corners must
     be concrete; numpy float64."""
-    corners = [float(c) for c in (band.low_hz, band.high_hz) if c is not None]
-    if not corners:
+    if band.low_hz is None and band.high_hz is None:
         out = np.zeros(n)
         out[0] = 1.0
         return out
-    return _noise_autocorrelation(float(fs), corners[0] if band.low_hz is not None else None,
-                                  corners[-1] if band.high_hz is not None else None, band.order, int(n)).copy()
+    corner = lambda c: None if c is None else float(c)  # noqa: E731 (hashable, for the cache)
+    return _noise_autocorrelation(float(fs), corner(band.low_hz), corner(band.high_hz), band.order, int(n)).copy()
 
 
 @lru_cache(maxsize=64)
 def _noise_autocorrelation(fs, low_hz, high_hz, order, n):
-    band = BandLimit(low_hz, high_hz, order)
     zeta = min(_damping_ratios(order)[0] or [1.0])
     memory = 40.0 * fs / (2.0 * math.pi * zeta * min(c for c in (low_hz, high_hz) if c is not None))  # exp(-40)
     M = 1 << int(max(4 * n, memory, 64)).bit_length()
     with jax.ensure_compile_time_eval():
-        sections = [tuple(float(c) for c in sec) for sec in band_sections(fs, band)]
-    zi = np.exp(-2j * np.pi * np.arange(M // 2 + 1) / M)  # 1/z on the grid, as in frequency_response
-    H2 = np.ones(M // 2 + 1)
-    for b0, b1, b2, a1, a2 in sections:
-        H2 *= np.abs((b0 + b1 * zi + b2 * zi * zi) / (1.0 + a1 * zi + a2 * zi * zi)) ** 2
-    ac = np.fft.irfft(H2, n=M)[:n]
+        H = np.asarray(frequency_response(np.arange(M // 2 + 1) * (fs / M), fs, BandLimit(low_hz, high_hz, order)))
+    ac = np.fft.irfft(np.abs(H) ** 2, n=M)[:n]
     return ac / ac[0]
 
 

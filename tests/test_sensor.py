@@ -227,11 +227,9 @@ def test_noise_autocorrelation_is_that_of_white_noise_through_scipys_filter(fs, 
     """The chain's noise autocorrelation (from |H|^2) against the autocorrelation of the impulse response of
     scipy's Butterworth sections, summed over 40 s; without a band it is that of independent noise."""
     n = 500
-    parts = ([ss.butter(band.order, band.low_hz, "highpass", fs=fs, output="sos")] if band.low_hz else []) \
-        + ([ss.butter(band.order, band.high_hz, "lowpass", fs=fs, output="sos")] if band.high_hz else [])
     impulse = np.zeros(int(40 * fs))
     impulse[0] = 1.0
-    h = ss.sosfilt(np.vstack(parts), impulse)
+    h = ss.sosfilt(scipy_sos(fs, band), impulse)
     ac = np.array([h[: len(h) - k] @ h[k:] for k in range(n)])
     rho = sensor.noise_autocorrelation(fs, band, n)
     assert rho[0] == 1.0 and np.max(np.abs(rho - ac / ac[0])) < 1e-11
