@@ -1026,8 +1026,11 @@ class FitResult(JsonOutput):
     band: tuple | None = None
     force: np.ndarray = None  # the driving force (drops, n) of a load-driven fit (from rest), else None
     load_threshold: np.ndarray = None  # (drops,) [N]: above it that force counts as loaded (driven.cubic_nodes)
-    #: the residuals' noise model behind the intervals: AR order (0: independent), lag-1 autocorrelation, and
-    #: the largest factor by which it widened a parameter's interval over the independent-noise one
+    #: the residuals' noise model behind the intervals: ar_order (0: independent) and lag1 autocorrelation of
+    #: the residuals, chain_fraction (the band-limited share of the variance, None where the chain's model is
+    #: not used) and chain_integrated (that noise integrated after the filter: a device's velocity), dof (of
+    #: the t intervals) and interval_factor, the largest factor by which it widened a parameter's interval over
+    #: the independent-noise one (docs/fit.md, Uncertainty)
     residual_noise: dict = None
 
     @property
@@ -1084,7 +1087,8 @@ class FitResult(JsonOutput):
         rn = self.residual_noise or {}
         if rn.get("interval_factor", 1.0) > 1.0:
             if rn.get("chain_fraction") is not None:
-                what = f"noise through the band limit, {rn['chain_fraction']:.0%} of its variance"
+                path = "the band limit and the device's integration" if rn.get("chain_integrated") else "the band limit"
+                what = f"noise through {path}, {rn['chain_fraction']:.0%} of its variance"
             else:
                 what = f"residuals correlated, AR({rn['ar_order']}), lag-1 autocorrelation {rn['lag1']:+.2f}"
             lines.append(f"  {what}: sd up to {rn['interval_factor']:.2g} x that for independent noise, "
@@ -1747,13 +1751,90 @@ def chain_noise(r, J, mask, G, rho_f):
     limited noise has few degrees of freedom in a record (its band times the record's length), the fit takes
     a large share of them (its pulse lies in the same band), and what is left decorrelates faster than the
     noise did (docs/fit.md, Uncertainty)."""
+    a, b, _ = _chain_moments(r, J, mask, G, rho_f, _half_lag(rho_f, np.shape(r)[1]))
+    return a, b
+
+
+def chain_noise_shape(r, J, mask, G, shapes):
+    """``(i, a, b)``: which of the candidate autocorrelations ``shapes`` of the filtered noise (a list of
+    rho_f, e.g. the band limit's and the band limit's followed by the device's integration,
+    :func:`lfwd_jax.sensor.noise_autocorrelation`) describes the residuals r best, and that shape's (a, b) of
+    :func:`chain_noise`.
+
+    The shapes are compared by their restricted (REML) likelihood, :func:`noise_shape_likelihood`, each at
+    its best mix of filtered and independent noise. The moment equations of :func:`chain_noise` cannot tell
+    the shapes apart: they use the residuals' autocovariance at a few lags, which a record holds with a
+    handful of degrees of freedom (16 device-integrated velocity records of the medium soil at 5 kHz: 8 chose
+    the right shape by the moment equations' misfit, 16 by the likelihood, by 100-280 in log-likelihood).
+    One shape: no comparison."""
+    i = 0
+    if len(shapes) > 1:
+        i = int(np.argmax([noise_shape_likelihood(r, J, mask, rho) for rho in shapes]))
+    a, b = chain_noise(r, J, mask, G, shapes[i])
+    return i, a, b
+
+
+REML_MAX_SAMPLES = 2048  # noise_shape_likelihood decomposes a drop's n x n correlation: ~1 s at 2048, 7 s at 4096 here
+
+
+def noise_shape_likelihood(r, J, mask, rho) -> float:
+    """The largest restricted (REML) log-likelihood of the residuals r (drops, n) of a least-squares fit with
+    Jacobian J (drops n, p) over noise of covariance s ((1 - f) R + f I), R the Toeplitz matrix rho[|i - j|]
+    of a drop's fitted samples (independent drops), s > 0 and the independent share f in [1e-12, 1 - 1e-12]
+    (a grid in logit f; s in closed form). REML counts the residuals' p fewer degrees of freedom, so that the
+    likelihood is that of the residuals themselves, not of the noise before the fit:
+    -2 ln L = (N - p) ln(q / (N - p)) + ln det((1 - f) R + f I) + ln det(A) + N - p + const, with A = J^T
+    Sigma^-1 J and q = r^T Sigma^-1 r - (J^T Sigma^-1 r)^T A^-1 J^T Sigma^-1 r for s = 1. Each drop's R is
+    decomposed once (numpy's eigh), after which a point of the grid costs O(n p^2). A drop of more than
+    ``REML_MAX_SAMPLES`` fitted samples uses its first that many (the likelihood then compares the shapes on
+    that stretch). Only differences between shapes matter."""
+    r = np.asarray(r, float)
+    D, n = r.shape
+    Jd = np.asarray(J, float).reshape(D, n, -1)
+    used = np.any(Jd * np.asarray(mask)[:, :, None] != 0, axis=(0, 1))  # columns of this fit's unknowns
+    parts = []
+    for d in range(D):
+        idx = np.flatnonzero(mask[d])[:REML_MAX_SAMPLES]
+        if not len(idx):
+            continue
+        mu, U = np.linalg.eigh(rho[np.abs(np.subtract.outer(idx, idx))])
+        parts.append((np.maximum(mu, 0.0), U.T @ Jd[d, idx][:, used], U.T @ r[d, idx]))
+    N = sum(len(mu) for mu, _, _ in parts)
+    p = int(np.sum(used))
+    if N <= p:
+        return 0.0
+    best = -np.inf
+    for f in 1.0 / (1.0 + np.exp(-np.linspace(-27.6, 27.6, 97))):  # f in 1e-12 .. 1 - 1e-12
+        logdet, A, g, c = 0.0, np.zeros((p, p)), np.zeros(p), 0.0
+        for mu, X, y in parts:
+            lam = (1.0 - f) * mu + f
+            w = 1.0 / lam
+            logdet += float(np.sum(np.log(lam)))
+            A += X.T @ (X * w[:, None])
+            g += X.T @ (w * y)
+            c += float(y @ (w * y))
+        sign, logdet_A = np.linalg.slogdet(A)
+        q = c - float(g @ np.linalg.lstsq(A, g, rcond=None)[0])
+        if sign <= 0 or not q > 0:
+            continue
+        best = max(best, -0.5 * ((N - p) * math.log(q / (N - p)) + logdet + logdet_A + (N - p)))
+    return float(best)
+
+
+def _half_lag(rho_f, n: int) -> int:
+    """The lags of the moment equations: up to where rho_f has fallen to 0.5 (at least 1, at most n - 1)."""
+    return int(min(max(np.sum(rho_f[1:] >= 0.5), 1), n - 1))
+
+
+def _chain_moments(r, J, mask, G, rho_f, L: int):
+    """(a, b, misfit) of :func:`chain_noise`'s moment equations over the lags 0 .. L; the misfit is their
+    residual sum of squares at the solution (a, b >= 0: the unconstrained one, or the better boundary)."""
     r = np.where(mask, np.asarray(r, float), 0.0)
     D, n = r.shape
     Jd = np.asarray(J, float).reshape(D, n, -1)
     Q = _correlate(J, D, rho_f) * mask[:, :, None]  # M R_f J
     W_f = G @ np.einsum("dti,dtj->ij", Jd, Q) @ G
     W_i = G @ np.einsum("dti,dtj->ij", Jd, Jd) @ G
-    L = int(min(max(np.sum(rho_f[1:] >= 0.5), 1), n - 1))
     m = mask.astype(float)
     rows, c = [], []
     for k in range(L + 1):
@@ -1777,7 +1858,7 @@ def chain_noise(r, J, mask, G, rho_f):
         res = float(np.sum((A @ np.array([a, b]) - c) ** 2))
         if res < best[0]:
             best = (res, float(a), float(b))
-    return best[1], best[2]
+    return best[1], best[2], best[0]
 
 
 def effective_dof(J, mask, G, rho) -> float:
@@ -1845,7 +1926,7 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     # correlated residuals (a band-limited record's filtered noise, a systematic misfit): the covariance of the
     # least-squares estimate is the sandwich sigma^2 (J^T J)^-1 J^T R J (J^T J)^-1, R the residuals' correlation
     ar_order, rho = residual_autocorrelation(np.reshape(r, (D, -1)), mask)
-    chain = None
+    chain, integrated = None, None
     try:
         cond = float(np.linalg.cond(Hs))
         Hinv = np.linalg.pinv(Hs, rcond=1e-15)
@@ -1853,11 +1934,18 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         cov_white = G * sigma2
         if spec.band is not None:
             # a band-limited record: sensor noise before the chain plus independent noise after it, its two
-            # variances from the residuals' autocovariance corrected for what the fit absorbs (chain_noise)
-            rho_f = noise_autocorrelation(1.0 / spec.T, BandLimit(spec.band[0], spec.band[1], spec.band_order), spec.n)
-            a, b = chain_noise(np.reshape(r, (D, -1)), J, mask, G, rho_f)
+            # variances from the residuals' autocovariance corrected for what the fit absorbs (chain_noise). A
+            # velocity may be the device's integral of its band-limited acceleration (sensor.displayed_velocity),
+            # whose noise is the filtered noise integrated: both shapes are offered, the residuals choose
+            chain_band = BandLimit(spec.band[0], spec.band[1], spec.band_order)
+            shapes = [noise_autocorrelation(1.0 / spec.T, chain_band, spec.n)]
+            if channel == "plate_velocity_m_s" and chain_band.low_hz is not None:
+                shapes.append(noise_autocorrelation(1.0 / spec.T, chain_band, spec.n, integrated=True))
+            shape, a, b = chain_noise_shape(np.reshape(r, (D, -1)), J, mask, G, shapes)
+            rho_f = shapes[shape]
             if a > 0:
                 chain = a / (a + b)
+                integrated = shape == 1
                 part_f = a * (Hinv @ (correlated_information(J, D, rho_f) / np.outer(dscale, dscale)) @ Hinv)
                 part_w = b * Hinv
                 cov = (part_f + part_w) / np.outer(dscale, dscale)
@@ -1882,12 +1970,13 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     with np.errstate(invalid="ignore", divide="ignore"):
         widen = np.sqrt(np.diag(cov)[:P] / np.diag(cov_white)[:P])
     if P and not np.any(widen >= 1.0):  # never narrower than for independent noise (spurious negative correlation)
-        cov, widen, nu, chain = cov_white, np.ones(P), np.full(p_all, float(dof)), None
+        cov, widen, nu, chain, integrated = cov_white, np.ones(P), np.full(p_all, float(dof)), None, None
     nu = np.where(np.isfinite(nu), np.maximum(nu, 1.0), float(dof))
     quantiles = {v: student_t_quantile(0.975, v) for v in set(nu.tolist())}  # often one nu for all
     q95 = np.array([quantiles[v] for v in nu.tolist()])  # per unknown
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     noise = dict(ar_order=int(ar_order), lag1=float(rho[1]) if len(rho) > 1 else 0.0, chain_fraction=chain,
+                 chain_integrated=integrated,
                  dof=float(np.min(nu[:P])) if P else float(dof),
                  interval_factor=float(np.nanmax(widen)) if P and np.any(np.isfinite(widen)) else 1.0)
     names = [p.name for p in spec.params]

@@ -198,28 +198,47 @@ def frequency_response(f_hz, fs: float, band: BandLimit = BandLimit()):
     return h
 
 
-def noise_autocorrelation(fs: float, band: BandLimit, n: int) -> np.ndarray:
+def noise_autocorrelation(fs: float, band: BandLimit, n: int, integrated: bool = False) -> np.ndarray:
     """rho[k], k = 0 .. n - 1: the autocorrelation (rho[0] = 1) of independent noise after the band limit, at
     lags of k samples of rate fs [Hz]: the inverse DFT of |H|^2 (:func:`frequency_response`) on a grid long
     enough that the filter's memory does not wrap around (the slowest pole pair decays as exp(-zeta 2 pi f t)).
-    This is how sensor noise that entered before the chain looks in a record. ``fs`` and the corners must
-    be concrete; numpy float64."""
+    This is how sensor noise that entered before the chain looks in a record.
+
+    ``integrated=True``: the same noise integrated once after the band limit by the trapezoid rule
+    (:func:`integrate`), as in a velocity the device integrated from its accelerometer
+    (:func:`displayed_velocity`): the inverse DFT of |H|^2 |I|^2, with the trapezoid's response
+    |I| = (1 / (2 fs)) |cot(pi f / fs)|. The high-pass's zero at f = 0 (of order N) cancels the integrator's
+    pole, so the spectrum is finite there (0 for N >= 2); without a high-pass corner the integral of noise
+    is not stationary and this is a ``ParameterError``. ``fs`` and the corners must be concrete; numpy
+    float64."""
+    if integrated and band.low_hz is None:
+        raise ParameterError("sensor.low_hz", "must be given (a high-pass) for the autocorrelation of integrated "
+                                              "noise: without one the integral of noise is not stationary")
     if band.low_hz is None and band.high_hz is None:
         out = np.zeros(n)
         out[0] = 1.0
         return out
     corner = lambda c: None if c is None else float(c)  # noqa: E731 (hashable, for the cache)
-    return _noise_autocorrelation(float(fs), corner(band.low_hz), corner(band.high_hz), band.order, int(n)).copy()
+    return _noise_autocorrelation(float(fs), corner(band.low_hz), corner(band.high_hz), band.order, int(n),
+                                  bool(integrated)).copy()
 
 
 @lru_cache(maxsize=64)
-def _noise_autocorrelation(fs, low_hz, high_hz, order, n):
+def _noise_autocorrelation(fs, low_hz, high_hz, order, n, integrated):
     zeta = min(_damping_ratios(order)[0] or [1.0])
     memory = 40.0 * fs / (2.0 * math.pi * zeta * min(c for c in (low_hz, high_hz) if c is not None))  # exp(-40)
     M = 1 << int(max(4 * n, memory, 64)).bit_length()
+    f = np.arange(M // 2 + 1) * (fs / M)
     with jax.ensure_compile_time_eval():
-        H = np.asarray(frequency_response(np.arange(M // 2 + 1) * (fs / M), fs, BandLimit(low_hz, high_hz, order)))
-    ac = np.fft.irfft(np.abs(H) ** 2, n=M)[:n]
+        S = np.abs(np.asarray(frequency_response(f, fs, BandLimit(low_hz, high_hz, order)))) ** 2
+    if integrated:
+        with np.errstate(divide="ignore"):
+            S[1:] *= (0.5 / fs / np.tan(np.pi * f[1:] / fs)) ** 2  # |I|^2, 0 at Nyquist
+        # f = 0: |H|^2 ~ f^(2N), |I|^2 ~ f^-2, so 0 for N >= 2. For N = 1: the trapezoid is the bilinear
+        # image of 1/s, so H I is that of the analog s / (s + W) / s = 1 / (s + W), W = 2 fs tan(pi f_low / fs)
+        # the pre-warped corner, times the low-pass's unit gain at DC
+        S[0] = (2.0 * fs * math.tan(math.pi * low_hz / fs)) ** -2 if order == 1 else 0.0
+    ac = np.fft.irfft(S, n=M)[:n]
     return ac / ac[0]
 
 

@@ -341,6 +341,57 @@ def test_chain_noise_moments_and_degrees_of_freedom_against_monte_carlo(a, b):
     assert white == pytest.approx(mask.sum() - J.shape[1], rel=1e-12)
 
 
+def test_noise_shape_is_told_apart_by_the_restricted_likelihood():
+    """In the linear fit above, noise that went through the 8-100 Hz chain and noise that was integrated after it
+    (a device's velocity from its accelerometer), each with independent noise added (10 % of its variance):
+    inverse.noise_shape_likelihood prefers the shape that made the noise in every one of 20 draws, and
+    chain_noise_shape returns it with its (a, b). (The moment equations' misfit, tried first, chose the right
+    shape for 8 of 16 device-integrated and 13 of 16 geophone records like those of the next test.)"""
+    rng = np.random.default_rng(8)
+    n, drops, fs = 400, 2, 5_000.0
+    J, G, P, mask = _linear_fit_setup(n, drops, fs)
+    band = lf.BandLimit(8.0, 100.0)
+    shapes = [lf.sensor.noise_autocorrelation(fs, band, n), lf.sensor.noise_autocorrelation(fs, band, n, integrated=True)]
+    lags = np.abs(np.subtract.outer(np.arange(n), np.arange(n)))
+    chols = [np.linalg.cholesky(rho[lags] + 1e-12 * np.eye(n)) for rho in shapes]
+    for draw in range(20):
+        truth = draw % 2
+        e = (chols[truth] @ rng.standard_normal((n, drops))).T.ravel() + math.sqrt(0.1) * rng.standard_normal(drops * n)
+        r = (P @ e).reshape(drops, n)
+        ll = [inverse.noise_shape_likelihood(r, J, mask, rho) for rho in shapes]
+        assert np.argmax(ll) == truth and abs(ll[1] - ll[0]) > 5, (draw, ll)
+        i, a, b = inverse.chain_noise_shape(r, J, mask, G, shapes)
+        assert i == truth and (a, b) == inverse.chain_noise(r, J, mask, G, shapes[truth])
+    assert inverse.chain_noise_shape(r, J, mask, G, shapes[:1])[0] == 0  # one shape: nothing to compare
+
+
+def test_device_integrated_velocity_is_told_from_a_geophones():
+    """Velocity records, 8-100 Hz, medium soil at 5 kHz, 1 % noise (6 seeds each): from a geophone (the noise
+    enters with the velocity, before the filter) and integrated by the device from its band-limited
+    accelerometer (the noise enters with the acceleration and is integrated after the filter, as
+    sensor.displayed_velocity). The fit's noise model finds which (residual_noise["chain_integrated"]) in
+    every record, and the intervals hold the truth. With the geophone's shape for both (until 2026-12-24) the
+    integrated records' estimates scattered 1.7-2.3 times their sd and 10-14 of 16 intervals held the truth."""
+    truth, fs = SOILS["medium"], 5_000.0
+    recs = []
+    for seed in range(12):
+        integrated = seed % 2 == 1
+        column = "plate_acceleration_m_s2" if integrated else "plate_velocity_m_s"
+        raw = reference_record(truth, fs=fs, impact_time=_impact(seed), seed=400 + seed, offset=0.0,
+                               channels=(column,), name=f"velocity{seed}")
+        v = _device_chain(raw.channels[column], fs)
+        if integrated:
+            v = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) / fs)])
+        recs.append(lf.Record(raw.time, {"plate_velocity_m_s": v}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
+    fits = lf.fit_many(recs, soil=START, channel="plate_velocity_m_s", progress=False, chunk=len(recs)).results
+    assert all(r is not None and r.converged for r in fits)
+    assert [r.residual_noise["chain_integrated"] for r in fits] == [seed % 2 == 1 for seed in range(12)]
+    assert all(r.residual_noise["chain_fraction"] > 0.9 for r in fits)
+    for k in TOL:
+        inside = sum(r.ci95[k][0] <= getattr(truth, k) <= r.ci95[k][1] for r in fits)
+        assert inside >= 10, (k, inside)  # binomial(12, 0.95): 10 of 12 is 2.3 sd below the mean
+
+
 def test_student_t_quantile_against_scipy():
     from scipy.stats import t
 

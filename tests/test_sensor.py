@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.integrate as si
 import scipy.signal as ss
 
 import lfwd_jax as lf
@@ -235,3 +236,14 @@ def test_noise_autocorrelation_is_that_of_white_noise_through_scipys_filter(fs, 
     assert rho[0] == 1.0 and np.max(np.abs(rho - ac / ac[0])) < 1e-11
     white = sensor.noise_autocorrelation(fs, lf.BandLimit(None, None), 4)
     assert list(white) == [1.0, 0.0, 0.0, 0.0]
+    if band.low_hz is None:  # the integral of noise without a high-pass is not stationary
+        with pytest.raises(lf.ParameterError, match="sensor.low_hz"):
+            sensor.noise_autocorrelation(fs, band, n, integrated=True)
+        return
+    # integrated after the chain by the trapezoid rule (a device's velocity): the impulse response of
+    # scipy's sections integrated by scipy's cumulative trapezoid from the rest before it (a zero sample
+    # first: the stationary integral of noise), which decays behind the high-pass
+    g = si.cumulative_trapezoid(np.concatenate([[0.0], h]), dx=1.0 / fs)
+    ac = np.array([g[: len(g) - k] @ g[k:] for k in range(n)])
+    rho = sensor.noise_autocorrelation(fs, band, n, integrated=True)
+    assert rho[0] == 1.0 and np.max(np.abs(rho - ac / ac[0])) < 1e-9
