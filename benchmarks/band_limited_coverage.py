@@ -6,12 +6,19 @@ Butterworth sections (the device's chain), with 1 % of the peak as noise:
   before  the noise enters before the chain (sensor noise: it comes out band-limited),
   after   independent noise added after the chain (the converter's),
   mix     1 % before and 1 % after.
+The fitted channel (--channel):
+  acceleration     the plate acceleration (the default);
+  velocity         the plate velocity from a geophone: its own noise, through the chain;
+  device-velocity  the velocity the device integrates from its band-limited accelerometer (the acceleration's
+                   noise through the chain, then scipy's cumulative trapezoid; noise "after" is added to the
+                   velocity).
 Every record is fitted by lf.fit_many with the record's band limit. Prints, per parameter, the scatter of the
 estimates over the seeds divided by the median reported sd, the mean and RMS of the z-scores
 (estimate - truth) / sd, and the share of 95 % intervals that hold the truth; and the median of the noise
 model's filtered share of the variance, of its degrees of freedom and of the intervals' widening.
 
 Run:  python benchmarks/band_limited_coverage.py [--soil medium] [--fs 5000] [--seeds 24] [--noise before]
+      [--channel acceleration]
 """
 from __future__ import annotations
 
@@ -21,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import scipy.integrate as si
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import lfwd_jax as lf  # noqa: E402
@@ -29,15 +37,22 @@ from test_fit import SOILS, START, _impact  # noqa: E402
 from test_fit_modes import _device_chain  # noqa: E402 (scipy's 8-100 Hz sections)
 
 
-def records(soil, fs: float, seeds: int, noise: str) -> list:
+COLUMNS = {"acceleration": "plate_acceleration_m_s2", "velocity": "plate_velocity_m_s", "device-velocity": "plate_velocity_m_s"}
+
+
+def records(soil, fs: float, seeds: int, noise: str, channel: str = "acceleration") -> list:
     out = []
+    column = COLUMNS[channel]
+    sensed = "plate_acceleration_m_s2" if channel == "device-velocity" else column  # where the sensor noise enters
     for seed in range(seeds):
-        raw = reference_record(soil, fs=fs, impact_time=_impact(seed), seed=300 + seed, offset=0.0,
+        raw = reference_record(soil, fs=fs, impact_time=_impact(seed), seed=300 + seed, offset=0.0, channels=(sensed,),
                                noise=0.0 if noise == "after" else 0.01, name=f"{noise}{seed}")
-        y = _device_chain(raw.channels["plate_acceleration_m_s2"], fs)
+        y = _device_chain(raw.channels[sensed], fs)
+        if channel == "device-velocity":
+            y = si.cumulative_trapezoid(y, dx=1.0 / fs, initial=0.0)  # from rest: the record starts before the impact
         if noise in ("after", "mix"):
             y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(seed).standard_normal(len(y))
-        out.append(lf.Record(raw.time, {"plate_acceleration_m_s2": y}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
+        out.append(lf.Record(raw.time, {column: y}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
     return out
 
 
@@ -47,15 +62,18 @@ def main(argv=None) -> None:
     ap.add_argument("--fs", type=float, default=5_000.0)
     ap.add_argument("--seeds", type=int, default=24)
     ap.add_argument("--noise", choices=("before", "after", "mix"), default="before")
+    ap.add_argument("--channel", choices=sorted(COLUMNS), default="acceleration")
     a = ap.parse_args(argv)
     truth = SOILS[a.soil]
     t0 = time.perf_counter()
-    fits = lf.fit_many(records(truth, a.fs, a.seeds, a.noise), soil=START, progress=False, chunk=a.seeds).results
+    fits = lf.fit_many(records(truth, a.fs, a.seeds, a.noise, a.channel), soil=START, channel=COLUMNS[a.channel],
+                       progress=False, chunk=a.seeds).results
     noise = [r.residual_noise for r in fits]
     where = {"before": "before the filter", "after": "after the filter", "mix": "before and after the filter"}[a.noise]
-    print(f"{a.soil} soil, {a.fs:g} Hz, noise {where}, {a.seeds} seeds: "
+    print(f"{a.soil} soil, {a.channel}, {a.fs:g} Hz, noise {where}, {a.seeds} seeds: "
           f"{sum(r.converged for r in fits)} converged ({time.perf_counter() - t0:.1f} s)")
     print(f"  noise model: filtered share {np.median([x['chain_fraction'] or 0.0 for x in noise]):.3f}, "
+          f"integrated after the filter in {sum(bool(x.get('chain_integrated')) for x in noise)} of {len(noise)}, "
           f"degrees of freedom {np.median([x['dof'] for x in noise]):.1f} (the smallest of a fit's parameters), "
           f"sd / independent-noise sd {np.median([x['interval_factor'] for x in noise]):.2f} (medians)")
     for k in ("E_dyn_l", "E_dyn_u", "K_p"):
