@@ -36,7 +36,10 @@ N_LOWEST_RATE = 21
 
 
 def _impact(seed):
-    return 2.0e-3 + 0.37e-3 * (seed % 7) + 1e-5 * seed  # unknown, off the sample grid
+    # unknown to the fit, and mostly between samples; but seed 0 lies on every rate's sample grid, and finer grids
+    # hold more (5 kHz: 0, 32, 43; 10 kHz: 0, 5, 16, 32, 43), where the first sample after the impact holds the
+    # damper's jump whole and a fitted impact time sticks to the grid point (the fit then beats linear theory)
+    return 2.0e-3 + 0.37e-3 * (seed % 7) + 1e-5 * seed
 
 
 _BATCHES: dict = {}
