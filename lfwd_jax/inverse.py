@@ -1939,7 +1939,7 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
             # whose noise is the filtered noise integrated: both shapes are offered, the residuals choose
             chain_band = BandLimit(spec.band[0], spec.band[1], spec.band_order)
             shapes = [noise_autocorrelation(1.0 / spec.T, chain_band, spec.n)]
-            if channel == "plate_velocity_m_s" and chain_band.low_hz is not None:
+            if CHANNELS[channel] == "vp" and chain_band.low_hz is not None:
                 shapes.append(noise_autocorrelation(1.0 / spec.T, chain_band, spec.n, integrated=True))
             shape, a, b = chain_noise_shape(np.reshape(r, (D, -1)), J, mask, G, shapes)
             rho_f = shapes[shape]

@@ -232,8 +232,7 @@ def _noise_autocorrelation(fs, low_hz, high_hz, order, n, integrated):
     with jax.ensure_compile_time_eval():
         S = np.abs(np.asarray(frequency_response(f, fs, BandLimit(low_hz, high_hz, order)))) ** 2
     if integrated:
-        with np.errstate(divide="ignore"):
-            S[1:] *= (0.5 / fs / np.tan(np.pi * f[1:] / fs)) ** 2  # |I|^2, 0 at Nyquist
+        S[1:] *= (0.5 / fs / np.tan(np.pi * f[1:] / fs)) ** 2  # |I|^2, ~0 at Nyquist
         # f = 0: |H|^2 ~ f^(2N), |I|^2 ~ f^-2, so 0 for N >= 2. For N = 1: the trapezoid is the bilinear
         # image of 1/s, so H I is that of the analog s / (s + W) / s = 1 / (s + W), W = 2 fs tan(pi f_low / fs)
         # the pre-warped corner, times the low-pass's unit gain at DC
