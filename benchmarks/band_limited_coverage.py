@@ -28,32 +28,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-import scipy.integrate as si
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import lfwd_jax as lf  # noqa: E402
-from records_ref import reference_record  # noqa: E402
-from test_fit import SOILS, START, _impact  # noqa: E402
-from test_fit_modes import _device_chain  # noqa: E402 (scipy's 8-100 Hz sections)
-
-
-COLUMNS = {"acceleration": "plate_acceleration_m_s2", "velocity": "plate_velocity_m_s", "device-velocity": "plate_velocity_m_s"}
+from test_fit import SOILS, START  # noqa: E402
+from test_fit_modes import CHAIN_CHANNELS, _chain_record  # noqa: E402 (scipy's 8-100 Hz sections)
 
 
 def records(soil, fs: float, seeds: int, noise: str, channel: str = "acceleration") -> list:
-    out = []
-    column = COLUMNS[channel]
-    sensed = "plate_acceleration_m_s2" if channel == "device-velocity" else column  # where the sensor noise enters
-    for seed in range(seeds):
-        raw = reference_record(soil, fs=fs, impact_time=_impact(seed), seed=300 + seed, offset=0.0, channels=(sensed,),
-                               noise=0.0 if noise == "after" else 0.01, name=f"{noise}{seed}")
-        y = _device_chain(raw.channels[sensed], fs)
-        if channel == "device-velocity":
-            y = si.cumulative_trapezoid(y, dx=1.0 / fs, initial=0.0)  # from rest: the record starts before the impact
-        if noise in ("after", "mix"):
-            y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(seed).standard_normal(len(y))
-        out.append(lf.Record(raw.time, {column: y}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
-    return out
+    return [_chain_record(soil, fs, seed, noise=noise, channel=channel, name=f"{noise}{seed}") for seed in range(seeds)]
 
 
 def main(argv=None) -> None:
@@ -62,11 +45,11 @@ def main(argv=None) -> None:
     ap.add_argument("--fs", type=float, default=5_000.0)
     ap.add_argument("--seeds", type=int, default=24)
     ap.add_argument("--noise", choices=("before", "after", "mix"), default="before")
-    ap.add_argument("--channel", choices=sorted(COLUMNS), default="acceleration")
+    ap.add_argument("--channel", choices=sorted(CHAIN_CHANNELS), default="acceleration")
     a = ap.parse_args(argv)
     truth = SOILS[a.soil]
     t0 = time.perf_counter()
-    fits = lf.fit_many(records(truth, a.fs, a.seeds, a.noise, a.channel), soil=START, channel=COLUMNS[a.channel],
+    fits = lf.fit_many(records(truth, a.fs, a.seeds, a.noise, a.channel), soil=START, channel=CHAIN_CHANNELS[a.channel][0],
                        progress=False, chunk=a.seeds).results
     noise = [r.residual_noise for r in fits]
     where = {"before": "before the filter", "after": "after the filter", "mix": "before and after the filter"}[a.noise]

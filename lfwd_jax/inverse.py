@@ -1764,8 +1764,9 @@ def chain_noise_shape(r, J, mask, G, shapes):
     The shapes are compared by their restricted (REML) likelihood, :func:`noise_shape_likelihood`, each at
     its best mix of filtered and independent noise. The moment equations of :func:`chain_noise` cannot tell
     the shapes apart: they use the residuals' autocovariance at a few lags, which a record holds with a
-    handful of degrees of freedom (16 device-integrated velocity records of the medium soil at 5 kHz: 8 chose
-    the right shape by the moment equations' misfit, 16 by the likelihood, by 100-280 in log-likelihood).
+    handful of degrees of freedom (16 device-integrated and 16 geophone velocity records of the medium soil at
+    5 kHz: 8 and 13 chose the right shape by the moment equations' misfit, all 32 by the likelihood, by 114-320
+    in log-likelihood; docs/fit.md).
     One shape: no comparison."""
     i = 0
     if len(shapes) > 1:

@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.integrate import cumulative_trapezoid
 
 import lfwd_jax as lf
 from lfwd_jax import inverse
@@ -196,6 +197,30 @@ def _device_chain(x, fs):
     return sosfilt(sos, x)
 
 
+#: What a band-limited record of _chain_record holds: its column, and where the sensor noise entered.
+CHAIN_CHANNELS = {"acceleration": ("plate_acceleration_m_s2", "plate_acceleration_m_s2"),
+                  "velocity": ("plate_velocity_m_s", "plate_velocity_m_s"),  # a geophone's
+                  "device-velocity": ("plate_velocity_m_s", "plate_acceleration_m_s2")}
+
+
+def _chain_record(truth, fs, seed, noise="before", channel="acceleration", sensor_seed=None, name=None):
+    """A reference-solver record (impact time _impact(seed)) through the device's 8-100 Hz chain
+    (_device_chain), with 1 % of the peak as noise: ``noise`` "before" the chain (sensor noise, drawn with
+    ``sensor_seed``, default 300 + seed), "after" it (independent, default_rng(seed)) or "mix" (both).
+    ``channel`` (CHAIN_CHANNELS): the acceleration; a geophone's velocity; or "device-velocity", the
+    acceleration through the chain and then integrated from rest by scipy's cumulative trapezoid, as a device
+    makes its velocity."""
+    column, sensed = CHAIN_CHANNELS[channel]
+    raw = reference_record(truth, fs=fs, impact_time=_impact(seed), seed=300 + seed if sensor_seed is None else sensor_seed,
+                           offset=0.0, channels=(sensed,), noise=0.0 if noise == "after" else 0.01, name=name)
+    y = _device_chain(raw.channels[sensed], fs)
+    if channel == "device-velocity":
+        y = cumulative_trapezoid(y, dx=1.0 / fs, initial=0.0)  # the record starts at rest, before the impact
+    if noise in ("after", "mix"):
+        y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(seed).standard_normal(len(y))
+    return lf.Record(raw.time, {column: y}, name=raw.name, metadata={"band_limit_hz": "8, 100"})
+
+
 def test_band_limited_record_is_fitted_through_the_same_filter():
     """The record went through the device's 8-100 Hz chain (scipy's Butterworth sections, not ours)."""
     truth = SOILS["medium"]
@@ -222,11 +247,7 @@ def test_noise_that_went_through_the_filter_widens_the_intervals_to_its_scatter(
     noise seeds and cover the truth at about the nominal rate (scatter 1.03-1.12 x the sd, 15 of 16 covered;
     with the residuals' AR model, used until 2026-12-24, 1.0-1.34 x and 14 of 16)."""
     truth, fs = SOILS["medium"], 5_000.0
-    recs = []
-    for seed in range(16):
-        raw = reference_record(truth, fs=fs, impact_time=_impact(seed), seed=300 + seed, offset=0.0, name=f"coloured{seed}")
-        y = _device_chain(raw.channels["plate_acceleration_m_s2"], fs)  # the noise went through the filter too
-        recs.append(lf.Record(raw.time, {"plate_acceleration_m_s2": y}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
+    recs = [_chain_record(truth, fs, seed, name=f"coloured{seed}") for seed in range(16)]  # noise through the filter
     fits = lf.fit_many(recs, soil=START, progress=False, chunk=len(recs)).results
     assert all(r is not None and r.converged for r in fits)
     noise = [r.residual_noise for r in fits]
@@ -248,12 +269,7 @@ def test_noise_before_and_after_the_filter_is_told_apart():
     because the band-limited part, most of which the fit absorbs, hardly shows in the residuals. The chain's
     noise model (inverse.chain_noise) finds the filtered share of the variance and gives honest intervals."""
     truth, fs = SOILS["medium"], 5_000.0
-    recs = []
-    for seed in range(16):
-        raw = reference_record(truth, fs=fs, impact_time=_impact(seed), seed=300 + seed, offset=0.0, name=f"mixed{seed}")
-        y = _device_chain(raw.channels["plate_acceleration_m_s2"], fs)
-        y = y + 0.01 * np.max(np.abs(y)) * np.random.default_rng(seed).standard_normal(len(y))
-        recs.append(lf.Record(raw.time, {"plate_acceleration_m_s2": y}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
+    recs = [_chain_record(truth, fs, seed, noise="mix", name=f"mixed{seed}") for seed in range(16)]
     fits = lf.fit_many(recs, soil=START, progress=False, chunk=len(recs)).results
     assert all(r is not None and r.converged for r in fits)
     share = np.median([r.residual_noise["chain_fraction"] or 0.0 for r in fits])
@@ -373,16 +389,8 @@ def test_device_integrated_velocity_is_told_from_a_geophones():
     every record, and the intervals hold the truth. With the geophone's shape for both (until 2026-12-24) the
     integrated records' estimates scattered 1.7-2.3 times their sd and 10-14 of 16 intervals held the truth."""
     truth, fs = SOILS["medium"], 5_000.0
-    recs = []
-    for seed in range(12):
-        integrated = seed % 2 == 1
-        column = "plate_acceleration_m_s2" if integrated else "plate_velocity_m_s"
-        raw = reference_record(truth, fs=fs, impact_time=_impact(seed), seed=400 + seed, offset=0.0,
-                               channels=(column,), name=f"velocity{seed}")
-        v = _device_chain(raw.channels[column], fs)
-        if integrated:
-            v = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) / fs)])
-        recs.append(lf.Record(raw.time, {"plate_velocity_m_s": v}, name=raw.name, metadata={"band_limit_hz": "8, 100"}))
+    recs = [_chain_record(truth, fs, seed, channel="device-velocity" if seed % 2 else "velocity", sensor_seed=400 + seed,
+                          name=f"velocity{seed}") for seed in range(12)]
     fits = lf.fit_many(recs, soil=START, channel="plate_velocity_m_s", progress=False, chunk=len(recs)).results
     assert all(r is not None and r.converged for r in fits)
     assert [r.residual_noise["chain_integrated"] for r in fits] == [seed % 2 == 1 for seed in range(12)]
