@@ -25,7 +25,8 @@ time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
    scenario, else from the record), simulated with ``jax.vmap`` in passes of ``PASS_ROWS``, a loop whose last
    pass simulates the costs at the parameters' bounds after step 2 (they flag a parameter the record cannot
    bound); the offset is profiled out, and each drop's impact time is taken at the best of whole-interval
-   shifts of its first guess (``DESIGN_SHIFT_S``; the simulated channel shifted, no further simulation).
+   shifts of its first guess (``DESIGN_SHIFT_S``, earlier by a band limit's low-pass delay; the simulated
+   channel shifted, no further simulation).
 2. Local stage: Levenberg-Marquardt from the ``refine`` best starts at the first guess of the impact times
    and the ``refine`` best at their best shifts, stepped together, with Jacobians
    from ``jax.jacfwd`` through the simulation. The least-cost converged chain wins. Several independent
@@ -45,7 +46,9 @@ time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
    t Student's for the variance estimate's degrees of freedom (:func:`effective_dof`); the correlation matrix
    is that of u.
 Stopping (MINPACK-like, per chain): relative cost decrease < ``ftol``, largest scaled step < ``xtol``
-(1e-5 in log units for parameters, in samples for impact times), or scaled gradient < ``gtol``: converged;
+(1e-5 in log units for parameters, in samples for impact times), or scaled gradient < ``gtol``: converged
+(on a velocity or displacement only where the undamped Gauss-Newton model promises less than ``GAIN_TOL``
+of the cost more: a chain crawling along a curved valley passes those tests far from its minimum);
 ``max_iter`` reached or the damping grew without bound: not converged, reported as a failure.
 An optional first-order stage with any optax optimiser (``first_order=optax.adam(1e-2)``, ``first_order_steps``) runs
 before Levenberg-Marquardt, for users who prefer it on badly scaled problems: each chain's first steps in the
@@ -72,7 +75,7 @@ from .api import check_inputs
 from .constants import EVD_STRESS
 from .device import Device
 from .errors import ParameterError
-from .sensor import BandLimit, band_corners, noise_autocorrelation
+from .sensor import BandLimit, band_corners, lowpass_delay, noise_autocorrelation
 from .records import CHANNELS, DRIVEN_MIN_RATE_HZ, Record, RecordError, check_rate, detect_drops, read_record
 from .soil import SOIL_MODELS, cone_stiffness
 from .units import split_unit
@@ -126,7 +129,8 @@ SIM_MARGIN_S = 0.003
 #: (earlier, later): whole sampling intervals, by shifting each design row's simulated channel (no further
 #: simulation). The guess assumes the 10 % crossing a few tenths of a ms after the impact; with a
 #: precompressed buffer or a damped one the acceleration jumps there instead, and the chains then started
-#: one or two intervals early and stayed there (E_dyn 13-15 % off, R^2 0.82; docs/fit.md).
+#: one or two intervals early and stayed there (E_dyn 13-15 % off, R^2 0.82; docs/fit.md). A band-limited
+#: record's earlier span adds the low-pass's group delay (:meth:`Spec.time_shifts`).
 DESIGN_SHIFT_S = (0.7e-3, 0.3e-3)
 
 
@@ -278,12 +282,16 @@ class Spec:
 
     def time_shifts(self) -> np.ndarray:
         """Whole sampling intervals by which the design shifts the impact times from the first guess
-        (:data:`DESIGN_SHIFT_S`, one interval more on the later side). None in the load-driven mode: there
+        (:data:`DESIGN_SHIFT_S`, one interval more on the later side; earlier by the band limit's low-pass
+        group delay too, :func:`lfwd_jax.sensor.lowpass_delay`). None in the load-driven mode: there
         the force record fixes the time axis, so a shifted onset is not a shifted prediction, and its first
         guess comes from the force itself."""
         if self.driven:
             return np.zeros(1, int)
         early, late = DESIGN_SHIFT_S
+        if self.band is not None and self.band[1] is not None:
+            # the low-pass delays the record's crossing, and the guess, by about its group delay
+            early += lowpass_delay(1.0 / self.T, self.band[1], self.band_order)
         return np.arange(-math.ceil(early / self.T - 1e-9), math.ceil(late / self.T - 1e-9) + 2)
 
 
@@ -450,6 +458,11 @@ EDGE = 1e-7
 #: kept moduli 4-13 % off; docs/fit.md).
 TRIAL_ZONE = 0.5
 
+#: On a channel whose cost is continuous in the impact times (velocity, displacement), a chain's stop tests
+#: count only where the undamped Gauss-Newton optimum of its local linear model (within the box) lies less
+#: than this fraction of the cost below it (:func:`_lm_chain`).
+GAIN_TOL = 1e-3
+
 
 def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     """One Levenberg-Marquardt chain as ``(init, step, predicted_minimum, m_valid)``: functions on a state dict
@@ -569,10 +582,19 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         small_x = jnp.max(jnp.abs(step) / scale) <= xtol
         gnorm = jnp.max(jnp.where(free, jnp.abs(g) / jnp.sqrt(dH), 0.0)) / jnp.sqrt(jnp.maximum(2.0 * st["cost"], 1e-300))
         code = jnp.where(gnorm <= gtol, 3, jnp.where(small_x & (accept | (lam > 1e10)), 2, jnp.where(small_f, 1, 0)))
-        code = jnp.where((code == 0) & (lam > 1e16), 5, code)
-        code = jnp.where(jump | fo_step, jnp.where(bad_start, 6, 0), code)  # 6: no finite cost at the start
         cur = dict(u=jnp.where(accept, u_eval, u), cost=jnp.where(accept, cost_new, st["cost"]),
                    J=jnp.where(accept, J_new, J), r=jnp.where(accept, r_new, r))
+        # the tests above also pass where the damped steps crawl along a curved valley (a small decrease, a
+        # small step, a small gradient), far from its minimum: there the undamped Gauss-Newton model still
+        # promises most of the cost (0.92-0.99 on 2 kHz velocity records stopped at R^2 0.987, against 1e-10
+        # at their minimum; docs/fit.md). Where the cost is continuous in the impact times a chain stops only
+        # where that promise is small. Not for the acceleration: its chains meet the jumps at the sample times
+        # (and kinks next to them), where they stopped by these tests and the trial across the edge below
+        # found the minimum; held on, they stalled there instead (two of 90 band-limited records, /tmp sweep)
+        gain = cur["cost"] - gn_optimum(cur["u"], st["locked"], cur["J"], cur["r"], cur["cost"])
+        code = jnp.where(~continuous | (gain <= GAIN_TOL * cur["cost"]), code, 0)
+        code = jnp.where((code == 0) & (lam > 1e16), 5, code)
+        code = jnp.where(jump | fo_step, jnp.where(bad_start, 6, 0), code)  # 6: no finite cost at the start
         new = dict(st, **cur, lam=lam, nu=nu, it=it, code=code, pending=jnp.asarray(False), fresh=jnp.asarray(False))
         if first_order:  # an update to a non-finite cost ends the optax stage where it was
             new.update(fo_state=jax.tree.map(lambda a, b: jnp.where(fo_step, a, b), fo_state, st["fo_state"]),
@@ -1200,7 +1222,7 @@ class Prepared:
     soil: object
     device: object
     band: tuple | None
-    tol: tuple = (1e-6, 1e-5, 1e-6, 60)  # ftol, xtol, gtol, max_iter (traced: no recompilation)
+    tol: tuple = (1e-6, 1e-5, 1e-6, 200)  # ftol, xtol, gtol, max_iter (traced: no recompilation)
     force: np.ndarray = None  # (drops, n) driving force of the load-driven mode (zeros otherwise)
     load: np.ndarray = None  # (drops,) the level [N] above which that force counts as loaded (zeros otherwise)
 
@@ -1340,7 +1362,7 @@ def _model_setup(scenario, soil, device):
 def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, channel: str | None = None,
             drop: int | None = None, joint: bool = False, band_limit="record", band_order: int = 2,
             window: float | None = 0.04, dt_max: float = 1e-4, starts: int = 24, refine: int = 2,
-            max_iter: int = 60, ftol: float = 1e-6, xtol: float = 1e-5, gtol: float = 1e-6, bounds: dict | None = None,
+            max_iter: int = 200, ftol: float = 1e-6, xtol: float = 1e-5, gtol: float = 1e-6, bounds: dict | None = None,
             first_order=None, first_order_steps: int = 0, driven: bool = False) -> Prepared:
     """Read and validate one record and set up its fit (see :func:`fit` for the arguments)."""
     _settings(starts, refine, max_iter, window, dt_max)

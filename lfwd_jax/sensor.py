@@ -183,6 +183,15 @@ def band_sections(fs: float, band: BandLimit, part: str = "both"):
     return sections
 
 
+def lowpass_delay(fs: float, high_hz: float, order: int) -> float:
+    """Group delay [s] at 0 Hz of the band limit's low-pass part: 1 / (W sin(pi / (2 N))), W = 2 fs tan(pi
+    f_high / fs) the pre-warped corner [rad/s] and N the order. The analog Butterworth's delay at DC is
+    sum 2 zeta_k / W over its pole pairs (plus 1 / W for a real pole), which that sum equals; the bilinear
+    transform keeps it (its frequency map has slope 1 at 0 Hz). A pulse through the filter arrives about
+    this much later: the fit's design tries impact times that much earlier (lfwd_jax.inverse.DESIGN_SHIFT_S)."""
+    return 1.0 / (2.0 * fs * math.tan(math.pi * high_hz / fs) * math.sin(math.pi / (2 * order)))
+
+
 def sos_array(fs: float, band: BandLimit = BandLimit()):
     """The sections as an (n, 6) array in scipy's layout [b0, b1, b2, 1, a1, a2] (for inspection/tests)."""
     rows = [jnp.stack([b0, b1, b2, 1.0 + 0.0 * b0, a1, a2]) for b0, b1, b2, a1, a2 in band_sections(fs, band)]

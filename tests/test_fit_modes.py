@@ -381,6 +381,35 @@ def test_noise_shape_is_told_apart_by_the_restricted_likelihood():
     assert inverse.chain_noise_shape(r, J, mask, G, shapes[:1])[0] == 0  # one shape: nothing to compare
 
 
+def test_low_rate_velocity_behind_a_steep_low_pass_finds_the_impact_and_the_minimum():
+    """A geophone's velocity at 2 kHz through 4-150 Hz Butterworth sections of order 4 (scipy's): the low-pass
+    delays the record's 10 % crossing by about its group delay (2.7 ms), so the first guess of the impact
+    time lay 1.6-2.6 ms late, beyond the 0.7 ms that the design tried earlier. From there the chains crawled
+    along a curved valley (the impact time against E_dyn_u and K_p) and their stop tests passed on a
+    millionth of relative decrease per step, far from the minimum (the undamped Gauss-Newton model still
+    promised 92-99 % of the cost): 6 of 12 such records were reported converged at R^2 0.986-0.988, E_dyn_u
+    5-11 times the truth and the impact 0.9-1.0 ms late, R^2 0.99996 at the truth. Now the design also tries
+    the low-pass's delay earlier (sensor.lowpass_delay), and such a chain does not stop there. Three of
+    those six records (the 2nd, 6th and 8th of that draw)."""
+    from scipy.signal import butter, sosfilt
+
+    truth, fs, chan = SOILS["stiff"], 2_000.0, "plate_velocity_m_s"
+    band = lf.BandLimit(4.0, 150.0, 4)
+    sos = np.vstack([butter(4, 4.0, "highpass", fs=fs, output="sos"), butter(4, 150.0, "lowpass", fs=fs, output="sos")])
+    draws = 2.0e-3 + 2.5e-3 * np.random.default_rng(99).random(12)
+    recs, imps = [], []
+    for i in (1, 5, 7):
+        raw = reference_record(truth, fs=fs, impact_time=draws[i], seed=700 + i, offset=0.0, channels=(chan,), name=f"v{i}")
+        recs.append(lf.Record(raw.time, {chan: sosfilt(sos, raw.channels[chan])}, name=raw.name))
+        imps.append(draws[i])
+    for res, t_imp in zip(lf.fit_many(recs, soil=START, channel=chan, band_limit=band, progress=False).results, imps):
+        assert res.converged, res.message
+        assert res.r_squared > 0.9999, res.r_squared
+        assert abs(res.impact_time_s[0] - t_imp) < 0.2 / fs
+        for k in TOL:
+            assert abs(res.parameters[k] - getattr(truth, k)) < 3 * res.std[k], (res.record, k)
+
+
 def test_device_integrated_velocity_is_told_from_a_geophones():
     """Velocity records, 8-100 Hz, medium soil at 5 kHz, 1 % noise (6 seeds each): from a geophone (the noise
     enters with the velocity, before the filter) and integrated by the device from its band-limited

@@ -71,6 +71,23 @@ def test_frequency_response_is_butterworth():
     assert abs(amp / np.abs(sensor.frequency_response(30.0, fs, band)) - 1) < 1e-3
 
 
+@pytest.mark.parametrize("fs, high, order", [(2e3, 150.0, 4), (5e3, 100.0, 2), (2e4, 100.0, 2), (1e3, 300.0, 3),
+                                             (1e4, 150.0, 1)])
+def test_lowpass_delay_is_the_group_delay_at_zero_hz(fs, high, order):
+    """The closed form 1 / (W sin(pi / 2N)) against scipy's group delay of its own Butterworth design (the
+    derivative of the phase, computed from the polynomial coefficients), and against the delay of a slow
+    pulse's centroid through our sections (the centroid of h * x moves by the centroid of h, which is the
+    group delay at 0 Hz)."""
+    b, a = ss.butter(order, high, fs=fs)
+    _, gd = ss.group_delay((b, a), w=[1e-6], fs=fs)
+    tau = sensor.lowpass_delay(fs, high, order)
+    assert tau == pytest.approx(gd[0] / fs, rel=1e-9)
+    t = np.arange(int(0.2 * fs)) / fs
+    x = np.exp(-0.5 * ((t - 0.05) / 0.01) ** 2)
+    y = np.asarray(lf.band_limit(x, fs, sensor.BandLimit(None, high, order)))
+    assert np.sum(t * y) / np.sum(y) - np.sum(t * x) / np.sum(x) == pytest.approx(tau, rel=1e-6)
+
+
 def test_band_limit_gradients_match_finite_differences():
     fs = 2e3
     x = jnp.asarray(NOISE[:400])
