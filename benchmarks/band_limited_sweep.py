@@ -6,8 +6,10 @@ Butterworth sections: 8-100 Hz of order 2 (the paper's device) and 4-150 Hz of o
 Soils: tests/test_fit.py's soft, medium and stiff, and two drawn at random (seeded). Channels: the plate
 acceleration and a geophone's velocity. Three records per soil, fitted by lf.fit_many from test_fit.START
 with the record's band limit. Each group prints how many converged, the median and least R^2, how many fall
-below R^2 = 0.9999 (at the truth every record here reaches about 0.99995 or more: below it a chain stopped
-away from the minimum), and the largest |estimate - truth| / sd; the totals follow.
+below R^2 = 0.9999 (a flag, not a proof, of a chain stopped away from the minimum: most fits here reach
+0.99995 or more, but noise through the chain at 2 kHz can leave the minimum itself lower), and the largest
+|estimate - truth| / sd; the totals follow. Compare versions by running the script with PYTHONPATH set to
+another commit's package (git archive COMMIT lfwd_jax | tar -x -C DIR).
 
 Run:  python benchmarks/band_limited_sweep.py [--fs 2000,5000,10000] [--json OUT.json]
 """
