@@ -388,7 +388,7 @@ def test_low_rate_velocity_behind_a_steep_low_pass_finds_the_impact_and_the_mini
     along a curved valley (the impact time against E_dyn_u and K_p) and their stop tests passed on a
     millionth of relative decrease per step, far from the minimum (the undamped Gauss-Newton model still
     promised 92-99 % of the cost): 6 of 12 such records were reported converged at R^2 0.986-0.988, E_dyn_u
-    5-11 times the truth and the impact 0.9-1.0 ms late, R^2 0.99996 at the truth. Now the design also tries
+    5-7 times the truth and the impact 0.86-1.01 ms late, R^2 0.99996 at the truth. Now the design also tries
     the low-pass's delay earlier (sensor.lowpass_delay), and such a chain does not stop there. Three of
     those six records (the 2nd, 6th and 8th of that draw)."""
     from scipy.signal import butter, sosfilt
