@@ -22,12 +22,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import butter, sosfilt
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import lfwd_jax as lf  # noqa: E402
 from records_ref import reference_record  # noqa: E402
 from test_fit import SOILS, START  # noqa: E402
+from test_fit_modes import _device_chain  # noqa: E402 (scipy's Butterworth sections)
 
 BANDS = ((8.0, 100.0, 2), (4.0, 150.0, 4))
 CHANNELS = ("plate_acceleration_m_s2", "plate_velocity_m_s")
@@ -52,8 +51,6 @@ def main(argv=None) -> None:
     rows = []
     for fs in (float(f) for f in args.fs.split(",")):
         for lo, hi, order in BANDS:
-            sos = np.vstack([butter(order, lo, "highpass", fs=fs, output="sos"),
-                             butter(order, hi, "lowpass", fs=fs, output="sos")])
             for col in CHANNELS:
                 recs, meta = [], []
                 for name, s in truths.items():
@@ -61,7 +58,7 @@ def main(argv=None) -> None:
                         imp = 2.0e-3 + 2.5e-3 * rng.random()
                         raw = reference_record(s, fs=fs, impact_time=imp, seed=900 + seed, offset=0.0, channels=(col,),
                                                name=f"{name}{seed}")
-                        recs.append(lf.Record(raw.time, {col: sosfilt(sos, raw.channels[col])}, name=raw.name))
+                        recs.append(lf.Record(raw.time, {col: _device_chain(raw.channels[col], fs, lo, hi, order)}, name=raw.name))
                         meta.append((name, imp))
                 t0 = time.perf_counter()
                 fits = lf.fit_many(recs, soil=START, channel=col, band_limit=lf.BandLimit(lo, hi, order), progress=False,

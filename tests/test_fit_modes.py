@@ -188,12 +188,12 @@ def test_batch_keeps_going_past_broken_records(tmp_path):
         lf.fit_many(files, soil=START, parameters="E_dyn_l,nonsense", progress=False)
 
 
-def _device_chain(x, fs):
-    """x through the device's 8-100 Hz chain as scipy builds it (second-order Butterworth sections each side),
-    from rest: independent of lfwd_jax's own filter."""
+def _device_chain(x, fs, low=8.0, high=100.0, order=2):
+    """x through a band limit as scipy builds it (Butterworth sections of ``order`` each side; by default the
+    device's 8-100 Hz chain of order 2), from rest: independent of lfwd_jax's own filter."""
     from scipy.signal import butter, sosfilt
 
-    sos = np.vstack([butter(2, 8.0, "highpass", fs=fs, output="sos"), butter(2, 100.0, "lowpass", fs=fs, output="sos")])
+    sos = np.vstack([butter(order, low, "highpass", fs=fs, output="sos"), butter(order, high, "lowpass", fs=fs, output="sos")])
     return sosfilt(sos, x)
 
 
@@ -391,16 +391,13 @@ def test_low_rate_velocity_behind_a_steep_low_pass_finds_the_impact_and_the_mini
     5-7 times the truth and the impact 0.86-1.01 ms late, R^2 0.99996 at the truth. Now the design also tries
     the low-pass's delay earlier (sensor.lowpass_delay), and such a chain does not stop there. Three of
     those six records (the 2nd, 6th and 8th of that draw)."""
-    from scipy.signal import butter, sosfilt
-
     truth, fs, chan = SOILS["stiff"], 2_000.0, "plate_velocity_m_s"
     band = lf.BandLimit(4.0, 150.0, 4)
-    sos = np.vstack([butter(4, 4.0, "highpass", fs=fs, output="sos"), butter(4, 150.0, "lowpass", fs=fs, output="sos")])
     draws = 2.0e-3 + 2.5e-3 * np.random.default_rng(99).random(12)
     recs, imps = [], []
     for i in (1, 5, 7):
         raw = reference_record(truth, fs=fs, impact_time=draws[i], seed=700 + i, offset=0.0, channels=(chan,), name=f"v{i}")
-        recs.append(lf.Record(raw.time, {chan: sosfilt(sos, raw.channels[chan])}, name=raw.name))
+        recs.append(lf.Record(raw.time, {chan: _device_chain(raw.channels[chan], fs, band.low_hz, band.high_hz, band.order)}, name=raw.name))
         imps.append(draws[i])
     for res, t_imp in zip(lf.fit_many(recs, soil=START, channel=chan, band_limit=band, progress=False).results, imps):
         assert res.converged, res.message
