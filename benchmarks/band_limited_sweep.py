@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import lfwd_jax as lf  # noqa: E402
 from records_ref import reference_record  # noqa: E402
 from test_fit import SOILS, START  # noqa: E402
-from test_fit_modes import _device_chain  # noqa: E402 (scipy's Butterworth sections)
+from records_ref import device_chain as _device_chain  # noqa: E402 (scipy's Butterworth sections)
 
 BANDS = ((8.0, 100.0, 2), (4.0, 150.0, 4))
 CHANNELS = ("plate_acceleration_m_s2", "plate_velocity_m_s")

@@ -129,6 +129,13 @@ def _fit_kwargs(args) -> dict:
             raise ParameterError("--band-limit", f"must be LOW,HIGH in Hz, e.g. 8,100; got {args.band_limit!r}") from None
         if len(parts) != 2:
             raise ParameterError("--band-limit", f"must be LOW,HIGH in Hz, e.g. 8,100; got {args.band_limit!r}")
+    if args.band_order is not None:
+        if args.no_band_limit:
+            raise ParameterError("--band-order", "cannot be given with --no-band-limit")
+        try:
+            kw["band_order"] = int(args.band_order)
+        except ValueError:
+            raise ParameterError("--band-order", f"must be an integer in [1, 8], got {args.band_order!r}") from None
     if args.scenario is None:
         from .inverse import DEFAULT_FIT
 
@@ -146,6 +153,7 @@ DEFAULT_MODEL = "sawtooth+nearfield"
 
 #: The command-line options of the fit's keyword arguments, as errors name them (inverse.option_names).
 FIT_OPTIONS = dict(parameters="--fit", channel="--channel", drop="--drop", joint="--joint", band_limit="--band-limit",
+                   band_order="--band-order",
                    window="--window", starts="--starts", driven="--driven", dt_max="fit.dt_max", soil="--scenario")
 
 
@@ -404,6 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
     band = f.add_mutually_exclusive_group()
     band.add_argument("--band-limit", help="LOW,HIGH [Hz]: apply the device's band-limiting filter to the model (default: as the record's metadata says)")
     band.add_argument("--no-band-limit", action="store_true", help="do not filter the model, whatever the record says")
+    f.add_argument("--band-order", help="Butterworth order (1-8) of each part of that filter (default: the record's "
+                   "band_order metadata, else 2)")
     f.add_argument("--driven", action="store_true", help="load-driven mode: the record's buffer_force_N drives the plate; fit a motion channel")
     f.add_argument("--window", type=float, help="seconds fitted after the impact onset (default 0.04; 10 ms before it are kept)")
     f.add_argument("--starts", type=int, help="size of the multi-start design (default 24)")

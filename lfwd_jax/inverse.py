@@ -1046,6 +1046,7 @@ class FitResult(JsonOutput):
     mask: np.ndarray = None
     chains: dict = None
     band: tuple | None = None
+    band_order: int = 2  # the modelled band limit's Butterworth order (of each part), where band is not None
     force: np.ndarray = None  # the driving force (drops, n) of a load-driven fit (from rest), else None
     load_threshold: np.ndarray = None  # (drops,) [N]: above it that force counts as loaded (driven.cubic_nodes)
     #: the residuals' noise model behind the intervals: ar_order (0: independent) and lag1 autocorrelation of
@@ -1085,6 +1086,7 @@ class FitResult(JsonOutput):
             "residual_noise": dict(self.residual_noise) if self.residual_noise else None,
             "soil_model": getattr(self.soil, "name", None),
             "band_limit_hz": list(self.band) if self.band else None,
+            "band_order": int(self.band_order) if self.band else None,
         }
         if rms_key != "rms_residual_m_s2":
             d["rms_residual_m_s2"] = None  # the key tools rely on; this channel is not an acceleration
@@ -1175,6 +1177,24 @@ def _resolve_band(band_limit, record: Record):
     return (lo, hi)
 
 
+def _resolve_band_order(band_order, band_limit, band, record: Record) -> int:
+    """The modelled filter's Butterworth order: band_order if given (an integer in [1, 8]), else a
+    BandLimit's own order, else the record's ``band_order`` metadata (also under corners given as a pair: the
+    line describes the device's filter), else 2. Without a band limit: 2 (unused)."""
+    if band_order is not None:
+        if isinstance(band_order, bool) or not isinstance(band_order, (int, np.integer)) or not 1 <= band_order <= 8:
+            raise ParameterError("band_order", f"must be an integer in [1, 8], got {band_order!r}")
+        if isinstance(band_limit, BandLimit) and band_limit.order != band_order:
+            raise ParameterError("band_order", f"is {band_order}, but the BandLimit given as band_limit has order "
+                                 f"{band_limit.order}: give one of them")
+        return int(band_order) if band is not None else 2
+    if isinstance(band_limit, BandLimit):
+        return band_limit.order
+    if band is None and not isinstance(band_limit, str):
+        return 2  # not filtered: the record's metadata is not read
+    return record.band_order or 2  # (a malformed line, or one without band_limit_hz, is an error)
+
+
 def _segments(record: Record, column: str, drop, joint: bool, window: float | None):
     x = record.channel(column)
     fs = record.fs
@@ -1247,6 +1267,7 @@ FIT_SECTION = {
     "drop": ("integer >= 0", "drop of a multi-drop record, as --drop"),
     "joint": ("boolean (true or false)", "fit all drops together, as --joint"),
     "band_limit": ("[low, high] pair in Hz, or false", "as --band-limit / --no-band-limit"),
+    "band_order": ("integer in [1, 8]", "Butterworth order of each part of the band limit, as --band-order"),
     "window": ("number in [0.01, 5] s", "as --window"),
     "starts": ("integer in [1, 4096]", "as --starts"),
     "dt_max": ("number in [1e-6, 1e-3] s", "largest simulation step of the fit (default 1e-4 s)"),
@@ -1276,6 +1297,9 @@ def fit_section(scenario) -> dict:
             raise bad
         elif key == "joint" and not isinstance(value, bool):
             raise bad
+        elif key == "band_order":  # its range: _resolve_band_order (the error then names fit.band_order too)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise bad
         elif key in ("drop", "starts"):
             if isinstance(value, bool) or not isinstance(value, int) or value < (0 if key == "drop" else 1):
                 raise bad
@@ -1360,7 +1384,7 @@ def _model_setup(scenario, soil, device):
 
 
 def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, channel: str | None = None,
-            drop: int | None = None, joint: bool = False, band_limit="record", band_order: int = 2,
+            drop: int | None = None, joint: bool = False, band_limit="record", band_order: int | None = None,
             window: float | None = 0.04, dt_max: float = 1e-4, starts: int = 24, refine: int = 2,
             max_iter: int = 200, ftol: float = 1e-6, xtol: float = 1e-5, gtol: float = 1e-6, bounds: dict | None = None,
             first_order=None, first_order_steps: int = 0, driven: bool = False) -> Prepared:
@@ -1386,8 +1410,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     fs, T = rec.fs, rec.dt
     refine = min(refine, starts)
     band = _resolve_band(band_limit, rec)
-    if isinstance(band_limit, BandLimit):
-        band_order = band_limit.order
+    band_order = _resolve_band_order(band_order, band_limit, band, rec)
     segs = _segments(rec, channel, drop, joint, window)
     if from_record:
         a0, b0 = segs[0][1], segs[0][2]
@@ -1537,8 +1560,9 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
     channel: the record column to fit (default: plate acceleration, else the first channel present).
     drop: which drop of a multi-drop record (default the first); ``joint=True`` fits all drops together.
     band_limit: "record" (apply the filter the record's metadata names), a (low, high) pair in Hz or a
-    :class:`~lfwd_jax.sensor.BandLimit` (its order then replaces band_order), True
-    (the paper's 8-100 Hz unless the record names one) or None. window [s]: fitted span after the impact
+    :class:`~lfwd_jax.sensor.BandLimit` (with its order), True
+    (the paper's 8-100 Hz unless the record names one) or None. band_order: the filter's Butterworth order
+    (1..8, of each part; default: the BandLimit's, else the record's ``# band_order`` line, else 2). window [s]: fitted span after the impact
     onset (None: the whole segment). dt_max [s]: largest simulation step (q = ceil(T / dt_max) substeps).
     starts / refine: size of the global design and number of Levenberg-Marquardt chains (twice that run:
     from the first guess of the impact times and from the best shift of it); max_iter, ftol,
@@ -2100,6 +2124,6 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         converged=bool(converged), iterations=int(out["iterations"]), message=message, warnings=warnings,
         n_samples=m, noise_std=math.sqrt(sigma2), soil=est_soil, device=est_dev, time=times,
         measured=np.where(mask, data, np.nan), fitted=np.where(mask, fitted, np.nan), mask=mask,
-        chains=dict(costs=ccost, codes=ccodes, start_costs=out["start_costs"]), band=band,
+        chains=dict(costs=ccost, codes=ccodes, start_costs=out["start_costs"]), band=band, band_order=spec.band_order,
         force=force if spec.driven else None, load_threshold=load if spec.driven else None, residual_noise=noise,
     )

@@ -14,7 +14,8 @@ column                            series      instrument
 ================================  ==========  ======================================
 
 Other columns are allowed and ignored. Comment lines of the form ``# key = value`` are kept as metadata;
-``# band_limit_hz = 8, 100`` says that the channel went through the device's band-limiting filter.
+``# band_limit_hz = 8, 100`` says that the channel went through the device's band-limiting filter, and
+``# band_order = 4`` gives that filter's Butterworth order (of each part, 1..8; without the line: 2).
 """
 from __future__ import annotations
 
@@ -104,6 +105,25 @@ class Record:
         if not hi < 0.5 * self.fs:
             raise RecordError(field, f"high = {hi:g} Hz must lie below fs/2 = {0.5 * self.fs:g} Hz, got {v!r}")
         return lo, hi
+
+    @property
+    def band_order(self):
+        """The Butterworth order (1..8) of each part of the band limit if the metadata gives one
+        (``# band_order = 4``), else None (a fit then models the default order 2). Only meaningful beside
+        ``band_limit_hz``: a ``band_order`` line without one is an error."""
+        v = self.metadata.get("band_order")
+        if v is None:
+            return None
+        field = f"record {self.name}: band_order"
+        try:
+            order = float(str(v).strip())
+        except ValueError:
+            order = math.nan
+        if not (math.isfinite(order) and order == int(order) and 1 <= order <= 8):
+            raise RecordError(field, f"must be an integer in [1, 8], got {v!r}")
+        if self.metadata.get("band_limit_hz") is None:
+            raise RecordError(field, "is given without band_limit_hz (the corners of the filter it belongs to)")
+        return int(order)
 
     def channel(self, column: str) -> np.ndarray:
         if column not in self.channels:

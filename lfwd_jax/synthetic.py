@@ -27,8 +27,9 @@ def synthetic_record(soil, device: Device | None = None, *, fs: float = 10_000.0
 
     impact_time [s]: the first impact after the trigger (t = 0); noise: standard deviation as a fraction of
     each channel's peak; offset: constant added to every channel; band_limit: (low, high) Hz to filter the
-    channels with :func:`lfwd_jax.sensor.band_limit` (recorded in the metadata), or a
-    :class:`~lfwd_jax.sensor.BandLimit` with both corners and the order 2 that a record's metadata implies.
+    channels with :func:`lfwd_jax.sensor.band_limit` of order 2 (recorded in the metadata), or a
+    :class:`~lfwd_jax.sensor.BandLimit` with both corners and any order (recorded as ``band_order`` where it
+    is not 2).
     """
     device = Device() if device is None else device
     if not fs >= MIN_RATE_HZ:
@@ -68,14 +69,16 @@ def synthetic_record(soil, device: Device | None = None, *, fs: float = 10_000.0
     if band_limit is not None:
         from .sensor import BandLimit, band_corners, band_limit as apply
 
-        if isinstance(band_limit, BandLimit) and (band_limit.low_hz is None or band_limit.high_hz is None
-                                                  or band_limit.order != 2):
-            raise ParameterError("band_limit", "a BandLimit here needs both corners and order 2 (what a record's "
-                                 f"band_limit_hz metadata means), got {band_limit!r}")
+        if isinstance(band_limit, BandLimit) and (band_limit.low_hz is None or band_limit.high_hz is None):
+            raise ParameterError("band_limit", "a BandLimit here needs both corners (what a record's "
+                                 f"band_limit_hz metadata names), got {band_limit!r}")
+        order = band_limit.order if isinstance(band_limit, BandLimit) else 2
         lo, hi = band_corners(band_limit, "band_limit", "here")
         for c in channels:
-            out[c] = np.asarray(apply(out[c], fs, BandLimit(low_hz=lo, high_hz=hi)))
+            out[c] = np.asarray(apply(out[c], fs, BandLimit(low_hz=lo, high_hz=hi, order=order)))
         meta["band_limit_hz"] = f"{lo:g}, {hi:g}"
+        if order != 2:
+            meta["band_order"] = str(order)
     rng = np.random.default_rng(seed)
     for c in channels:
         peak = float(np.max(np.abs(out[c])))

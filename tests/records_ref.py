@@ -22,6 +22,15 @@ COLUMN_SERIES = {
 }
 
 
+def device_chain(x, fs, low=8.0, high=100.0, order=2):
+    """x through a band limit as scipy builds it (Butterworth sections of ``order`` each side; by default the
+    device's 8-100 Hz chain of order 2), from rest: independent of lfwd_jax's own filter."""
+    from scipy.signal import butter, sosfilt
+
+    sos = np.vstack([butter(order, low, "highpass", fs=fs, output="sos"), butter(order, high, "lowpass", fs=fs, output="sos")])
+    return sosfilt(sos, x)
+
+
 _CACHE: dict = {}
 
 

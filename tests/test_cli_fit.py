@@ -16,7 +16,7 @@ import pytest
 
 import lfwd_jax as lf
 from lfwd_jax.cli import main
-from records_ref import reference_record
+from records_ref import device_chain, reference_record
 
 SCENARIO = Path(__file__).resolve().parents[1] / "examples" / "standard_test.toml"
 TRUTH = lf.SawToothNearField(E_dyn_l=6e7, E_dyn_u=1.4e8, K_p=1.0e8)
@@ -97,8 +97,42 @@ def test_fit_keywords_are_checked_and_a_band_limit_object_is_taken(tmp_path):
     b = lf.synthetic_record(TRUTH, band_limit=(8.0, 100.0), noise=0.0, duration=0.05)
     np.testing.assert_array_equal(a.channel("plate_acceleration_m_s2"), b.channel("plate_acceleration_m_s2"))
     assert a.metadata["band_limit_hz"] == "8, 100"
-    with pytest.raises(lf.ParameterError, match="^band_limit: a BandLimit here needs both corners and order 2"):
-        lf.synthetic_record(TRUTH, band_limit=lf.BandLimit(8.0, 100.0, order=4))
+    # another order: filtered so, and said so in the metadata, which a fit of the record then models
+    raw = lf.synthetic_record(TRUTH, noise=0.0, duration=0.05)
+    c = lf.synthetic_record(TRUTH, band_limit=lf.BandLimit(4.0, 150.0, order=4), noise=0.0, duration=0.05)
+    x = raw.channel("plate_acceleration_m_s2")
+    np.testing.assert_allclose(c.channel("plate_acceleration_m_s2"), device_chain(x, raw.fs, 4.0, 150.0, 4),
+                               rtol=0, atol=1e-9 * np.max(np.abs(x)))
+    assert c.metadata["band_limit_hz"] == "4, 150" and c.metadata["band_order"] == "4" and c.band_order == 4
+    assert prepare(c, soil=TRUTH).spec.band_order == 4
+    assert prepare(c, soil=TRUTH, band_order=3).spec.band_order == 3  # the argument over the metadata
+    assert prepare(c, soil=TRUTH, band_limit=(8.0, 100.0)).spec.band_order == 4  # the record's filter's order
+    assert prepare(a, soil=TRUTH).spec.band_order == 2 and "band_order" not in a.metadata
+    with pytest.raises(lf.ParameterError, match=r"^band_order: must be an integer in \[1, 8\], got 9"):
+        prepare(c, soil=TRUTH, band_order=9)
+    with pytest.raises(lf.ParameterError, match="^band_order: is 2, but the BandLimit given as band_limit has order 3"):
+        prepare(c, soil=TRUTH, band_limit=lf.BandLimit(8.0, 100.0, order=3), band_order=2)
+    with pytest.raises(lf.ParameterError, match="^band_limit: a BandLimit here needs both corners"):
+        lf.synthetic_record(TRUTH, band_limit=lf.BandLimit(None, 100.0, order=4))
+
+
+def test_fit_models_the_band_order_the_command_line_gives(tmp_path, capsys):
+    """A reference-solver record through scipy's 4-150 Hz sections of order 4 (1 % sensor noise before the
+    filter), its metadata naming the corners only: ``--band-order 4`` fits it to the noise, and the JSON says
+    which order was modelled. Modelled as the default order 2, the same fit ends at R^2 0.974 (measured), so
+    the option is what gets it right."""
+    raw = reference_record(TRUTH, fs=5_000, impact_time=2.9e-3, seed=41, offset=0.0, noise=0.01)
+    x = device_chain(raw.channel("plate_acceleration_m_s2"), raw.fs, 4.0, 150.0, 4)
+    path = tmp_path / "order4.csv"
+    lf.Record(raw.time, {"plate_acceleration_m_s2": x}, name="order4", metadata={"band_limit_hz": "4, 150"}).write(path)
+    js = tmp_path / "fit.json"
+    rc, out, err = _run(["fit", str(path), "--scenario", str(SCENARIO), "--band-order", "4", "--json", str(js), "-q"], capsys)
+    assert rc == 0, err
+    doc = json.loads(js.read_text())
+    assert doc["converged"] is True and doc["band_order"] == 4 and doc["band_limit_hz"] == [4.0, 150.0]
+    assert doc["r_squared"] > 0.9999, doc["r_squared"]
+    for k, (lo, hi) in doc["ci95"].items():
+        assert lo < getattr(TRUTH, k) < hi, (k, lo, hi)
 
 
 BAD_RECORDS = {
@@ -119,6 +153,11 @@ BAD_RECORDS = {
                          + "".join(f"{k * 1e-4},{k % 7},{2 * (k % 7)}\n" for k in range(400)), "more than once"),
     "band_above_nyquist": ("# band_limit_hz = 8, 6000\ntime_s,plate_acceleration_m_s2\n"
                            + "".join(f"{k * 1e-4},{(k % 50) * (k < 100)}\n" for k in range(400)), "below fs/2 = 5000 Hz"),
+    "band_order_not_integer": ("# band_limit_hz = 8, 100\n# band_order = 4.5\ntime_s,plate_acceleration_m_s2\n"
+                               + "".join(f"{k * 1e-4},{(k % 50) * (k < 100)}\n" for k in range(400)),
+                               "band_order: must be an integer in [1, 8], got '4.5'"),
+    "band_order_alone": ("# band_order = 4\ntime_s,plate_acceleration_m_s2\n"
+                         + "".join(f"{k * 1e-4},{(k % 50) * (k < 100)}\n" for k in range(400)), "given without band_limit_hz"),
 }
 
 
@@ -150,6 +189,9 @@ def test_bad_record_is_one_line_error_and_no_output(case, tmp_path, capsys):
     (["--model", "cone"], "--model: cannot be given with --scenario"),
     (["--band-limit", "8,100", "--no-band-limit"], "not allowed with argument"),
     (["--joint", "--drop", "0"], "--drop: cannot be given with --joint"),
+    (["--band-order", "9"], "--band-order: must be an integer in [1, 8], got 9"),
+    (["--band-order", "two"], "--band-order: must be an integer in [1, 8], got 'two'"),
+    (["--band-order", "4", "--no-band-limit"], "--band-order: cannot be given with --no-band-limit"),
 ])
 def test_bad_arguments_are_one_line_errors(argv, expect, records, tmp_path, capsys):
     scen = tmp_path / "sawtooth.toml"
@@ -233,6 +275,8 @@ def test_record_round_trip(tmp_path):
     ("starts = 5000", "fit.starts: must be an integer in [1, 4096]"),
     ("dt_max = 0", "fit.dt_max: must be a number in [1e-6, 1e-3] s"),
     ("joint = 1", "fit.joint"),
+    ("band_order = 0", "fit.band_order: must be an integer in [1, 8], got 0"),
+    ("band_order = 2.5", "fit.band_order: must be an integer in [1, 8], got 2.5"),
 ])
 def test_bad_fit_section_is_a_one_line_error(section, expect, records, tmp_path, capsys):
     scen = tmp_path / "s.toml"

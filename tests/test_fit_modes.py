@@ -13,7 +13,7 @@ from scipy.integrate import cumulative_trapezoid
 
 import lfwd_jax as lf
 from lfwd_jax import inverse
-from records_ref import reference_record
+from records_ref import device_chain as _device_chain, reference_record
 from test_fit import SOILS, START, TOL, _gradient_point, _impact
 
 
@@ -186,15 +186,6 @@ def test_batch_keeps_going_past_broken_records(tmp_path):
     assert [r["status"] for r in rows] == ["ok", "error", "error", "error"]
     with pytest.raises(lf.ParameterError, match="^parameters: unknown parameter"):
         lf.fit_many(files, soil=START, parameters="E_dyn_l,nonsense", progress=False)
-
-
-def _device_chain(x, fs, low=8.0, high=100.0, order=2):
-    """x through a band limit as scipy builds it (Butterworth sections of ``order`` each side; by default the
-    device's 8-100 Hz chain of order 2), from rest: independent of lfwd_jax's own filter."""
-    from scipy.signal import butter, sosfilt
-
-    sos = np.vstack([butter(order, low, "highpass", fs=fs, output="sos"), butter(order, high, "lowpass", fs=fs, output="sos")])
-    return sosfilt(sos, x)
 
 
 #: What a band-limited record of _chain_record holds: its column, and where the sensor noise entered.
