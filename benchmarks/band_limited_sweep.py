@@ -11,7 +11,7 @@ below R^2 = 0.9999 (a flag, not a proof, of a chain stopped away from the minimu
 |estimate - truth| / sd; the totals follow. Compare versions by running the script with PYTHONPATH set to
 another commit's package (git archive COMMIT lfwd_jax | tar -x -C DIR).
 
-Run:  python benchmarks/band_limited_sweep.py [--fs 2000,5000,10000] [--json OUT.json]
+Run:  python benchmarks/band_limited_sweep.py [--fs 2000,5000,10000] [--refine N] [--starts N] [--json OUT.json]
 """
 from __future__ import annotations
 
@@ -45,7 +45,10 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fs", default="2000,5000,10000", help="sampling rates [Hz], comma-separated")
     ap.add_argument("--json", help="write every fit's figures here")
+    ap.add_argument("--refine", type=int, help="the fit's refine (chains per start; default lf.fit's)")
+    ap.add_argument("--starts", type=int, help="the fit's starts (size of the design; default lf.fit's)")
     args = ap.parse_args(argv)
+    extra = {k: v for k, v in (("refine", args.refine), ("starts", args.starts)) if v is not None}
     rng = np.random.default_rng(2026)
     truths = soils(rng)
     rows = []
@@ -62,7 +65,7 @@ def main(argv=None) -> None:
                         meta.append((name, imp))
                 t0 = time.perf_counter()
                 fits = lf.fit_many(recs, soil=START, channel=col, band_limit=lf.BandLimit(lo, hi, order), progress=False,
-                                   chunk=len(recs)).results
+                                   chunk=len(recs), **extra).results
                 took = time.perf_counter() - t0
                 group = []
                 for r, (name, imp) in zip(fits, meta):

@@ -683,30 +683,46 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
 #: Chain code of a chain stopped because another chain converged lower than it could reach.
 DROPPED = 7
 
+#: A chain in its first descent is dropped only after this many iterations in a row in which another chain had
+#: converged below the optimum of its local Gauss-Newton model (:func:`_levenberg_marquardt`).
+DROP_PATIENCE = 10
+
 
 def _levenberg_marquardt(spec: Spec, u_starts, obs, soil, device, lo, hi):
     """Levenberg-Marquardt chains from the rows of ``u_starts``, stepped together in one loop.
 
     A chain still in its first descent is dropped (code ``DROPPED``) once another chain has converged to a
-    cost below the optimum of its own local Gauss-Newton model: it cannot win, and a vmapped loop would
-    otherwise run every batch entry for as long as its slowest chain. Returns the stacked final states.
+    cost below the optimum of its own local Gauss-Newton model for ``DROP_PATIENCE`` iterations in a row: it
+    is unlikely to win, and a vmapped loop would otherwise run every batch entry for as long as its slowest
+    chain. Not at once: that model is no bound on what the chain reaches. On a 2 kHz acceleration record
+    through 4-150 Hz of order 4 a chain whose model promised no less than the 1.94 of another (wrong) chain
+    went on from 3.05 to the minimum, 0.20, in 7 iterations; dropped at once, it left the fit 14-23 % off
+    with K_p at its bound (docs/fit.md). Returns the stacked final states.
     """
     init, step, predicted_minimum, m_valid = _lm_chain(spec, obs, soil, device, lo, hi)
     converged_codes = jnp.asarray(_CONVERGED_CODES)
 
-    def active(st):
+    def behind(st):
+        """Chains in their first descent whose local model cannot reach the best converged cost."""
         conv = jnp.isin(st["code"], converged_codes)
         best = jnp.min(jnp.where(conv, st["cost"], jnp.inf))
         first = (st["code"] == 0) & ~st["trial"] & ~jnp.isfinite(st["best"]["cost"]) & ~st["fresh"]
-        dropped = first & (jax.vmap(predicted_minimum)(st) > best)
+        return first & (jax.vmap(predicted_minimum)(st) > best)
+
+    def active(st):
+        dropped = st["behind"] >= DROP_PATIENCE
         return (st["code"] == 0) & ~dropped, dropped
 
     def body(st):
         run, _ = active(st)
         new = jax.vmap(step)(st)
-        return jax.tree.map(lambda a, b: jnp.where(run.reshape(run.shape + (1,) * (a.ndim - 1)), a, b), new, st)
+        new = jax.tree.map(lambda a, b: jnp.where(run.reshape(run.shape + (1,) * (a.ndim - 1)), a, b), new, st)
+        new["behind"] = jnp.where(run & behind(new), new["behind"] + 1, jnp.where(run, 0, new["behind"]))
+        return new
 
-    st = jax.lax.while_loop(lambda s: jnp.any(active(s)[0]), body, jax.vmap(init)(u_starts))
+    st0 = jax.vmap(init)(u_starts)
+    st0["behind"] = jnp.zeros(u_starts.shape[0], jnp.int32)
+    st = jax.lax.while_loop(lambda s: jnp.any(active(s)[0]), body, st0)
     code = jnp.where(active(st)[1], DROPPED, st["code"])
     return dict(u=st["u"], cost=st["cost"], J=st["J"], r=st["r"], iterations=st["it"], code=code,
                 m=jnp.broadcast_to(m_valid, code.shape))
