@@ -475,10 +475,14 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     stops in the wrong sample interval. So each impact time starts free; once a rejected step crossed a
     sample time (or at the first convergence) every impact time is confined to its current sample interval,
     where the cost is smooth. After convergence each drop's impact time is tried once in the neighbouring
-    interval across its nearer edge if it lies within ``TRIAL_ZONE`` of it and a rejected step has not just
-    found that interval worse (walking on while that lowers the cost and the time lies within ``TRIAL_ZONE`` of
-    the far edge); a trial whose Gauss-Newton prediction cannot beat the best cost is dropped after one
-    evaluation.
+    interval across its nearer edge if it lies within ``TRIAL_ZONE`` of it (walking on while that lowers the
+    cost and the time lies within ``TRIAL_ZONE`` of the far edge); a trial whose Gauss-Newton prediction
+    cannot beat the best cost is dropped after one evaluation, or after ``DROP_PATIENCE`` iterations in a row
+    in which it cannot. Also where a rejected step had crossed that edge: the point that step reached was
+    worse, the interval's minimum need not be (until 2026-12-24 such trials were not made, and a 2 kHz
+    record's chains stopped at an interval's edge half a sample from the minimum beyond it, R^2 0.99964);
+    but such a trial does not walk on (walking, chains converged six intervals late took 30 iterations per
+    interval back, and the batch waited for them).
     Velocity and displacement records have no such jump (v has a kink at the impact, z not even that): their
     impact times are never confined, and not tried across edges. Confined, a chain started 3 samples early
     on a 2 kHz velocity record stopped in a wrong interval with the moduli 5-7 std off (docs/fit.md).
@@ -607,11 +611,16 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         # a rejected step that crossed a sample time: confine the impact times to their intervals from now on
         crossed = jnp.any(interval(u_lm) != interval(u))
         new["locked"] = (st["locked"] | (lm_step & ~accept & crossed) | pending) & ~continuous
-        # remember, per drop, the edge such a rejected step crossed: the interval beyond it was just found worse
+        # remember, per drop, the edge such a rejected step crossed: a trial across it is made, but not walked on
         side = jnp.sign(interval(u_lm) - interval(u))
         new["rejected_side"] = jnp.where(lm_step & ~accept & ~st["locked"] & (side != 0), side, st["rejected_side"])
         # a trial in the neighbouring interval whose Gauss-Newton optimum cannot beat the best: drop it
-        hopeless = pending & (gn_optimum(u_eval, True, J_new, r_new, cost_new) >= st["best"]["cost"])
+        # a trial in the neighbouring interval whose Gauss-Newton optimum stays above the best for DROP_PATIENCE
+        # iterations: leave it too (such trials crawled on for 100-170 iterations and ended higher; sweep)
+        behind_best = st["trial"] & ~pending & (cur["cost"] - gain >= st["best"]["cost"])
+        new["trial_behind"] = jnp.where(behind_best, st["trial_behind"] + 1, 0)
+        hopeless = ((pending & (gn_optimum(u_eval, True, J_new, r_new, cost_new) >= st["best"]["cost"]))
+                    | (new["trial_behind"] >= DROP_PATIENCE))
         done_here = (code > 0) | hopeless  # this chain position has converged (or stalled, or is abandoned)
         best = st["best"]
         better = (code > 0) & (code < 4) & (cur["cost"] < best["cost"])
@@ -626,7 +635,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         # interval need not sit at its edge (a jump at the impact from a precompressed buffer, and a modulus
         # that shifts the pulse: one interval early at 0.69 of it, E_dyn 13 % low; docs/fit.md)
         at_far = jnp.where(st["direction"] > 0, t_d >= (k0_d - TRIAL_ZONE) * T, t_d <= (k0_d - 1.0 + TRIAL_ZONE) * T)
-        walk = st["trial"] & better & at_far
+        walk = st["trial"] & better & at_far & ~st["across_rejected"]
         cursor = jnp.where(st["trial"] & ~walk, d + 1, d)
         # restart from the best position (a failed trial returns there)
         u_base = jnp.where(walk | ~st["trial"], cur["u"], best_new["u"])
@@ -635,11 +644,11 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         # can get to the jump it cannot place)
         frac = u_base[t_sl] / T - jnp.floor(u_base[t_sl] / T)
         nearer_side = jnp.where(frac > 0.5, 1.0, -1.0)
-        candidate = ((jnp.minimum(frac, 1.0 - frac) < TRIAL_ZONE) & (nearer_side != new["rejected_side"])
-                     & (jnp.arange(Dt) >= cursor) & ~no_trials)
+        candidate = (jnp.minimum(frac, 1.0 - frac) < TRIAL_ZONE) & (jnp.arange(Dt) >= cursor) & ~no_trials
         cursor = jnp.where(walk, d, jnp.where(jnp.any(candidate), jnp.argmax(candidate), Dt))
         next_d = jnp.minimum(cursor, Dt - 1)
         direction = jnp.where(walk, st["direction"], nearer_side[next_d])
+        across_rejected = jnp.where(walk, st["across_rejected"], direction == new["rejected_side"][next_d])
         go = done_here & (cursor < Dt) & (it < max_iter) & ~bad_start
         stop = done_here & ~go
         restore = done_here & st["trial"] & ~walk  # leave the failed trial: back to the best position
@@ -647,6 +656,7 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
             new[k] = jnp.where(restore | stop, best_new[k], new[k])
         new.update(best=best_new, cursor=jnp.where(done_here, cursor, d),
                    direction=jnp.where(go, direction, st["direction"]), trial=jnp.where(done_here, go, st["trial"]),
+                   across_rejected=jnp.where(go, across_rejected, st["across_rejected"]),
                    pending=go,
                    u_next=jnp.where(go, switch_to(u_base, next_d, direction), st["u_next"]))
         final_code = jnp.where(jnp.isfinite(best_new["cost"]), best_new["code"], code)
@@ -667,8 +677,8 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         zero_i, false = jnp.asarray(0), jnp.asarray(False)
         best0 = dict(u=u0, cost=inf, J=J0, r=r0, code=jnp.asarray(4))
         st = dict(u=u0, cost=inf, J=J0, r=r0, lam=jnp.asarray(1e-3), it=zero_i, code=zero_i, nu=jnp.asarray(2.0),
-                  locked=false, trial=false, rejected_side=jnp.zeros(Dt), cursor=zero_i, direction=jnp.asarray(0.0),
-                  pending=false, fresh=jnp.asarray(True), u_next=u0, best=best0)
+                  locked=false, trial=false, rejected_side=jnp.zeros(Dt), across_rejected=false, cursor=zero_i, direction=jnp.asarray(0.0),
+                  pending=false, fresh=jnp.asarray(True), u_next=u0, best=best0, trial_behind=zero_i)
         if first_order:
             st.update(fo_left=jnp.asarray(spec.first_order_steps), fo_state=spec.first_order.init(u0 / scale), c0=inf)
         return st

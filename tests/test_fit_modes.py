@@ -398,24 +398,33 @@ def test_low_rate_velocity_behind_a_steep_low_pass_finds_the_impact_and_the_mini
             assert abs(res.parameters[k] - getattr(truth, k)) < 3 * res.std[k], (res.record, k)
 
 
-def test_a_chain_is_not_dropped_while_its_local_model_only_looks_hopeless():
-    """A 2 kHz acceleration record (stiff soil) through 4-150 Hz Butterworth sections of order 4 (scipy's).
-    One chain converged at a wrong minimum (cost 1.94, K_p at its upper bound); another, still descending
-    at a cost of 3.05, was dropped at once because the undamped Gauss-Newton model of its position promised
-    no less than 1.94, and the fit ended at R^2 0.99789, E_dyn_l and E_dyn_u 3.3 and 6.2 sd (14 and 23 %) low
-    and the impact half a sample early. Run on, that chain reached the minimum (0.20) in 7 iterations: the
-    local model is no bound. A chain is now dropped only after inverse.DROP_PATIENCE such iterations in a
-    row."""
-    truth, fs, chan = SOILS["stiff"], 2_000.0, "plate_acceleration_m_s2"
-    band = lf.BandLimit(4.0, 150.0, 4)
-    raw = reference_record(truth, fs=fs, impact_time=2.57e-3, seed=902, offset=0.0, channels=(chan,))
-    rec = lf.Record(raw.time, {chan: _device_chain(raw.channels[chan], fs, band.low_hz, band.high_hz, band.order)})
-    res = lf.fit(rec, soil=START, channel=chan, band_limit=band)
-    assert res.converged, res.message
-    assert res.r_squared > 0.9995, res.r_squared  # 0.99978 at the minimum: the noise through the chain at 2 kHz
-    assert abs(res.impact_time_s[0] - 2.57e-3) < 0.2 / fs
-    for k in TOL:
-        assert abs(res.parameters[k] - getattr(truth, k)) < 3 * res.std[k], k
+def test_low_rate_acceleration_behind_a_steep_low_pass_reaches_the_minimum():
+    """2 kHz acceleration records through 4-150 Hz Butterworth sections of order 4 (scipy's), where two rules
+    of the chains had left the fit away from its minimum:
+
+    - stiff soil: one chain converged at a wrong minimum (cost 1.94, K_p at its upper bound); another, still
+      descending at 3.05, was dropped at once because the undamped Gauss-Newton model of its position
+      promised no less than 1.94. The fit ended at R^2 0.99789, E_dyn_l and E_dyn_u 3.3 and 6.2 sd (14 and
+      23 %) low, the impact half a sample early. Run on, that chain reached the minimum (0.20, R^2 0.99978:
+      the noise through the chain at 2 kHz) in 7 iterations. Now a chain is dropped only after
+      inverse.DROP_PATIENCE such iterations in a row.
+    - a softer drawn soil: three chains stopped at an interval's edge half a sample from the minimum beyond
+      it, and the trial across that edge was not made because a rejected step had crossed it (to a worse
+      point); the fit ended at a kink of the cost (R^2 0.99964, the moduli 3-4 % low). Now the trial is made.
+    """
+    fs, chan, band = 2_000.0, "plate_acceleration_m_s2", lf.BandLimit(4.0, 150.0, 4)
+    cases = [(SOILS["stiff"], 2.57e-3, 902, 0.9995),
+             (lf.SawToothNearField(E_dyn_l=4.38e7, E_dyn_u=9.07e7, K_p=7.0e7), 3.23e-3, 900, 0.9999)]
+    recs = []
+    for truth, t_imp, seed, _ in cases:
+        raw = reference_record(truth, fs=fs, impact_time=t_imp, seed=seed, offset=0.0, channels=(chan,))
+        recs.append(lf.Record(raw.time, {chan: _device_chain(raw.channels[chan], fs, band.low_hz, band.high_hz, band.order)}))
+    for res, (truth, t_imp, seed, r2) in zip(lf.fit_many(recs, soil=START, channel=chan, band_limit=band, progress=False).results, cases):
+        assert res.converged, res.message
+        assert res.r_squared > r2, (seed, res.r_squared)
+        assert abs(res.impact_time_s[0] - t_imp) < 0.2 / fs, seed
+        for k in TOL:
+            assert abs(res.parameters[k] - getattr(truth, k)) < 3 * res.std[k], (seed, k)
 
 
 def test_device_integrated_velocity_is_told_from_a_geophones():
