@@ -1204,15 +1204,10 @@ def _resolve_band(band_limit, record: Record):
 
 
 def _resolve_band_order(band_order, band_limit, band, record: Record) -> int:
-    """The modelled filter's Butterworth order: band_order if given (an integer in [1, 8]), else a
+    """The modelled filter's Butterworth order: band_order if given (checked by :func:`_settings`), else a
     BandLimit's own order, else the record's ``band_order`` metadata (also under corners given as a pair: the
     line describes the device's filter), else 2. Without a band limit: 2 (unused)."""
     if band_order is not None:
-        if isinstance(band_order, bool) or not isinstance(band_order, (int, np.integer)) or not 1 <= band_order <= 8:
-            raise ParameterError("band_order", f"must be an integer in [1, 8], got {band_order!r}")
-        if isinstance(band_limit, BandLimit) and band_limit.order != band_order:
-            raise ParameterError("band_order", f"is {band_order}, but the BandLimit given as band_limit has order "
-                                 f"{band_limit.order}: give one of them")
         return int(band_order) if band is not None else 2
     if isinstance(band_limit, BandLimit):
         return band_limit.order
@@ -1273,7 +1268,8 @@ class Prepared:
     load: np.ndarray = None  # (drops,) the level [N] above which that force counts as loaded (zeros otherwise)
 
 
-def _settings(starts, refine, max_iter, window, dt_max):
+def _settings(starts, refine, max_iter, window, dt_max, band_limit="record", band_order=None):
+    """The fit's settings that do not depend on a record (checked once by fit_many, not per record)."""
     for name, val, lo, hi in (("starts", starts, 1, 4096), ("refine", refine, 1, 64), ("max_iter", max_iter, 1, 10000)):
         if isinstance(val, bool) or not isinstance(val, int) or not lo <= val <= hi:
             raise ParameterError(name, f"must be an integer in [{lo}, {hi}], got {val!r}")
@@ -1283,6 +1279,12 @@ def _settings(starts, refine, max_iter, window, dt_max):
         raise ParameterError("window", f"must be in [0.01, 5] s, got {window!r}")
     if not (isinstance(dt_max, (int, float)) and 1e-6 <= dt_max <= 1e-3):
         raise ParameterError("dt_max", f"must be in [1e-6, 1e-3] s, got {dt_max!r}")
+    if band_order is not None:
+        if isinstance(band_order, bool) or not isinstance(band_order, (int, np.integer)) or not 1 <= band_order <= 8:
+            raise ParameterError("band_order", f"must be an integer in [1, 8], got {band_order!r}")
+        if isinstance(band_limit, BandLimit) and band_limit.order != band_order:
+            raise ParameterError("band_order", f"is {band_order}, but the BandLimit given as band_limit has order "
+                                 f"{band_limit.order}: give one of them")
 
 
 #: Keys of a scenario's [fit] section (defaults of :func:`fit`, :func:`fit_many` and
@@ -1323,7 +1325,7 @@ def fit_section(scenario) -> dict:
             raise bad
         elif key == "joint" and not isinstance(value, bool):
             raise bad
-        elif key == "band_order":  # its range: _resolve_band_order (the error then names fit.band_order too)
+        elif key == "band_order":  # its range: _settings (the error then names fit.band_order too)
             if isinstance(value, bool) or not isinstance(value, int):
                 raise bad
         elif key in ("drop", "starts"):
@@ -1415,7 +1417,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
             max_iter: int = 200, ftol: float = 1e-6, xtol: float = 1e-5, gtol: float = 1e-6, bounds: dict | None = None,
             first_order=None, first_order_steps: int = 0, driven: bool = False) -> Prepared:
     """Read and validate one record and set up its fit (see :func:`fit` for the arguments)."""
-    _settings(starts, refine, max_iter, window, dt_max)
+    _settings(starts, refine, max_iter, window, dt_max, band_limit, band_order)
     soil, device, from_record = _model_setup(scenario, soil, device)
     rec = record if isinstance(record, Record) else read_record(record, require=None)
     if channel is None:
@@ -1690,7 +1692,8 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
     # settings that do not depend on a record are checked once: a bad one is not a bad record
     defaults = inspect.signature(prepare).parameters
     try:
-        _settings(*(kwargs.get(k, defaults[k].default) for k in ("starts", "refine", "max_iter", "window", "dt_max")))
+        _settings(*(kwargs.get(k, defaults[k].default)
+                    for k in ("starts", "refine", "max_iter", "window", "dt_max", "band_limit", "band_order")))
         soil, device, from_record = _model_setup(scenario, kwargs.get("soil"), kwargs.get("device"))
         if not from_record:
             fitted = kwargs.get("parameters")

@@ -203,6 +203,17 @@ def test_bad_arguments_are_one_line_errors(argv, expect, records, tmp_path, caps
     assert not js.exists()
 
 
+def test_a_bad_band_order_fails_a_batch_once_before_any_record(records, tmp_path, capsys):
+    """A setting that does not depend on a record is bad input (one line, status 2, no summary), not a failure
+    of every record of the batch (status 3 with a summary of failures, as until 2026-12-24)."""
+    table = tmp_path / "summary.csv"
+    files = [str(records / n) for n in ("site0.csv", "site1.csv")]
+    rc, out, err = _run(["fit", *files, "--scenario", str(SCENARIO), "--band-order", "9", "--summary", str(table)], capsys)
+    assert rc == 2, err
+    assert err.strip() == "lfwd: error: --band-order: must be an integer in [1, 8], got 9"
+    assert not table.exists()
+
+
 def test_no_traceback_in_a_real_process(tmp_path):
     rec = tmp_path / "r.csv"
     rec.write_text("time_s,plate_acceleration_m_s2\n0,1\n0.0001,nan\n")
