@@ -402,7 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     f = sub.add_parser("fit", help="back-calculate soil parameters from record CSV files (plate acceleration etc.)")
-    f.add_argument("records", nargs="+", help="record CSV file(s): time_s and a channel column (docs/records.md)")
+    f.add_argument("records", nargs="+", help="record CSV file(s): time_s (or time_ms) and a channel column, in SI or the units of docs/records.md")
     f.add_argument("--scenario", help="scenario TOML: soil model, starting values and device (else --model)")
     f.add_argument("--model", help=f"soil model without a scenario (default {DEFAULT_MODEL}); starting values from the record")
     f.add_argument("--fit", help="comma-separated parameters to fit (default for sawtooth+nearfield: E_dyn_l,E_dyn_u,K_p)")

@@ -76,7 +76,7 @@ from .constants import EVD_STRESS
 from .device import Device
 from .errors import ParameterError
 from .sensor import BandLimit, band_corners, lowpass_delay, noise_autocorrelation
-from .records import CHANNELS, DRIVEN_MIN_RATE_HZ, Record, RecordError, check_rate, detect_drops, read_record
+from .records import CHANNELS, DRIVEN_MIN_RATE_HZ, Record, RecordError, check_rate, detect_drops, read_record, si_column
 from .soil import SOIL_MODELS, cone_stiffness
 from .units import split_unit
 from .solver import Options, check_resolution, resolution_check, simulate_shifted
@@ -1425,6 +1425,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
         if not motion:
             raise RecordError(f"record {rec.name}", f"has no motion channel to fit (columns: {', '.join(rec.channels)})")
         channel = motion[0]
+    channel = si_column(channel)  # the file's name in other units (plate_acceleration_g) names its SI column
     if channel not in CHANNELS:
         raise ParameterError("channel", f"must be one of {', '.join(CHANNELS)}, got {channel!r}")
     if driven:
@@ -1698,7 +1699,7 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
         if not from_record:
             fitted = kwargs.get("parameters")
             resolve_parameters(DEFAULT_FIT[soil.name] if fitted is None else fitted, soil, device, kwargs.get("bounds"))
-        if kwargs.get("channel") is not None and kwargs["channel"] not in CHANNELS:
+        if kwargs.get("channel") is not None and si_column(kwargs["channel"]) not in CHANNELS:
             raise ParameterError("channel", f"must be one of {', '.join(CHANNELS)}, got {kwargs['channel']!r}")
     except ParameterError as e:
         raise _named(e, from_section) from None

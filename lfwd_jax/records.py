@@ -13,7 +13,9 @@ column                            series      instrument
 ``buffer_force_N``                Fb          load cell under the buffer (ASTM E2583)
 ================================  ==========  ======================================
 
-Other columns are allowed and ignored. Comment lines of the form ``# key = value`` are kept as metadata;
+A column may also be given in the units device exports often use (:data:`UNIT_COLUMNS`: ``time_ms``,
+``plate_acceleration_g``, ``plate_velocity_mm_s``, ``plate_displacement_mm``, ``buffer_force_kN``); it is
+converted to the SI column on reading. Other columns are allowed and ignored. Comment lines of the form ``# key = value`` are kept as metadata;
 ``# band_limit_hz = 8, 100`` says that the channel went through the device's band-limiting filter, and
 ``# band_order = 4`` gives that filter's Butterworth order (of each part, 1..8; without the line: 2).
 """
@@ -28,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ._io import write_atomic
+from .constants import STANDARD_GRAVITY
 from .errors import ParameterError
 
 #: Channel column -> name of the simulated series it measures.
@@ -37,6 +40,24 @@ CHANNELS = {
     "plate_displacement_m": "zp",
     "buffer_force_N": "Fb",
 }
+
+#: Columns in other units that a record file may hold instead of the SI ones: name -> (SI column, factor to
+#: SI). Device exports often give the time in ms, the acceleration in g (standard gravity, 9.80665 m/s^2), the
+#: settlement in mm. They are converted on reading; a Record holds, and writes, the SI columns.
+UNIT_COLUMNS = {
+    "time_ms": ("time_s", 1e-3),
+    "plate_acceleration_g": ("plate_acceleration_m_s2", STANDARD_GRAVITY),
+    "plate_velocity_mm_s": ("plate_velocity_m_s", 1e-3),
+    "plate_displacement_mm": ("plate_displacement_m", 1e-3),
+    "buffer_force_kN": ("buffer_force_N", 1e3),
+}
+
+
+def si_column(name: str) -> str:
+    """The SI column of a column name: ``plate_acceleration_g`` -> ``plate_acceleration_m_s2``; any other name
+    is returned as it is."""
+    return UNIT_COLUMNS.get(name, (name, 1.0))[0]
+
 
 #: Lowest sampling rate accepted [Hz]: the contact pulse (15-20 ms) then spans at least 15 samples. Fits of
 #: reference-solver records at 1 kHz (1 % noise) recover the soil with honest intervals: over 33 records
@@ -74,7 +95,10 @@ class Record:
         where = f"record {self.name}"
         unknown = [c for c in self.channels if c not in CHANNELS]
         if unknown:
-            raise RecordError(where, f"unknown channel columns {unknown}; allowed: {', '.join(CHANNELS)}")
+            other = [c for c in unknown if si_column(c) in CHANNELS]
+            hint = (f" ({', '.join(f'{c}: give its values in SI as {si_column(c)}' for c in other)}; only a record "
+                    "file may use other units, read_record converts them)") if other else ""
+            raise RecordError(where, f"unknown channel columns {unknown}; allowed: {', '.join(CHANNELS)}{hint}")
         if not self.channels:
             raise RecordError(where, f"has no channel; expected one of: {', '.join(CHANNELS)}")
         t = np.asarray(self.time, dtype=np.float64)
@@ -153,7 +177,8 @@ def _parse_band(value, field: str):
 
 def read_record(path, require: str | None = "plate_acceleration_m_s2") -> Record:
     """Read and validate a record CSV; ``require`` names a channel column that must be present. Fields are
-    separated by commas, or by semicolons or tabs (then a decimal comma is read as a point).
+    separated by commas, or by semicolons or tabs (then a decimal comma is read as a point). Columns in the
+    other units of :data:`UNIT_COLUMNS` (``time_ms``, ``plate_acceleration_g``, ...) are converted to SI.
 
     Raises RecordError (one line, naming the file and the problem) for: a missing or empty file, no
     header, a missing ``time_s`` or channel column, non-numeric, NaN or inf values, a time column that
@@ -215,14 +240,22 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
     twice = sorted({h for h in header if h and header.count(h) > 1})
     if twice:
         raise RecordError(where, f"has the column(s) {', '.join(twice)} more than once; keep one of each")
-    if "time_s" not in header:
-        raise RecordError(where, f"has no 'time_s' column (header: {', '.join(header)})")
-    present = [c for c in header if c in CHANNELS]
+    si = [si_column(h) for h in header]  # a column in other units (time_ms, plate_acceleration_g, ...) -> its SI one
+    same = [(a, b) for i, a in enumerate(header) for b in header[i + 1:] if si_column(a) == si_column(b) and a != b]
+    if same:
+        a, b = same[0]
+        raise RecordError(where, f"has both {a} and {b}, the same quantity in two units; keep one")
+    if "time_s" not in si:
+        raise RecordError(where, f"has no 'time_s' (or 'time_ms') column (header: {', '.join(header)})")
+    present = [c for c in si if c in CHANNELS]
     if not present:
-        raise RecordError(where, f"has no channel column; expected one of: {', '.join(CHANNELS)}")
-    if require is not None and require not in header:
-        raise RecordError(where, f"has no column {require!r} (channel columns present: {', '.join(present)})")
-    cols = {h: i for i, h in enumerate(header)}
+        raise RecordError(where, f"has no channel column; expected one of: {', '.join(CHANNELS)} "
+                                 f"(or in other units: {', '.join(u for u in UNIT_COLUMNS if u != 'time_ms')})")
+    if require is not None and si_column(require) not in si:
+        raise RecordError(where, f"has no column {require!r} (channel columns present: "
+                                 f"{', '.join(h for h in header if si_column(h) in CHANNELS)})")
+    cols = {c: i for i, c in enumerate(si)}  # SI column -> its field in a row
+    named = {c: header[i] for c, i in cols.items()}  # SI column -> the file's name of it, for the errors
     data = {c: [] for c in ["time_s"] + present}
     for k, row in enumerate(reader, start=1):
         lineno = f"{k} (line {file_lines[k]} of the file)" if k < len(file_lines) else str(k)
@@ -236,10 +269,16 @@ def parse_record(text: str, name: str = "record", require: str | None = "plate_a
                 # with a semicolon or a tab between the fields a comma is a decimal comma (1,5e-3)
                 data[c].append(float(cell if delimiter == "," else cell.replace(",", ".")))
             except ValueError:
-                raise RecordError(f"{where}: {c}", f"data row {lineno} is not a number: {cell!r}") from None
-    arrays = {c: np.asarray(v, dtype=np.float64) for c, v in data.items()}
+                raise RecordError(f"{where}: {named[c]}", f"data row {lineno} is not a number: {cell!r}") from None
+    arrays = {c: np.asarray(v, dtype=np.float64) * UNIT_COLUMNS.get(named[c], (c, 1.0))[1] for c, v in data.items()}
     t = arrays.pop("time_s")
-    return Record(time=t, channels=arrays, name=name, metadata=metadata)  # validated by Record
+    try:
+        return Record(time=t, channels=arrays, name=name, metadata=metadata)  # validated by Record
+    except RecordError as e:  # name the file's column, where it was in other units (values stay quoted in SI)
+        column = e.field.rpartition(": ")[2]
+        if named.get(column, column) == column:
+            raise
+        raise RecordError(f"{where}: {named[column]}", f"{e.message} (converted to {column})") from None
 
 
 def check_rate(where: str, fs: float, minimum: float = MIN_RATE_HZ, of: str = "") -> None:
@@ -365,4 +404,5 @@ def detect_drops(signal, fs: float, min_gap_s: float = 0.2, level: float = 0.5,
     return [(bounds[i], bounds[i + 1]) for i in range(len(groups))]
 
 
-__all__ = ["CHANNELS", "Record", "RecordError", "detect_drops", "parse_record", "read_record", "write_record"]
+__all__ = ["CHANNELS", "UNIT_COLUMNS", "Record", "RecordError", "detect_drops", "parse_record", "read_record", "si_column",
+           "write_record"]

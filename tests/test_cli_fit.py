@@ -274,6 +274,69 @@ def test_record_round_trip(tmp_path):
         lf.read_record(tmp_path / "mixed.csv")
 
 
+def _in_units(rec, time_column, column, factor, sep=","):
+    """The CSV text of a one-channel record with its time in ``time_column`` and its channel as ``column``, the
+    SI values divided by ``factor`` (with sep ";" written with decimal commas, as such spreadsheets do)."""
+    si = lf.records.si_column(column)
+    scale = 1e3 if time_column == "time_ms" else 1.0
+    rows = [f"{t * scale!r}{sep}{x / factor!r}" for t, x in zip(rec.time.tolist(), rec.channels[si].tolist())]
+    if sep != ",":
+        rows = [r.replace(".", ",") for r in rows]
+    return "# band_limit_hz = 8, 100\n" + f"{time_column}{sep}{column}\n" + "\n".join(rows) + "\n"
+
+
+@pytest.mark.parametrize("column, factor", [("plate_acceleration_g", 9.80665), ("plate_velocity_mm_s", 1e-3),
+                                            ("plate_displacement_mm", 1e-3), ("buffer_force_kN", 1e3)])
+def test_a_record_in_the_units_of_a_device_export_is_read_in_si(column, factor, tmp_path):
+    """time_ms, plate_acceleration_g (standard gravity), plate_velocity_mm_s, plate_displacement_mm and
+    buffer_force_kN are converted on reading: the record, and the data the fit is given, equal those of the
+    SI file to round-off; a fit may name the channel by the file's column."""
+    si = lf.records.si_column(column)
+    ref = reference_record(TRUTH, fs=5_000, impact_time=2.7e-3, seed=40, channels=(si,))
+    ref.write(tmp_path / "si.csv", comments={"band_limit_hz": "8, 100"})
+    (tmp_path / "export.csv").write_text(_in_units(ref, "time_ms", column, factor, sep=";"))
+    a, b = lf.read_record(tmp_path / "si.csv", require=None), lf.read_record(tmp_path / "export.csv", require=None)
+    assert list(b.channels) == [si] and b.band_limit == a.band_limit == (8.0, 100.0)
+    np.testing.assert_allclose(b.time, a.time, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(b.channels[si], a.channels[si], rtol=1e-15, atol=0)
+    assert b.channels[si].max() > 1e-9 and a.fs == pytest.approx(b.fs, rel=1e-12)
+    if si == "buffer_force_N":
+        return  # the buffer force alone is no motion channel to fit
+    from lfwd_jax import inverse
+    p, q = (inverse.prepare(tmp_path / f, lf.load(SCENARIO), channel=c)
+            for f, c in (("si.csv", si), ("export.csv", column)))
+    assert q.channel == si and q.band == p.band
+    np.testing.assert_allclose(q.data, p.data, rtol=1e-14, atol=1e-14 * np.max(np.abs(p.data)))
+    np.testing.assert_array_equal(q.mask, p.mask)
+
+
+@pytest.mark.parametrize("text, expect", [
+    ("time_ms,plate_acceleration_g,plate_acceleration_m_s2\n0,1,2\n",
+     "has both plate_acceleration_g and plate_acceleration_m_s2, the same quantity in two units; keep one"),
+    ("time_ms,time_s,plate_acceleration_g\n0,1,2\n", "has both time_ms and time_s"),
+    ("t_ms,plate_acceleration_g\n0,1\n", "has no 'time_s' (or 'time_ms') column"),
+    ("time_ms,plate_acceleration_G\n0,1\n", "(or in other units: plate_acceleration_g, plate_velocity_mm_s"),
+    ("time_ms,plate_acceleration_g\n0,1\n0.2,nan\n0.4,1\n", "plate_acceleration_g: holds NaN or inf values "
+     "(first at sample 1, t = 0.0002 s) (converted to plate_acceleration_m_s2)"),
+    ("time_ms,plate_acceleration_g\n0,1\n0.2,x\n", "plate_acceleration_g: data row 2 (line 3 of the file) is not a number: 'x'"),
+    ("time_ms,plate_velocity_mm_s\n" + "".join(f"{2 * i},{i}\n" for i in range(20)),
+     "time_ms: sampling rate 500 Hz is below the 1000 Hz minimum (converted to time_s)"),
+])
+def test_a_bad_record_in_other_units_names_the_files_column(text, expect, tmp_path, capsys):
+    (tmp_path / "r.csv").write_text(text)
+    js = tmp_path / "out.json"
+    rc, out, err = _run(["fit", str(tmp_path / "r.csv"), "--scenario", str(SCENARIO), "--json", str(js)], capsys)
+    assert rc == 2, err
+    assert len(err.strip().splitlines()) == 1 and expect in err and "record r.csv" in err, err
+    assert not js.exists()
+
+
+def test_a_record_built_in_python_says_to_give_si_values():
+    t = np.arange(1000) / 5_000.0
+    with pytest.raises(lf.RecordError, match=r"plate_acceleration_g: give its values in SI as plate_acceleration_m_s2"):
+        lf.Record(time=t, channels={"plate_acceleration_g": np.zeros(1000)})
+
+
 @pytest.mark.parametrize("section, expect", [
     ("bogus = 3", "fit.bogus: unknown key"),
     ('parameters = "E_dyn_l,E_dyn_x"', "unknown parameter 'E_dyn_x'"),
