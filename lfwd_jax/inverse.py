@@ -312,6 +312,89 @@ def _models(spec: Spec, theta, soil, device):
     return _with_values(soil, soil_ch), _with_values(device, dev_ch)
 
 
+#: The fitted model's test figures (FitResult.evaluation): one drop from rest, simulated at this step [s] over
+#: this record length [s] (run's default length; at 2e-5 s s_max is within about 1e-10 of the reference
+#: solver, docs/accuracy.md).
+EVALUATION_DT = 2e-5
+EVALUATION_DURATION = 0.06
+
+#: Step [in the fitted unknowns: log of a parameter, logit of 2 nu] of the central differences that give the
+#: figures' sensitivities for their intervals. Differences, not forward-mode derivatives: the vmapped
+#: forward program of the 2 P + 1 points compiles in about 1.7 s at LLVM level 0, a jvp through it in 15 s
+#: (a /tmp probe on this 2-core host; the two agreed to 1e-9).
+EVALUATION_STEP = 1e-4
+
+#: Figures of FitResult.evaluation: the names of the evaluation's columns (evaluate.EVALUATION_KEYS).
+EVALUATION_FIGURES = ("s_max_mm", "Evd_MN_m2", "s_over_v_ms")
+
+_EVALUATION_PROGRAMS: dict = {}
+
+
+def _evaluation_program(params: tuple, soil, device):
+    """The compiled figures of :data:`EVALUATION_FIGURES` (their logarithms) at a stack of points (k, P) of the
+    fitted unknowns: one drop from rest of the model, ``run_reduced`` at EVALUATION_DT. Compiled once per
+    parameter set and model structure, at LLVM level 0 on a CPU (a small program whose compile is its cost)."""
+    key = (params, jax.tree_util.tree_structure((soil, device)), EVALUATION_DT, EVALUATION_DURATION)
+    if key not in _EVALUATION_PROGRAMS:
+        from .api import run_reduced
+
+        options = Options(dt=EVALUATION_DT, duration=EVALUATION_DURATION, drops=1)
+
+        def figures(thetas, soil, device):
+            def one(theta):
+                ch = {"soil": {}, "device": {}}
+                for p, u in zip(params, theta):
+                    ch[p.section][p.name] = p.decode(u)
+                s, d = _with_values(soil, ch["soil"]), _with_values(device, ch["device"])
+                fig = run_reduced(d, s, options)
+                return jnp.log(jnp.stack([fig[k][0] for k in EVALUATION_FIGURES]))
+            return jax.vmap(one)(thetas)
+
+        thetas = jnp.zeros((2 * len(params) + 1, len(params)))
+        level0 = {"xla_backend_optimization_level": 0} if jax.default_backend() == "cpu" else None
+        args = (thetas, soil, device)
+        program = _programs.cached("fit_evaluation", figures, repr(key[0::2]), args, level0)
+        if program is None:
+            program = jax.jit(figures).lower(*args).compile(level0)
+        _EVALUATION_PROGRAMS[key] = program
+    return _EVALUATION_PROGRAMS[key]
+
+
+def fit_evaluation(params: tuple, u, cov, t95: float, soil, device) -> dict | None:
+    """The standard test's figures of the fitted model, with 95 % intervals: s_max_mm, Evd_MN_m2 and
+    s_over_v_ms of one drop from rest (the saw-tooth soil is the same at every drop from rest, eq 7), at the
+    fitted unknowns ``u`` (P,). The intervals are the delta method in the logarithm of each figure:
+    ln x +- t95 sd, sd^2 = g^T cov g, g = d ln x / du by central differences (EVALUATION_STEP), mapped back,
+    so they are positive and slightly asymmetric as the parameters' are. Returns a dict of the figures and
+    ``ci95`` {figure: [low, high]}, or None where the model gives no finite figures."""
+    u = np.asarray(u, float)
+    P = len(params)
+    h = EVALUATION_STEP
+    thetas = np.vstack([u[None], u + h * np.eye(P), u - h * np.eye(P)]) if P else u[None]
+    if P:
+        lo = np.array([p.encode(p.low) for p in params])
+        hi = np.array([p.encode(p.high) for p in params])
+        thetas = np.clip(thetas, lo, hi)  # a parameter at its bound: a one-sided difference
+    try:
+        program = _evaluation_program(tuple(params), soil, device)
+        pad = 2 * P + 1 - len(thetas)
+        logs = np.asarray(program(jnp.asarray(np.vstack([thetas, np.repeat(u[None], pad, 0)])), soil, device))
+    except ParameterError:
+        return None
+    if not np.all(np.isfinite(logs)):
+        return None
+    if P:
+        width = (thetas[1:P + 1] - thetas[P + 1:]).diagonal()
+        g = (logs[1:P + 1] - logs[P + 1:]) / np.where(width > 0, width, np.inf)[:, None]  # (P, figures)
+        sd = np.sqrt(np.maximum(np.einsum("if,ij,jf->f", g, np.asarray(cov, float), g), 0.0))
+    else:
+        sd = np.zeros(len(EVALUATION_FIGURES))
+    out = {k: float(np.exp(logs[0, i])) for i, k in enumerate(EVALUATION_FIGURES)}
+    out["ci95"] = {k: [float(np.exp(logs[0, i] - t95 * sd[i])), float(np.exp(logs[0, i] + t95 * sd[i]))]
+                   for i, k in enumerate(EVALUATION_FIGURES)}
+    return out
+
+
 #: The record column that drives the plate in the load-driven mode.
 DRIVING_CHANNEL = "buffer_force_N"
 
@@ -1081,6 +1164,10 @@ class FitResult(JsonOutput):
     #: the t intervals) and interval_factor, the largest factor by which it widened a parameter's interval over
     #: the independent-noise one (docs/fit.md, Uncertainty)
     residual_noise: dict = None
+    #: the standard test's figures of the fitted model (:func:`fit_evaluation`): s_max_mm, Evd_MN_m2 and
+    #: s_over_v_ms of one drop from rest on the fitted soil and device, and ``ci95`` {figure: [low, high]}
+    #: from the parameters' covariance (delta method); None for a failed fit
+    evaluation: dict = None
 
     @property
     def unit(self) -> str:
@@ -1113,6 +1200,7 @@ class FitResult(JsonOutput):
             "soil_model": getattr(self.soil, "name", None),
             "band_limit_hz": list(self.band) if self.band else None,
             "band_order": int(self.band_order) if self.band else None,
+            "evaluation": _finite_tree(self.evaluation),
         }
         if rms_key != "rms_residual_m_s2":
             d["rms_residual_m_s2"] = None  # the key tools rely on; this channel is not an acceleration
@@ -1134,6 +1222,12 @@ class FitResult(JsonOutput):
             label = "impact time" + (f" {i + 1}" if len(self.impact_time_s) > 1 else "")
             lines.append(f"  {label:<14}{t * 1e3:>10.4f} ms   [{a * 1e3:>8.4f}, {b * 1e3:>8.4f}] ms")
         lines.append(f"  RMS residual {self.rms_residual:.4g} {self.unit}, R^2 = {self.r_squared:.6f}")
+        ev = self.evaluation
+        if ev:
+            lines.append("  fitted model, one drop from rest: " + ", ".join(
+                f"{label} = {ev[k]:.4g} [{ev['ci95'][k][0]:.4g}, {ev['ci95'][k][1]:.4g}] {unit}"
+                for k, label, unit in (("s_max_mm", "s_max", "mm"), ("Evd_MN_m2", "Evd", "MN/m²"),
+                                       ("s_over_v_ms", "s/v", "ms"))))
         rn = self.residual_noise or {}
         if rn.get("interval_factor", 1.0) > 1.0:
             if rn.get("chain_fraction") is not None:
@@ -1188,6 +1282,15 @@ def display_unit(name: str) -> tuple:
 def _finite(x):
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+def _finite_tree(tree):
+    """``tree`` (dicts and lists of numbers) with every number a float and every non-finite one None."""
+    if isinstance(tree, dict):
+        return {k: _finite_tree(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [_finite_tree(v) for v in tree]
+    return None if tree is None else _finite(tree)
 
 
 def _resolve_band(band_limit, record: Record):
@@ -1636,6 +1739,10 @@ class BatchResult(CsvOutput):
                 for k, v in res.parameters.items():
                     row[k] = v
                     row[f"{k}_ci95_low"], row[f"{k}_ci95_high"] = res.ci95[k]
+                for k, v in (res.evaluation or dict.fromkeys(EVALUATION_FIGURES, None)).items():
+                    if k != "ci95":
+                        row[k] = v
+                        row[f"{k}_ci95_low"], row[f"{k}_ci95_high"] = (res.evaluation or {}).get("ci95", {}).get(k, (None, None))
                 row["impact_time_s"] = res.impact_time_s[0]
                 row["rms_residual"] = res.rms_residual
                 row["rms_residual_unit"] = res.unit
@@ -1668,7 +1775,8 @@ class BatchResult(CsvOutput):
                 lines.append(f"  {row['record']}: ERROR {row['error']}")
             else:
                 est = ", ".join(f"{k} = {row[k]:.4g}" for k in self.results[self.names.index(row['record'])].parameters)
-                lines.append(f"  {row['record']}: {row['status']}, {est}, R^2 = {row['r_squared']:.4f}")
+                evd = f", Evd = {row['Evd_MN_m2']:.4g} MN/m²" if row.get("Evd_MN_m2") is not None else ""
+                lines.append(f"  {row['record']}: {row['status']}, {est}{evd}, R^2 = {row['r_squared']:.4f}")
         return "\n".join(lines)
 
 
@@ -2146,6 +2254,10 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     if co.nearfield and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and h > STIFF_DT * (1 + 1e-9):
         warnings.append(f"stiff near field (K_p = {float(co.K_p) / float(co.K_l):.0f} x the cone's K): the samples right "
                         f"after each switch need a finer step; refit with dt_max <= {STIFF_DT:g} s (fit.dt_max in the scenario)")
+    evaluation = None
+    if converged:  # the dof of the figures' t: the smallest of the parameters' (as the summary's)
+        t_eval = student_t_quantile(0.975, float(np.min(nu[:P]))) if P else 0.0
+        evaluation = fit_evaluation(spec.params, u[:P], cov[:P, :P], t_eval, soil, device)
     fitted = data + r_plain.reshape(D, -1)
     times = np.array([t_start[d] + np.arange(spec.n) * spec.T for d in range(D)])
     return FitResult(
@@ -2156,4 +2268,5 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         measured=np.where(mask, data, np.nan), fitted=np.where(mask, fitted, np.nan), mask=mask,
         chains=dict(costs=ccost, codes=ccodes, start_costs=out["start_costs"]), band=band, band_order=spec.band_order,
         force=force if spec.driven else None, load_threshold=load if spec.driven else None, residual_noise=noise,
+        evaluation=evaluation,
     )

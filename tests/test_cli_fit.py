@@ -55,8 +55,13 @@ def test_fit_one_record_writes_json_and_plot(records, tmp_path, capsys):
         assert lo < doc["parameters"][k] < hi
     assert abs(doc["parameters"]["E_dyn_l"] / TRUTH.E_dyn_l - 1) < 0.01
     assert doc["correlation"]["E_dyn_l"]["E_dyn_l"] == pytest.approx(1.0)
+    # the fitted model's test figures with their intervals (checked against the reference solver in test_fit.py)
+    ev = doc["evaluation"]
+    assert ev["Evd_MN_m2"] == pytest.approx(22.5 / ev["s_max_mm"], rel=1e-12)  # 1.5 r sigma / s_max
+    for k in ("s_max_mm", "Evd_MN_m2", "s_over_v_ms"):
+        assert ev["ci95"][k][0] < ev[k] < ev["ci95"][k][1]
     assert fig.stat().st_size > 10_000
-    assert "E_dyn_l" in out and "95% interval" in out
+    assert "E_dyn_l" in out and "95% interval" in out and f"Evd = {ev['Evd_MN_m2']:.4g} [" in out
 
 
 def test_fit_batch_writes_a_list_a_table_and_one_json_per_record(records, tmp_path, capsys):
@@ -76,6 +81,10 @@ def test_fit_batch_writes_a_list_a_table_and_one_json_per_record(records, tmp_pa
     header = rows[0].split(",")
     unit = header.index("rms_residual_unit")
     assert header[unit - 1] == "rms_residual" and [r.split(",")[unit] for r in rows[1:4]] == ["m/s²"] * 3
+    evd = header.index("Evd_MN_m2")
+    assert header[evd + 1: evd + 3] == ["Evd_MN_m2_ci95_low", "Evd_MN_m2_ci95_high"]
+    assert [float(r.split(",")[evd]) for r in rows[1:4]] == pytest.approx([d["evaluation"]["Evd_MN_m2"] for d in docs[:3]])
+    assert rows[4].split(",")[evd] == ""  # the broken record has none
 
 
 def test_fit_keywords_are_checked_and_a_band_limit_object_is_taken(tmp_path):

@@ -96,6 +96,48 @@ def test_95_percent_intervals_cover_the_truth_at_the_nominal_rate():
         assert 0.6 < np.std(vals) / sd < 1.5, k
 
 
+def _reference_figures(soil, device=None):
+    """s_max [mm], Evd [MN/m^2] and s/v [ms] of one drop from rest by the event-located reference solver."""
+    from conftest import ref_params
+    from reference import reference_solution
+
+    device = lf.Device() if device is None else device
+    sol = reference_solution(ref_params(device, soil), np.linspace(0.0, 0.06, 61), duration=0.06)
+    s = sol["s_max"]
+    return {"s_max_mm": s * 1e3, "Evd_MN_m2": 1.5 * device.plate_radius * 0.1e6 / s / 1e6,
+            "s_over_v_ms": s / sol["vp_max"] * 1e3}
+
+
+def test_the_fitted_models_evd_and_its_interval_against_the_reference_solver():
+    """FitResult.evaluation: s_max, Evd and s/v of a drop from rest of the fitted model. Over the 45 records of
+    the medium soil their 95 % intervals (delta method from the parameters' covariance) hold the reference
+    solver's figures of the true soil at the nominal rate, and the figures scatter as their intervals say;
+    for the three soils at 5 kHz they lie within 3 of their sd of the truth's."""
+    _, batch = _batch(10_000)
+    truth = _reference_figures(SOILS["medium"])
+    fits = batch.results[len(SOILS):]
+    for k, x in truth.items():
+        inside = [r.evaluation["ci95"][k][0] <= x <= r.evaluation["ci95"][k][1] for r in fits]
+        assert 0.84 <= np.mean(inside) <= 1.0, (k, np.mean(inside))
+        vals = np.log([r.evaluation[k] for r in fits])
+        half = np.median([np.log(r.evaluation["ci95"][k][1] / r.evaluation["ci95"][k][0]) / 2 for r in fits])
+        assert 0.6 < np.std(vals) / (half / 1.97) < 1.5, k  # t = 1.97 at ~420 degrees of freedom
+    _, batch5 = _batch(5_000)
+    for (name, soil), res in zip(SOILS.items(), batch5.results):
+        ref = _reference_figures(soil)
+        for k, x in ref.items():  # within 3 sd: 1.5 half-widths of the interval (0.24-0.44 % off, measured)
+            lo, hi = res.evaluation["ci95"][k]
+            assert abs(math.log(x / res.evaluation[k])) < 1.5 * math.log(hi / lo) / 2, (name, k)
+            assert abs(x / res.evaluation[k] - 1) < 0.01, (name, k)
+        assert res.summary_dict()["evaluation"]["Evd_MN_m2"] == res.evaluation["Evd_MN_m2"]
+        assert "fitted model, one drop from rest: s_max = " in res.summary()
+    # the figures are those of lf.run_reduced for the fitted soil (its own simulation, at 1e-5 s)
+    res = batch5.results[1]
+    fig = lf.run_reduced(res.device, res.soil, lf.Options(dt=1e-5, duration=0.06))
+    for k in inverse.EVALUATION_FIGURES:
+        assert res.evaluation[k] == pytest.approx(float(fig[k][0]), rel=1e-8), k
+
+
 def test_lowest_rate_recovers_the_soil_with_honest_intervals():
     """At 1 kHz (records.MIN_RATE_HZ) the contact pulse holds 15-20 samples: the moduli are less sharply
     determined than at 10 kHz (E_dyn_l to about 1 % instead of 0.3 %), but the estimates are unbiased and the
