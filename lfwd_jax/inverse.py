@@ -1164,10 +1164,22 @@ class FitResult(JsonOutput):
     #: the t intervals) and interval_factor, the largest factor by which it widened a parameter's interval over
     #: the independent-noise one (docs/fit.md, Uncertainty)
     residual_noise: dict = None
-    #: the standard test's figures of the fitted model (:func:`fit_evaluation`): s_max_mm, Evd_MN_m2 and
-    #: s_over_v_ms of one drop from rest on the fitted soil and device, and ``ci95`` {figure: [low, high]}
-    #: from the parameters' covariance (delta method); None for a failed fit
-    evaluation: dict = None
+    #: what :attr:`evaluation` is computed from (fit_evaluation's arguments), None for a failed fit
+    evaluation_inputs: tuple = dataclasses.field(default=None, repr=False, compare=False)
+
+    @property
+    def evaluation(self) -> dict | None:
+        """The standard test's figures of the fitted model (:func:`fit_evaluation`): s_max_mm, Evd_MN_m2 and
+        s_over_v_ms of one drop from rest on the fitted soil and device, and ``ci95`` {figure: [low, high]}
+        from the parameters' covariance (delta method); None for a failed fit. Computed on first use (its
+        program's first compile takes a few seconds) and kept."""
+        if self.evaluation_inputs is None:
+            return None
+        kept = self.__dict__.get("_evaluation")
+        if kept is None:
+            kept = (fit_evaluation(*self.evaluation_inputs),)
+            object.__setattr__(self, "_evaluation", kept)
+        return kept[0]
 
     @property
     def unit(self) -> str:
@@ -2257,7 +2269,7 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     evaluation = None
     if converged:  # the dof of the figures' t: the smallest of the parameters' (as the summary's)
         t_eval = student_t_quantile(0.975, float(np.min(nu[:P]))) if P else 0.0
-        evaluation = fit_evaluation(spec.params, u[:P], cov[:P, :P], t_eval, soil, device)
+        evaluation = (spec.params, np.array(u[:P]), np.array(cov[:P, :P]), t_eval, soil, device)
     fitted = data + r_plain.reshape(D, -1)
     times = np.array([t_start[d] + np.arange(spec.n) * spec.T for d in range(D)])
     return FitResult(
@@ -2268,5 +2280,5 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         measured=np.where(mask, data, np.nan), fitted=np.where(mask, fitted, np.nan), mask=mask,
         chains=dict(costs=ccost, codes=ccodes, start_costs=out["start_costs"]), band=band, band_order=spec.band_order,
         force=force if spec.driven else None, load_threshold=load if spec.driven else None, residual_noise=noise,
-        evaluation=evaluation,
+        evaluation_inputs=evaluation,
     )
