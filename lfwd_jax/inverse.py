@@ -319,9 +319,10 @@ EVALUATION_DT = 2e-5
 EVALUATION_DURATION = 0.06
 
 #: Step [in the fitted unknowns: log of a parameter, logit of 2 nu] of the central differences that give the
-#: figures' sensitivities for their intervals. Differences, not forward-mode derivatives: the vmapped
-#: forward program of the 2 P + 1 points compiles in about 1.7 s at LLVM level 0, a jvp through it in 15 s
-#: (a /tmp probe on this 2-core host; the two agreed to 1e-9).
+#: figures' sensitivities for their intervals. Differences, not forward-mode derivatives: at XLA's default
+#: level the vmapped forward program of the 2 P + 1 points took 5.0 s to trace and compile, a jvp through it
+#: 15.4 s (a /tmp probe on the 2-core host; the two agreed to 1e-9). At LLVM level 0, as compiled here, the
+#: first evaluation of a process takes about 4 s.
 EVALUATION_STEP = 1e-4
 
 #: Figures of FitResult.evaluation: the names of the evaluation's columns (evaluate.EVALUATION_KEYS).
@@ -376,9 +377,7 @@ def fit_evaluation(params: tuple, u, cov, t95: float, soil, device) -> dict | No
         hi = np.array([p.encode(p.high) for p in params])
         thetas = np.clip(thetas, lo, hi)  # a parameter at its bound: a one-sided difference
     try:
-        program = _evaluation_program(tuple(params), soil, device)
-        pad = 2 * P + 1 - len(thetas)
-        logs = np.asarray(program(jnp.asarray(np.vstack([thetas, np.repeat(u[None], pad, 0)])), soil, device))
+        logs = np.asarray(_evaluation_program(tuple(params), soil, device)(jnp.asarray(thetas), soil, device))
     except ParameterError:
         return None
     if not np.all(np.isfinite(logs)):
@@ -1751,10 +1750,10 @@ class BatchResult(CsvOutput):
                 for k, v in res.parameters.items():
                     row[k] = v
                     row[f"{k}_ci95_low"], row[f"{k}_ci95_high"] = res.ci95[k]
-                for k, v in (res.evaluation or dict.fromkeys(EVALUATION_FIGURES, None)).items():
-                    if k != "ci95":
-                        row[k] = v
-                        row[f"{k}_ci95_low"], row[f"{k}_ci95_high"] = (res.evaluation or {}).get("ci95", {}).get(k, (None, None))
+                ev = res.evaluation or {}  # the fitted model's figures (none for a failed fit)
+                for k in EVALUATION_FIGURES:
+                    row[k] = ev.get(k)
+                    row[f"{k}_ci95_low"], row[f"{k}_ci95_high"] = ev.get("ci95", {}).get(k, (None, None))
                 row["impact_time_s"] = res.impact_time_s[0]
                 row["rms_residual"] = res.rms_residual
                 row["rms_residual_unit"] = res.unit
