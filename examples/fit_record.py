@@ -35,6 +35,10 @@ def main():
     res = lf.fit(RECORD, scen, parameters=["E_dyn_l", "E_dyn_u", "K_p"])
     print(res.summary())
     print("truth:", ", ".join(f"{k} = {getattr(TRUTH, k):.4g}" for k in res.parameters))
+    # the decision figure: the fitted model's Evd with its interval, against the true soil's (one drop from rest)
+    true_evd = float(lf.run_reduced(scen.device, TRUTH, lf.Options(dt=2e-5, duration=0.06))["Evd_MN_m2"][0])
+    lo, hi = res.evaluation["ci95"]["Evd_MN_m2"]
+    print(f"Evd: fitted {res.evaluation['Evd_MN_m2']:.4g} MN/m² [{lo:.4g}, {hi:.4g}], truth {true_evd:.4g} MN/m²")
     out = HERE / "figures"
     out.mkdir(exist_ok=True)
     res.plot(out / "site_a_fit.png")
