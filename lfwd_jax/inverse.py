@@ -38,8 +38,8 @@ time(s) in seconds and the offset(s) in the channel's unit. Bounds clip u.
    (:func:`_lm_chain`).
 3. Uncertainty: Gauss-Newton covariance sigma^2 (J^T J)^-1 in u, with sigma^2 = SSR / (n - p) estimated
    from the residuals. A band-limited record's noise is modelled as the chain makes it: sensor noise through
-   the filter plus independent noise after it, their variances from moment equations that account for what
-   the fit absorbs (:func:`chain_noise`), and the covariance is the sandwich (J^T J)^-1 (a J^T R_f J + b J^T J)
+   the filter plus independent noise after it, their variances from the residuals' restricted likelihood,
+   which accounts for what the fit absorbs (:func:`noise_shape_likelihood`), and the covariance is the sandwich (J^T J)^-1 (a J^T R_f J + b J^T J)
    (J^T J)^-1. Otherwise, where the residuals are correlated (an autoregressive model of them, order chosen by
    BIC, :func:`residual_autocorrelation`: a systematic misfit), the sandwich
    sigma_c^2 (J^T J)^-1 J^T R J (J^T J)^-1. 95 % intervals are u +- t sd mapped back (so they stay positive),
@@ -1950,11 +1950,17 @@ def chain_noise(r, J, mask, G, rho_f):
     return a, b
 
 
-def chain_noise_shape(r, J, mask, G, shapes):
+def chain_noise_shape(r, J, mask, G, shapes, by_likelihood=()):
     """``(i, a, b)``: which of the candidate autocorrelations ``shapes`` of the filtered noise (a list of
     rho_f, e.g. the band limit's and the band limit's followed by the device's integration,
     :func:`lfwd_jax.sensor.noise_autocorrelation`) describes the residuals r best, and that shape's (a, b) of
-    :func:`chain_noise`.
+    :func:`chain_noise`, or for a shape whose index is in ``by_likelihood`` its (a, b) at the maximum of the
+    restricted likelihood (:func:`noise_shape_likelihood` with ``mix``; an a below 1e-6 of a + b, the grid's
+    end, is 0). The fit takes the likelihood's for every shape: it uses every fitted sample, where the moment
+    equations use the residuals' autocovariance at the few lags before rho_f falls to 0.5, which a record
+    holds with a handful of degrees of freedom. On reference records the parameters' sd were then too small
+    by up to 1.35 times (5 kHz acceleration) and 1.5 times (device-integrated velocity), with the likelihood's
+    0.83-1.21 times their scatter (docs/fit.md, Uncertainty).
 
     The shapes are compared by their restricted (REML) likelihood, :func:`noise_shape_likelihood`, each at
     its best mix of filtered and independent noise. The moment equations of :func:`chain_noise` cannot tell
@@ -1963,9 +1969,13 @@ def chain_noise_shape(r, J, mask, G, shapes):
     5 kHz: 8 and 13 chose the right shape by the moment equations' misfit, all 32 by the likelihood, by 114-320
     in log-likelihood; docs/fit.md).
     One shape: no comparison."""
-    i = 0
-    if len(shapes) > 1:
-        i = int(np.argmax([noise_shape_likelihood(r, J, mask, rho) for rho in shapes]))
+    i, fits = 0, None
+    if len(shapes) > 1 or by_likelihood:
+        fits = [noise_shape_likelihood(r, J, mask, rho, mix=True) for rho in shapes]
+        i = int(np.argmax([ll for ll, _, _ in fits]))
+    if i in by_likelihood:
+        _, a, b = fits[i]
+        return i, (0.0 if a < 1e-6 * (a + b) else a), b
     a, b = chain_noise(r, J, mask, G, shapes[i])
     return i, a, b
 
@@ -1973,17 +1983,20 @@ def chain_noise_shape(r, J, mask, G, shapes):
 REML_MAX_SAMPLES = 2048  # noise_shape_likelihood decomposes a drop's n x n correlation: ~1 s at 2048, 7 s at 4096 here
 
 
-def noise_shape_likelihood(r, J, mask, rho) -> float:
+def noise_shape_likelihood(r, J, mask, rho, mix: bool = False):
     """The largest restricted (REML) log-likelihood of the residuals r (drops, n) of a least-squares fit with
     Jacobian J (drops n, p) over noise of covariance s ((1 - f) R + f I), R the Toeplitz matrix rho[|i - j|]
     of a drop's fitted samples (independent drops), s > 0 and the independent share f in [1e-12, 1 - 1e-12]
-    (a grid in logit f; s in closed form). REML counts the residuals' p fewer degrees of freedom, so that the
-    likelihood is that of the residuals themselves, not of the noise before the fit:
+    (a grid in logit f, refined by golden-section search next to its best point; s in closed form). REML
+    counts the residuals' p fewer degrees of freedom, so that the likelihood is that of the residuals
+    themselves, not of the noise before the fit:
     -2 ln L = (N - p) ln(q / (N - p)) + ln det((1 - f) R + f I) + ln det(A) + N - p + const, with A = J^T
-    Sigma^-1 J and q = r^T Sigma^-1 r - (J^T Sigma^-1 r)^T A^-1 J^T Sigma^-1 r for s = 1. Each drop's R is
-    decomposed once (numpy's eigh), after which a point of the grid costs O(n p^2). A drop of more than
-    ``REML_MAX_SAMPLES`` fitted samples uses its first that many (the likelihood then compares the shapes on
-    that stretch). Only differences between shapes matter."""
+    Sigma^-1 J and q = r^T Sigma^-1 r - (J^T Sigma^-1 r)^T A^-1 J^T Sigma^-1 r for s = 1, whose maximum is at
+    s = q / (N - p). Each drop's R is decomposed once (numpy's eigh), after which a point costs O(n p^2). A
+    drop of more than ``REML_MAX_SAMPLES`` fitted samples uses its first that many. Only differences between
+    shapes matter. ``mix``: return ``(log-likelihood, a, b)``, the variances a = s (1 - f) of the noise of
+    correlation rho and b = s f of the independent noise at the maximum (the estimate
+    :func:`chain_noise_shape` uses for the device-integrated shape)."""
     r = np.asarray(r, float)
     D, n = r.shape
     Jd = np.asarray(J, float).reshape(D, n, -1)
@@ -1998,9 +2011,10 @@ def noise_shape_likelihood(r, J, mask, rho) -> float:
     N = sum(len(mu) for mu, _, _ in parts)
     p = int(np.sum(used))
     if N <= p:
-        return 0.0
-    best = -np.inf
-    for f in 1.0 / (1.0 + np.exp(-np.linspace(-27.6, 27.6, 97))):  # f in 1e-12 .. 1 - 1e-12
+        return (0.0, 0.0, 0.0) if mix else 0.0
+
+    def loglik(x):  # (ln L, s) at logit f = x
+        f = 1.0 / (1.0 + math.exp(-x))
         logdet, A, g, c = 0.0, np.zeros((p, p)), np.zeros(p), 0.0
         for mu, X, y in parts:
             lam = (1.0 - f) * mu + f
@@ -2012,9 +2026,36 @@ def noise_shape_likelihood(r, J, mask, rho) -> float:
         sign, logdet_A = np.linalg.slogdet(A)
         q = c - float(g @ np.linalg.lstsq(A, g, rcond=None)[0])
         if sign <= 0 or not q > 0:
-            continue
-        best = max(best, -0.5 * ((N - p) * math.log(q / (N - p)) + logdet + logdet_A + (N - p)))
-    return float(best)
+            return -np.inf, 0.0
+        return -0.5 * ((N - p) * math.log(q / (N - p)) + logdet + logdet_A + (N - p)), q / (N - p)
+
+    grid = np.linspace(-27.6, 27.6, 97)  # f in 1e-12 .. 1 - 1e-12
+    values = [loglik(x)[0] for x in grid]
+    k = int(np.argmax(values))
+    best = float(values[k])
+    if not mix:
+        return best
+    if not np.isfinite(best):
+        return best, 0.0, 0.0
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    ratio = 0.5 * (math.sqrt(5.0) - 1.0)
+    x1, x2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+    f1, f2 = loglik(x1)[0], loglik(x2)[0]
+    for _ in range(40):  # golden section on the bracket around the grid's best point
+        if f1 >= f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - ratio * (hi - lo)
+            f1 = loglik(x1)[0]
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + ratio * (hi - lo)
+            f2 = loglik(x2)[0]
+    x = 0.5 * (lo + hi)
+    value, scale = loglik(x)
+    if not value >= best:  # the grid point itself
+        x, (value, scale) = grid[k], loglik(grid[k])
+    f = 1.0 / (1.0 + math.exp(-x))
+    return float(value), scale * (1.0 - f), scale * f
 
 
 def _half_lag(rho_f, n: int) -> int:
@@ -2130,14 +2171,15 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         cov_white = G * sigma2
         if spec.band is not None:
             # a band-limited record: sensor noise before the chain plus independent noise after it, its two
-            # variances from the residuals' autocovariance corrected for what the fit absorbs (chain_noise). A
-            # velocity may be the device's integral of its band-limited acceleration (sensor.displayed_velocity),
-            # whose noise is the filtered noise integrated: both shapes are offered, the residuals choose
+            # variances at the maximum of the residuals' restricted likelihood (noise_shape_likelihood; until
+            # 2026-12-24 moment equations, chain_noise, whose sd were up to 1.5x too small). A velocity may be
+            # the device's integral of its band-limited acceleration (sensor.displayed_velocity), whose noise is
+            # the filtered noise integrated: both shapes are offered, the likelihood chooses
             chain_band = BandLimit(spec.band[0], spec.band[1], spec.band_order)
             shapes = [noise_autocorrelation(1.0 / spec.T, chain_band, spec.n)]
             if CHANNELS[channel] == "vp" and chain_band.low_hz is not None:
                 shapes.append(noise_autocorrelation(1.0 / spec.T, chain_band, spec.n, integrated=True))
-            shape, a, b = chain_noise_shape(np.reshape(r, (D, -1)), J, mask, G, shapes)
+            shape, a, b = chain_noise_shape(np.reshape(r, (D, -1)), J, mask, G, shapes, by_likelihood=range(len(shapes)))
             rho_f = shapes[shape]
             if a > 0:
                 chain = a / (a + b)

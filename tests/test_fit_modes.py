@@ -348,6 +348,30 @@ def test_chain_noise_moments_and_degrees_of_freedom_against_monte_carlo(a, b):
     assert white == pytest.approx(mask.sum() - J.shape[1], rel=1e-12)
 
 
+@pytest.mark.parametrize("integrated, a, b", [(False, 1.0, 0.2), (True, 1.0, 0.1)])
+def test_restricted_likelihood_estimates_the_noise_variances(integrated, a, b):
+    """In the linear fit above, noise of covariance a R_f + b I, R_f the 8-100 Hz chain's (or the chain's
+    followed by a device's integration): the restricted likelihood's (a, b) (noise_shape_likelihood with mix,
+    what the fit's intervals use) are unbiased over 150 draws, and scatter less than the moment equations'
+    (chain_noise), which see the residuals' autocovariance at a few lags only."""
+    rng = np.random.default_rng(11)
+    n, drops, fs = 400, 2, 5_000.0
+    J, G, P, mask = _linear_fit_setup(n, drops, fs)
+    rho_f = lf.sensor.noise_autocorrelation(fs, lf.BandLimit(8.0, 100.0), n, integrated=integrated)
+    chol = np.linalg.cholesky(rho_f[np.abs(np.subtract.outer(np.arange(n), np.arange(n)))] + 1e-12 * np.eye(n))
+    reml, moments = [], []
+    for _ in range(150):
+        e = math.sqrt(a) * (chol @ rng.standard_normal((n, drops))).T.ravel() + math.sqrt(b) * rng.standard_normal(drops * n)
+        r = (P @ e).reshape(drops, n)
+        reml.append(inverse.noise_shape_likelihood(r, J, mask, rho_f, mix=True)[1:])
+        moments.append(inverse.chain_noise(r, J, mask, G, rho_f))
+        assert inverse.chain_noise_shape(r, J, mask, G, [rho_f], by_likelihood=(0,))[1:] == pytest.approx(reml[-1])
+    reml, moments = np.array(reml), np.array(moments)
+    se = reml.std(axis=0) / math.sqrt(len(reml))
+    assert np.all(np.abs(reml.mean(axis=0) - [a, b]) < 3 * se + 0.02 * np.array([a, b])), (reml.mean(axis=0), se)
+    assert reml[:, 0].std() < moments[:, 0].std(), (reml[:, 0].std(), moments[:, 0].std())
+
+
 def test_noise_shape_is_told_apart_by_the_restricted_likelihood():
     """In the linear fit above, noise that went through the 8-100 Hz chain and noise that was integrated after it
     (a device's velocity from its accelerometer), each with independent noise added (10 % of its variance):
