@@ -12,8 +12,14 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
-import pytest
+# one BLAS thread per process (before numpy loads OpenBLAS; the xdist workers inherit it): the suite runs two
+# workers on two cores, and two numpy-heavy tests side by side with OpenBLAS's default threads ran 310 and 325 s
+# instead of under 25 s each in a clean-clone CI of 2026-12-24 (1225 s in all against 795 s for the same code)
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 #: LLVM's optimisation level for the suite's programs (set before JAX starts; a level in the caller's
 #: XLA_FLAGS is kept). The suite is bound by XLA's compile time. At level 0 a clean-clone .ci/run took

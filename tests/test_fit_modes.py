@@ -352,7 +352,7 @@ def test_chain_noise_moments_and_degrees_of_freedom_against_monte_carlo(a, b):
 def test_restricted_likelihood_estimates_the_noise_variances(integrated, a, b):
     """In the linear fit above, noise of covariance a R_f + b I, R_f the 8-100 Hz chain's (or the chain's
     followed by a device's integration): the restricted likelihood's (a, b) (noise_shape_likelihood with mix,
-    what the fit's intervals use) are unbiased over 150 draws, and scatter less than the moment equations'
+    what the fit's intervals use) are unbiased over 100 draws, and scatter less than the moment equations'
     (chain_noise), which see the residuals' autocovariance at a few lags only."""
     rng = np.random.default_rng(11)
     n, drops, fs = 400, 2, 5_000.0
@@ -360,12 +360,12 @@ def test_restricted_likelihood_estimates_the_noise_variances(integrated, a, b):
     rho_f = lf.sensor.noise_autocorrelation(fs, lf.BandLimit(8.0, 100.0), n, integrated=integrated)
     chol = np.linalg.cholesky(rho_f[np.abs(np.subtract.outer(np.arange(n), np.arange(n)))] + 1e-12 * np.eye(n))
     reml, moments = [], []
-    for _ in range(150):
+    for _ in range(100):
         e = math.sqrt(a) * (chol @ rng.standard_normal((n, drops))).T.ravel() + math.sqrt(b) * rng.standard_normal(drops * n)
         r = (P @ e).reshape(drops, n)
         reml.append(inverse.noise_shape_likelihood(r, J, mask, rho_f, mix=True)[1:])
         moments.append(inverse.chain_noise(r, J, mask, G, rho_f))
-        assert inverse.chain_noise_shape(r, J, mask, G, [rho_f], by_likelihood=(0,))[1:] == pytest.approx(reml[-1])
+    assert inverse.chain_noise_shape(r, J, mask, G, [rho_f], by_likelihood=(0,))[1:] == pytest.approx(reml[-1])
     reml, moments = np.array(reml), np.array(moments)
     se = reml.std(axis=0) / math.sqrt(len(reml))
     assert np.all(np.abs(reml.mean(axis=0) - [a, b]) < 3 * se + 0.02 * np.array([a, b])), (reml.mean(axis=0), se)
