@@ -1,9 +1,16 @@
 """Atomic file output: write to a temporary file beside the target, then rename it into place."""
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from pathlib import Path
+
+
+def json_number(x):
+    """``x`` as a float for JSON, or None where it is nan or infinite (JSON has no such numbers)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
 
 
 def _umask() -> int:

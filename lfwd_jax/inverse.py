@@ -70,7 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _programs
-from ._io import CsvOutput, JsonOutput
+from ._io import CsvOutput, JsonOutput, json_number
 from .api import check_inputs
 from .constants import EVD_STRESS
 from .device import Device
@@ -1186,7 +1186,7 @@ class FitResult(JsonOutput):
 
     def summary_dict(self) -> dict:
         """The JSON document (keys in RESULT_KEYS plus details); only finite numbers, None otherwise."""
-        f = _finite
+        f = json_number
         rms_key = f"rms_residual_{split_unit(self.channel)[1]}"
         d = {
             "record": self.record,
@@ -1290,18 +1290,13 @@ def display_unit(name: str) -> tuple:
     return PARAMETER_UNITS.get(name.split(".", 1)[-1], ("", 1.0))
 
 
-def _finite(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
 def _finite_tree(tree):
     """``tree`` (dicts and lists of numbers) with every number a float and every non-finite one None."""
     if isinstance(tree, dict):
         return {k: _finite_tree(v) for k, v in tree.items()}
     if isinstance(tree, (list, tuple)):
         return [_finite_tree(v) for v in tree]
-    return None if tree is None else _finite(tree)
+    return None if tree is None else json_number(tree)
 
 
 def _resolve_band(band_limit, record: Record):

@@ -50,7 +50,7 @@ import numpy as np
 from jax.scipy.special import ndtr, ndtri
 
 from . import _programs, _xla
-from ._io import CsvOutput, JsonOutput, commit_outputs, write_atomic
+from ._io import CsvOutput, JsonOutput, commit_outputs, json_number, write_atomic
 from .errors import ParameterError, ScenarioError
 from .evaluate import EVALUATION_KEYS
 from .result import S_MAX_PLAUSIBLE_MM
@@ -1035,12 +1035,12 @@ class MonteCarloResult(JsonOutput, CsvOutput):
         for k in OUTPUT_KEYS:
             x = np.asarray(self.table[k], float)
             ok = np.isfinite(x)
-            entry = {"mean": _json(np.mean(x[ok])) if ok.any() else None,
-                     "std": _json(np.std(x[ok])) if ok.any() else None, "n_finite": int(ok.sum()),
+            entry = {"mean": json_number(np.mean(x[ok])) if ok.any() else None,
+                     "std": json_number(np.std(x[ok])) if ok.any() else None, "n_finite": int(ok.sum()),
                      # the standard error of the mean: how far the mean of this many samples may be off
-                     "sem": _json(np.std(x[ok], ddof=1) / math.sqrt(ok.sum())) if ok.sum() > 1 else None}
+                     "sem": json_number(np.std(x[ok], ddof=1) / math.sqrt(ok.sum())) if ok.sum() > 1 else None}
             for q in PERCENTILES:
-                entry[f"p{q}"] = _json(np.percentile(x[ok], q)) if ok.any() else None
+                entry[f"p{q}"] = json_number(np.percentile(x[ok], q)) if ok.any() else None
             out["outputs"][k] = entry
         n_up = np.asarray(self.table["n_uplifts"])
         out["no_uplift_within_duration"] = int(np.sum(n_up < 0.5))
@@ -1162,11 +1162,6 @@ def _write_columns(path, columns: dict) -> None:
     with open(path, "w", newline="") as fh:
         fh.write(",".join(columns) + "\n")
         np.savetxt(fh, rows, fmt="%.17g", delimiter=",")
-
-
-def _json(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 def montecarlo(scenario, samples=None, seed=None, vary=None, correlation=None, chunk_size=None, keep_series=(),
@@ -1450,7 +1445,7 @@ def elasticity_summary(e: dict) -> dict:
     for k, v in e.items():
         v = np.asarray(v, float)
         v = v[np.isfinite(v)]
-        stat = lambda f: _json(f(v)) if v.size else None  # noqa: E731
+        stat = lambda f: json_number(f(v)) if v.size else None  # noqa: E731
         out[k] = {"mean": stat(np.mean), "std": stat(np.std), "p5": stat(lambda x: np.percentile(x, 5)),
                   "p50": stat(lambda x: np.percentile(x, 50)), "p95": stat(lambda x: np.percentile(x, 95)),
                   "n": int(v.size)}

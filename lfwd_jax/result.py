@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from ._io import CsvOutput, JsonOutput
+from ._io import CsvOutput, JsonOutput, json_number
 from .errors import ParameterError
 from .evaluate import EVALUATION_KEYS, evd
 
@@ -42,7 +42,7 @@ def _fields(obj) -> dict:
         if isinstance(v, (bool, str)) or v is None:
             continue
         try:
-            out[f.name] = _num(v)
+            out[f.name] = json_number(v)
         except (TypeError, ValueError):
             continue
     return out
@@ -58,12 +58,6 @@ def _drops(numbers) -> str:
     if len(numbers) > 2 and numbers == list(range(numbers[0], numbers[-1] + 1)):
         return f"{numbers[0]}-{numbers[-1]}"
     return ", ".join(map(str, numbers))
-
-
-def _num(x):
-    """A JSON-safe float: None for nan/inf."""
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,12 +125,12 @@ class Result(JsonOutput, CsvOutput):
 
     def summary_dict(self) -> dict:
         """The JSON summary: the first drop's figures at top level and a "drops" list."""
-        drops = [{k: _num(self.evaluation[k][i]) for k in EVALUATION_KEYS} for i in range(self.drops)]
+        drops = [{k: json_number(self.evaluation[k][i]) for k in EVALUATION_KEYS} for i in range(self.drops)]
         out = {k: drops[0][k] for k in SUMMARY_KEYS}
         out["drops"] = drops
         test = self.test_evaluation()
         if test is not None:
-            out["test"] = {k: _num(v) if isinstance(v, float) else v for k, v in test.items()}
+            out["test"] = {k: json_number(v) if isinstance(v, float) else v for k, v in test.items()}
         out["soil_model"] = self.soil.name
         out["soil"] = _fields(self.soil)
         out["device"] = _fields(self.device)
