@@ -121,6 +121,9 @@ PRE_WINDOW_S = 0.01
 #: with fine steps (at 0.1 ms its error there reaches ~2 % of the peak for K_p = 250 K; tests/test_fit_modes.py).
 STIFF_NEARFIELD = 50.0
 STIFF_DT = 2e-5
+#: The fit's largest simulation step [s] where ``dt_max`` is not given. A fit whose estimate then has a stiff
+#: near field (above) is fitted again with steps of at most STIFF_DT (:func:`_fine_step_needed`).
+DT_MAX = 1e-4
 
 #: Seconds simulated beyond the window after the onset (the impact may precede the detected onset).
 SIM_MARGIN_S = 0.003
@@ -1163,6 +1166,10 @@ class FitResult(JsonOutput):
     #: the t intervals) and interval_factor, the largest factor by which it widened a parameter's interval over
     #: the independent-noise one (docs/fit.md, Uncertainty)
     residual_noise: dict = None
+    #: the fit's simulation step [s] (the record's interval over its substeps), and whether it was refined
+    #: below the default dt_max because the estimate's near field is stiff (see :func:`fit`, dt_max)
+    step_s: float = None
+    step_refined: bool = False
     #: what :attr:`evaluation` is computed from (fit_evaluation's arguments), None for a failed fit
     evaluation_inputs: tuple = dataclasses.field(default=None, repr=False, compare=False)
 
@@ -1211,6 +1218,8 @@ class FitResult(JsonOutput):
             "soil_model": getattr(self.soil, "name", None),
             "band_limit_hz": list(self.band) if self.band else None,
             "band_order": int(self.band_order) if self.band else None,
+            "step_s": json_number(self.step_s) if self.step_s is not None else None,
+            "step_refined": bool(self.step_refined),
             "evaluation": _finite_tree(self.evaluation),
         }
         if rms_key != "rms_residual_m_s2":
@@ -1239,6 +1248,9 @@ class FitResult(JsonOutput):
                 f"{label} = {ev[k]:.4g} [{ev['ci95'][k][0]:.4g}, {ev['ci95'][k][1]:.4g}] {unit}"
                 for k, label, unit in (("s_max_mm", "s_max", "mm"), ("Evd_MN_m2", "Evd", "MN/m²"),
                                        ("s_over_v_ms", "s/v", "ms"))))
+        if self.step_refined:
+            lines.append(f"  simulated with steps of {self.step_s:.3g} s, finer than the default {DT_MAX:g} s: the fitted "
+                         f"near field is stiff (K_p > {STIFF_NEARFIELD:g} x the cone's K)")
         rn = self.residual_noise or {}
         if rn.get("interval_factor", 1.0) > 1.0:
             if rn.get("chain_fraction") is not None:
@@ -1375,6 +1387,7 @@ class Prepared:
     tol: tuple = (1e-6, 1e-5, 1e-6, 200)  # ftol, xtol, gtol, max_iter (traced: no recompilation)
     force: np.ndarray = None  # (drops, n) driving force of the load-driven mode (zeros otherwise)
     load: np.ndarray = None  # (drops,) the level [N] above which that force counts as loaded (zeros otherwise)
+    auto_step: bool = False  # dt_max was not given: a stiff near field in the estimate is fitted again finer
 
 
 def _settings(starts, refine, max_iter, window, dt_max, band_limit="record", band_order=None):
@@ -1386,7 +1399,7 @@ def _settings(starts, refine, max_iter, window, dt_max, band_limit="record", ban
     # about 20 ms)
     if window is not None and not (isinstance(window, (int, float)) and 0.01 <= window <= 5.0):
         raise ParameterError("window", f"must be in [0.01, 5] s, got {window!r}")
-    if not (isinstance(dt_max, (int, float)) and 1e-6 <= dt_max <= 1e-3):
+    if dt_max is not None and not (isinstance(dt_max, (int, float)) and 1e-6 <= dt_max <= 1e-3):
         raise ParameterError("dt_max", f"must be in [1e-6, 1e-3] s, got {dt_max!r}")
     if band_order is not None:
         if isinstance(band_order, bool) or not isinstance(band_order, (int, np.integer)) or not 1 <= band_order <= 8:
@@ -1407,7 +1420,7 @@ FIT_SECTION = {
     "band_order": ("integer in [1, 8]", "Butterworth order of each part of the band limit, as --band-order"),
     "window": ("number in [0.01, 5] s", "as --window"),
     "starts": ("integer in [1, 4096]", "as --starts"),
-    "dt_max": ("number in [1e-6, 1e-3] s", "largest simulation step of the fit (default 1e-4 s)"),
+    "dt_max": ("number in [1e-6, 1e-3] s", "largest simulation step of the fit (default 1e-4 s, and 2e-5 s where the fitted near field is stiff)"),
 }
 
 
@@ -1522,11 +1535,13 @@ def _model_setup(scenario, soil, device):
 
 def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, channel: str | None = None,
             drop: int | None = None, joint: bool = False, band_limit="record", band_order: int | None = None,
-            window: float | None = 0.04, dt_max: float = 1e-4, starts: int = 24, refine: int = 2,
+            window: float | None = 0.04, dt_max: float | None = None, starts: int = 24, refine: int = 2,
             max_iter: int = 200, ftol: float = 1e-6, xtol: float = 1e-5, gtol: float = 1e-6, bounds: dict | None = None,
             first_order=None, first_order_steps: int = 0, driven: bool = False) -> Prepared:
     """Read and validate one record and set up its fit (see :func:`fit` for the arguments)."""
     _settings(starts, refine, max_iter, window, dt_max, band_limit, band_order)
+    auto_step = dt_max is None
+    dt_max = DT_MAX if auto_step else dt_max
     soil, device, from_record = _model_setup(scenario, soil, device)
     rec = record if isinstance(record, Record) else read_record(record, require=None)
     if channel is None:
@@ -1618,7 +1633,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     lo = np.concatenate([[p.encode(p.low) for p in params], t_lo, np.full(L, -np.inf)])
     hi = np.concatenate([[p.encode(p.high) for p in params], t_hi, np.full(L, np.inf)])
     return Prepared(rec, channel, spec, data, mask, design, np.asarray(t_imp0), t_start, lo, hi, soil, device, band,
-                    (float(ftol), float(xtol), float(gtol), float(max_iter)), force, load)
+                    (float(ftol), float(xtol), float(gtol), float(max_iter)), force, load, auto_step)
 
 
 #: The last optax optimiser object seen for each fit setting (the Spec without it): see _note_optimiser.
@@ -1701,7 +1716,10 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
     :class:`~lfwd_jax.sensor.BandLimit` (with its order), True
     (the paper's 8-100 Hz unless the record names one) or None. band_order: the filter's Butterworth order
     (1..8, of each part; default: the BandLimit's, else the record's ``# band_order`` line, else 2). window [s]: fitted span after the impact
-    onset (None: the whole segment). dt_max [s]: largest simulation step (q = ceil(T / dt_max) substeps).
+    onset (None: the whole segment). dt_max [s]: largest simulation step (q = ceil(T / dt_max) substeps);
+    default DT_MAX = 1e-4 s, and where the estimate then has a near field stiffer than STIFF_NEARFIELD times
+    the cone's K, the fit is made again with steps of at most STIFF_DT = 2e-5 s from the same start (its
+    result says so: ``step_refined``). A given dt_max is kept, with a warning in that case.
     starts / refine: size of the global design and number of Levenberg-Marquardt chains (twice that run:
     from the first guess of the impact times and from the best shift of it); max_iter, ftol,
     xtol, gtol: stopping criteria; bounds: {name: (low, high)}; first_order: an optax optimiser run for
@@ -1722,7 +1740,42 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
         prepared = prepare(record, scenario, **kwargs)
     except ParameterError as e:
         raise _named(e, from_section) from None
-    return _run_batch([prepared])[0]
+    res = _run_batch([prepared])[0]
+    if _fine_step_needed(res, prepared):
+        fine = _fine_prepared(prepared, scenario, kwargs)
+        if fine is not None:
+            res = _finer_of(res, _run_batch([fine])[0])
+    return res
+
+
+def _fine_step_needed(res: FitResult, p: Prepared) -> bool:
+    """True where a fit at the default step (dt_max not given) ended with a near field stiffer than
+    STIFF_NEARFIELD times the cone's loading stiffness, at a step above STIFF_DT. Its node then reacts within
+    microseconds, and the samples right after each switch are not resolved at 0.1 ms: on 24 reference records
+    of a soil with K_p = 1e11 N/m (about 5000 K) at 10 kHz, E_dyn_u's interval held the truth in 20 and K_p's
+    in 12; refitted with steps of 2e-5 s, in 23 and 23 (docs/fit.md, Limits)."""
+    if not p.auto_step or res is None or res.soil is None or p.spec.T / p.spec.q <= STIFF_DT * (1 + 1e-9):
+        return False
+    co = res.soil.coefficients(res.device.plate_radius)
+    return bool(co.nearfield) and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l)
+
+
+def _fine_prepared(p: Prepared, scenario, kwargs: dict) -> Prepared | None:
+    """The fit of ``p`` set up again with steps of at most STIFF_DT, from the same start; None where that
+    cannot be set up (the coarse result, with its warning, then stands)."""
+    try:
+        return prepare(p.record, scenario, **{**kwargs, "dt_max": STIFF_DT})
+    except ParameterError:
+        return None
+
+
+def _finer_of(coarse: FitResult, fine: FitResult) -> FitResult:
+    """The refit at the finer step, marked as such; the coarse fit where only it converged (with a warning
+    that says the refit failed)."""
+    if fine.converged or not coarse.converged:
+        return dataclasses.replace(fine, step_refined=True)
+    return dataclasses.replace(coarse, warnings=coarse.warnings + [
+        f"the refit with steps of {STIFF_DT:g} s for the stiff near field did not converge ({fine.message})"])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1754,6 +1807,7 @@ class BatchResult(CsvOutput):
                 row["rms_residual_unit"] = res.unit
                 row["r_squared"] = res.r_squared
                 row["iterations"] = res.iterations
+                row["step_s"] = res.step_s
                 row["warnings"] = " | ".join(res.warnings)
             rows.append(row)
         return rows
@@ -1823,11 +1877,27 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
             prepared[i] = prepare(r, scenario, **kwargs)
         except ParameterError as e:
             errors[i] = str(_named(e, from_section))
-    groups = {}
+    bar = tqdm(total=len(prepared), desc="fitting", unit="record", disable=not progress)
+    for i, res in _fit_grouped(prepared, chunk, bar).items():
+        results[i] = res
+    # the records whose estimate has a stiff near field, fitted again with finer steps (see fit)
+    fine = {i: _fine_prepared(p, scenario, kwargs) for i, p in prepared.items() if _fine_step_needed(results[i], p)}
+    fine = {i: p for i, p in fine.items() if p is not None}
+    if fine:
+        bar.total += len(fine)
+        bar.refresh()
+        for i, res in _fit_grouped(fine, chunk, bar).items():
+            results[i] = _finer_of(results[i], res)
+    bar.close()
+    return BatchResult(names=names, results=results, errors=errors)
+
+
+def _fit_grouped(prepared: dict, chunk: int, bar) -> dict:
+    """FitResults of Prepared fits {index: Prepared}, vmapped in chunks of records that share one setting."""
+    groups, results = {}, {}
     for i, p in prepared.items():
         key = dataclasses.replace(p.spec, n=0)
         groups.setdefault(key, []).append(i)
-    bar = tqdm(total=len(prepared), desc="fitting", unit="record", disable=not progress)
     for idx in groups.values():
         n = max(prepared[i].spec.n for i in idx)
         for c in range(0, len(idx), chunk):
@@ -1838,8 +1908,7 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
             for i, res in zip(part, _run_batch(items)):
                 results[i] = res
             bar.update(len(part))
-    bar.close()
-    return BatchResult(names=names, results=results, errors=errors)
+    return results
 
 
 def _design(params, theta0, starts: int) -> np.ndarray:
@@ -2219,7 +2288,10 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     for i, p in enumerate(spec.params):
         val = float(p.decode(u[i]))
         params[p.name] = val
-        ci[p.name] = (float(p.decode(u[i] - q95[i] * sd[i])), float(p.decode(u[i] + q95[i] * sd[i])))
+        # within the bounds: the fit's parameter space ends there (a log interval of a parameter with a relative sd
+        # of 60 reached 4e-44 N/m below 1e5)
+        ci[p.name] = (max(float(p.decode(u[i] - q95[i] * sd[i])), float(p.low)),
+                      min(float(p.decode(u[i] + q95[i] * sd[i])), float(p.high)))
         deriv = val if p.transform == "log" else val * (1 - val / 0.5)
         std[p.name] = float(abs(deriv) * sd[i])
     corr = {a: {b: float(corr_u[i, j]) for j, b in enumerate(names)} for i, a in enumerate(names)}
@@ -2316,5 +2388,5 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         measured=np.where(mask, data, np.nan), fitted=np.where(mask, fitted, np.nan), mask=mask,
         chains=dict(costs=ccost, codes=ccodes, start_costs=out["start_costs"]), band=band, band_order=spec.band_order,
         force=force if spec.driven else None, load_threshold=load if spec.driven else None, residual_noise=noise,
-        evaluation_inputs=evaluation,
+        step_s=float(spec.T / spec.q), evaluation_inputs=evaluation,
     )

@@ -47,16 +47,26 @@ def test_non_convergence_is_reported_as_failure_without_nan():
 
 
 def test_poorly_identifiable_parameter_is_flagged():
-    """A near field 250 x stiffer than the cone is hard to tell from an infinitely stiff one."""
+    """A near field 250 x stiffer than the cone is hard to tell from an infinitely stiff one. Its node needs fine
+    steps: the fit, at 1e-4 s by default, is made again at 2e-5 s; a dt_max the user gives is kept, with a warning."""
     truth = lf.NearField(E_dyn=8e7, K_p=5e9)
     rec = reference_record(truth, fs=5_000, seed=2, name="stiff_nearfield")
     start = lf.NearField(E_dyn=1e8, K_p=1e9)
-    res = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)}, dt_max=2e-5)  # a stiff node needs fine steps
+    res = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)})
+    assert res.step_refined and res.step_s == pytest.approx(2e-5, rel=1e-12)  # 5 kHz: 10 substeps
+    assert res.summary_dict()["step_refined"] is True and "steps of 2e-05 s" in res.summary()
     assert abs(res.parameters["E_dyn"] / 8e7 - 1) < 0.01
     assert any("K_p" in w and "poorly determined" in w for w in res.warnings)
     assert not any("stiff near field" in w for w in res.warnings)  # the step is fine enough now
     lo, hi = res.ci95["K_p"]
     assert lo < 5e9 < hi and hi / lo > 2
+    assert 1e7 <= lo and hi <= 1e11  # an interval ends at the bounds
+    batch = lf.fit_many([rec], soil=start, bounds={"K_p": (1e7, 1e11)}, progress=False)  # the same programs
+    assert batch.results[0].step_refined and batch.rows()[0]["step_s"] == pytest.approx(2e-5, rel=1e-12)
+    assert batch.results[0].parameters == res.parameters
+    coarse = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)}, dt_max=1e-4)  # given: kept, and warned about
+    assert not coarse.step_refined and coarse.step_s == pytest.approx(1e-4, rel=1e-12)
+    assert any("stiff near field" in w and "dt_max <= 2e-05" in w for w in coarse.warnings)
 
 
 def test_starting_values_from_the_record_alone():
