@@ -280,6 +280,11 @@ class Spec:
         :meth:`free_basis`."""
         return np.concatenate([np.ones((1, self.n)), self.free_basis()])
 
+    @property
+    def step(self) -> float:
+        """The simulation step [s]: T / q, or T / substeps in the load-driven mode."""
+        return self.T / (self.substeps if self.driven else self.q)
+
     def options(self) -> Options:
         return Options(dt=self.T / self.q, duration=(self.sim_len - 1) * self.T)
 
@@ -1754,7 +1759,7 @@ def _fine_step_needed(res: FitResult, p: Prepared) -> bool:
     microseconds, and the samples right after each switch are not resolved at 0.1 ms: on 24 reference records
     of a soil with K_p = 1e11 N/m (about 5000 K) at 10 kHz, E_dyn_u's interval held the truth in 20 and K_p's
     in 12; refitted with steps of 2e-5 s, in 23 and 23 (docs/fit.md, Limits)."""
-    if not p.auto_step or res is None or res.soil is None or p.spec.T / p.spec.q <= STIFF_DT * (1 + 1e-9):
+    if not p.auto_step or res is None or res.soil is None or p.spec.step <= STIFF_DT * (1 + 1e-9):
         return False
     co = res.soil.coefficients(res.device.plate_radius)
     return bool(co.nearfield) and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l)
@@ -2370,7 +2375,7 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     except ParameterError as e:
         warnings.append(f"the fit's time step is too coarse for the fitted soil ({e.message}); lower dt_max (fit.dt_max in the scenario)")
     co = est_soil.coefficients(est_dev.plate_radius)
-    h = spec.T / spec.q
+    h = spec.step
     if co.nearfield and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and h > STIFF_DT * (1 + 1e-9):
         warnings.append(f"stiff near field (K_p = {float(co.K_p) / float(co.K_l):.0f} x the cone's K): the samples right "
                         f"after each switch need a finer step; refit with dt_max <= {STIFF_DT:g} s (fit.dt_max in the scenario)")
@@ -2388,5 +2393,5 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
         measured=np.where(mask, data, np.nan), fitted=np.where(mask, fitted, np.nan), mask=mask,
         chains=dict(costs=ccost, codes=ccodes, start_costs=out["start_costs"]), band=band, band_order=spec.band_order,
         force=force if spec.driven else None, load_threshold=load if spec.driven else None, residual_noise=noise,
-        step_s=float(spec.T / spec.q), evaluation_inputs=evaluation,
+        step_s=float(spec.step), evaluation_inputs=evaluation,
     )

@@ -235,7 +235,9 @@ def test_band_limited_record_is_fitted_through_the_same_filter():
     res = lf.fit(rec, soil=START)  # band_limit="record": the metadata says the chain filters
     assert res.converged and res.band == (8.0, 100.0)
     assert abs(res.parameters["E_dyn_l"] / truth.E_dyn_l - 1) < 0.02
-    raw = lf.fit(rec, soil=START, band_limit=None)  # ignoring the filter fits much worse
+    # ignoring the filter fits much worse (its K_p runs to the bound; at the default dt_max the fit would be made
+    # again with finer steps for that stiff near field, 35 s more of this test for the same contrast)
+    raw = lf.fit(rec, soil=START, band_limit=None, dt_max=1e-4)
     assert raw.rms_residual > 3 * res.rms_residual
 
 
