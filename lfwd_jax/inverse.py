@@ -1835,13 +1835,14 @@ class BatchResult(CsvOutput):
         """One line per record: status, estimates and R², or the error."""
         ok = sum(1 for r in self.results if r is not None and r.converged)
         lines = [f"{len(self.names)} records: {ok} fitted, {len(self.names) - ok} failed"]
-        for row in self.rows():
+        for row, res in zip(self.rows(), self.results):  # rows in the order of the records (names may repeat)
             if row["status"] == "error":
                 lines.append(f"  {row['record']}: ERROR {row['error']}")
             else:
-                est = ", ".join(f"{k} = {row[k]:.4g}" for k in self.results[self.names.index(row['record'])].parameters)
+                est = ", ".join(f"{k} = {row[k]:.4g}" for k in res.parameters)
                 evd = f", Evd = {row['Evd_MN_m2']:.4g} MN/m²" if row.get("Evd_MN_m2") is not None else ""
-                lines.append(f"  {row['record']}: {row['status']}, {est}{evd}, R^2 = {row['r_squared']:.4f}")
+                step = f", steps of {res.step_s:.3g} s (stiff near field)" if res.step_refined else ""
+                lines.append(f"  {row['record']}: {row['status']}, {est}{evd}, R^2 = {row['r_squared']:.4f}{step}")
         return "\n".join(lines)
 
 

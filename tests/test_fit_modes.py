@@ -64,6 +64,7 @@ def test_poorly_identifiable_parameter_is_flagged():
     batch = lf.fit_many([rec], soil=start, bounds={"K_p": (1e7, 1e11)}, progress=False)  # the same programs
     assert batch.results[0].step_refined and batch.rows()[0]["step_s"] == pytest.approx(2e-5, rel=1e-12)
     assert batch.results[0].parameters == res.parameters
+    assert "steps of 2e-05 s (stiff near field)" in batch.summary()
     coarse = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)}, dt_max=1e-4)  # given: kept, and warned about
     assert not coarse.step_refined and coarse.step_s == pytest.approx(1e-4, rel=1e-12)
     assert any("stiff near field" in w and "dt_max <= 2e-05" in w for w in coarse.warnings)
