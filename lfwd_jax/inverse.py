@@ -1759,10 +1759,16 @@ def _fine_step_needed(res: FitResult, p: Prepared) -> bool:
     microseconds, and the samples right after each switch are not resolved at 0.1 ms: on 24 reference records
     of a soil with K_p = 1e11 N/m (about 5000 K) at 10 kHz, E_dyn_u's interval held the truth in 20 and K_p's
     in 12; refitted with steps of 2e-5 s, in 23 and 23 (docs/fit.md, Limits)."""
-    if not p.auto_step or res is None or res.soil is None or p.spec.step <= STIFF_DT * (1 + 1e-9):
+    if not p.auto_step or res is None or res.soil is None:
         return False
-    co = res.soil.coefficients(res.device.plate_radius)
-    return bool(co.nearfield) and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l)
+    return _unresolved_nearfield(res.soil.coefficients(res.device.plate_radius), p.spec.step)
+
+
+def _unresolved_nearfield(co, step: float) -> bool:
+    """True where the soil coefficients ``co`` have a near field stiffer than STIFF_NEARFIELD times the cone's
+    loading stiffness and ``step`` [s] is above STIFF_DT: the fit's warning, and its refit where dt_max was not
+    given (:func:`_fine_step_needed`)."""
+    return bool(co.nearfield) and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and step > STIFF_DT * (1 + 1e-9)
 
 
 def _fine_prepared(p: Prepared, scenario, kwargs: dict) -> Prepared | None:
@@ -2376,8 +2382,7 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
     except ParameterError as e:
         warnings.append(f"the fit's time step is too coarse for the fitted soil ({e.message}); lower dt_max (fit.dt_max in the scenario)")
     co = est_soil.coefficients(est_dev.plate_radius)
-    h = spec.step
-    if co.nearfield and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and h > STIFF_DT * (1 + 1e-9):
+    if _unresolved_nearfield(co, spec.step):
         warnings.append(f"stiff near field (K_p = {float(co.K_p) / float(co.K_l):.0f} x the cone's K): the samples right "
                         f"after each switch need a finer step; refit with dt_max <= {STIFF_DT:g} s (fit.dt_max in the scenario)")
     evaluation = None
