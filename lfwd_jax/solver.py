@@ -589,6 +589,18 @@ def _reversal_tail(s: System, y_end, yt, d_t, contact, branch, zpl_new, T):
     return (z0, v0, zp + dz, vp + dv, zn + dz, one)
 
 
+def _late_moments(F0, R0, tau, back):
+    """Moments int F(s) (tau - s)^k ds over s in [-back, 0], k = 0, 1, 2, of a force F(s) = F0 + R0 s [N]
+    (its value and rate at s = 0) in the ``back`` seconds before the start of a tail of ``tau`` [s]: what a
+    switch carried over from the previous step adds to the tail's moments (:func:`_step`). With sigma = -s,
+    int_0^back (F0 - R0 sigma)(tau + sigma)^k dsigma = F0 P_k - R0 (P_(k+1) - tau P_k), where P_k =
+    int_0^back (tau + sigma)^k dsigma = back sum_j (tau + back)^j tau^(k-j) / (k + 1) (no cancellation for a
+    small back)."""
+    c = tau + back
+    P = [back * sum(c**j * tau ** (k - j) for j in range(k + 1)) / (k + 1) for k in range(4)]
+    return tuple(F0 * P[k] - R0 * (P[k + 1] - tau * P[k]) for k in range(3))
+
+
 def _state_at(theta, y, d0, y1, d1, dt):
     """(z0, v0, zp, vp, zn) at the fraction theta of a step: cubic Hermite in time from the values and
     rates (old mode) at both ends."""
@@ -707,6 +719,16 @@ def _step(s: System, options: Options, split, r, n, y1=None):
 
     yt = _keep(_state_at(theta, y, d0, y1, d1, dt), one) + (y[5], y[6])
     tail = (1.0 - theta) * dt
+
+    # an uplift or re-contact that crossed in the tail of the previous step, after another switch there, is
+    # taken at theta = 0 here, ``back`` [s] after its crossing (extrapolated linearly, at most one step)
+    def carried(sw, hit):
+        (a0, r0) = sw
+        late = hit & (a0 <= 0) & (r0 < 0)
+        return jnp.where(late, jnp.clip(a0 / jnp.where(late, r0, -1.0), 0.0, dt), 0.0)
+
+    back = jnp.where(is_force, carried(sw0[0], hits[0]),
+                     jnp.where(is_stop, carried(sw0[1], hits[1]), jnp.where(is_gap, carried(sw0[2], hits[2]), 0.0)))
     if smooth:  # the smooth weight spreads the force change: no impulse correction
         y_ev = y1
     else:
@@ -718,23 +740,21 @@ def _step(s: System, options: Options, split, r, n, y1=None):
         Fg, dFg = dt_c["Fb"], dt_c["dFb"]  # re-contact: the contact force from theta on, linear in time
         m_g = (Fg * tail + 0.5 * dFg * tail**2, 0.5 * Fg * tail**2 + dFg * tail**3 / 6.0,
                Fg * tail**3 / 3.0 + dFg * tail**4 / 12.0)
-        u = _keep(tuple(jnp.where(is_uplift, -mc * dt ** (k + 1), jnp.where(is_gap, mg, 0.0))
-                        for k, (mc, mg) in enumerate(zip(m_c, m_g))), one)
-        y_ev = _impulse_response(s, y1, *u, jnp.where(is_gap, 1.0, 0.0), branch, tail)
+        # a carried switch: the previous step's mode also ran over its last ``back`` seconds (the force it
+        # applied or omitted there, extrapolated from this step's start), so the tail reaches back to the
+        # crossing. Without it an uplift at the stop taken late left the plate the precompression force's
+        # impulse F_pre back: the permanent set 2e-4 off at dt = 1e-4 s, 3e-3 at 2e-4 s, where the plate
+        # turned 7-15 us before the weight left (tests/test_sweep_cases.py).
+        l_c = _late_moments(f0, fr0, tail, back)
+        l_g = _late_moments(Fg, dFg, tail, back)
+        u = _keep(tuple(jnp.where(is_uplift, -(mc * dt ** (k + 1) + lc), jnp.where(is_gap, mg + lg, 0.0))
+                        for k, (mc, mg, lc, lg) in enumerate(zip(m_c, m_g, l_c, l_g))), one)
+        y_ev = _impulse_response(s, y1, *u, jnp.where(is_gap, 1.0, 0.0), branch, tail + back)
     d_t = _kept_rates(_rates(s, yt, contact, branch), one)
     y_rev = _reversal(s, y_ev, yt, d_t, contact, branch, y[6], tail)
     y_ev = tuple(jnp.where(is_rev, a, b) for a, b in zip(y_rev, y_ev[:7]))
 
-    # an uplift or re-contact that crossed in the tail of the previous step, after another switch there, is
-    # taken at theta = 0 here; its time is extrapolated back to the crossing (first order, at most one step)
-    def carried(sw, hit):
-        (a0, r0) = sw
-        late = hit & (a0 <= 0) & (r0 < 0)
-        return jnp.where(late, jnp.clip(a0 / jnp.where(late, r0, -1.0), 0.0, dt), 0.0)
-
-    back = jnp.where(is_force, carried(sw0[0], hits[0]),
-                     jnp.where(is_stop, carried(sw0[1], hits[1]), jnp.where(is_gap, carried(sw0[2], hits[2]), 0.0)))
-    t_event = (n + theta) * dt - back
+    t_event = (n + theta) * dt - back  # a carried switch's time: at its crossing
     delta_sep = yt[0] - yt[2]
     contact_new = jnp.where(is_uplift, 0.0, jnp.where(is_gap, 1.0, contact))
     branch_new = jnp.where(is_rev, 1.0 - branch, branch)

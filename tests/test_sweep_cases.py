@@ -9,6 +9,9 @@
   at the switch, between two grid points.
 - An uplift at the stop before s_max on a cone: the correction for the buffer force over the rest of the
   step includes the soil's reaction to it (second order in the tail), not only free masses.
+- A reversal and then, 7-15 microseconds later in the same step, an uplift at the stop (a soft, precompressed
+  buffer): the uplift taken at the start of the next step also takes back the precompression force that the
+  previous step applied after its crossing.
 - Three drops: each starts on the loading branch, so drops after the first do not depend on the branch that
   round-off chose at the end of the previous record (run and run_reduced agree to round-off).
 - An overdamped plate (lumped soil, fastest mode real): dt is limited by the decay rate, not only by the
@@ -54,6 +57,30 @@ def test_uplift_in_the_step_of_a_reversal_keeps_its_time():
     (t_rev, k_rev), (t_up, k_up) = ref["events"][:2]
     assert k_rev.startswith("rev") and k_up == "uplift_force" and t_up - t_rev < 0.5 * options.dt  # in one step
     assert rel(ev["contact_duration_s"][0], ref["t_first_uplift"]) < 1e-5  # was 1.2e-3 (the grid time)
+
+
+CARRIED_STOP_DEVICE = dict(drop_mass=6.9146, guide_rod_mass=7.0673, plate_mass=12.142, plate_radius=0.14199,
+                           buffer_stiffness=1.4947e6, buffer_damping=30.94, buffer_precompression=0.0021421)
+CARRIED_STOP_SOIL = dict(E_dyn_l=4.4953e7, E_dyn_u=6.2043e7, K_p=1.635e7, poisson=0.13258, density=2017.3, damping="wolf")
+
+
+@pytest.mark.parametrize("dt, drop_height, was", [(1e-4, 0.62, 2.1e-4), (2e-4, 0.62917, 3.0e-3)])
+def test_uplift_at_the_stop_carried_to_the_next_step_takes_back_its_force(dt, drop_height, was):
+    """The plate turns (a saw-tooth reversal) and 7-15 us later the weight leaves at the precompression stop,
+    both in one step. The uplift is taken at the start of the next step, and the buffer force of about
+    k z0pre = 3.2 kN that the previous step applied after the crossing is now removed with the tail's: the
+    permanent set was ``was`` off (that impulse on the plate), and s_max was already right."""
+    device = lf.Device(drop_height=drop_height, **CARRIED_STOP_DEVICE)
+    soil = lf.SawToothNearField(**CARRIED_STOP_SOIL)
+    options = lf.Options(dt=dt, duration=0.06, catch=True)
+    ref = _reference(device, soil, options)
+    (t_rev, k_rev), (t_up, k_up) = ref["events"][:2]
+    assert k_rev == "reversal_lu" and k_up == "uplift_stop" and int(t_rev // dt) == int(t_up // dt)  # in one step
+    _, ev = lf.run(device, soil, options)
+    for e in (ev, lf.run_reduced(device, soil, options)):
+        assert rel(e["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 3e-5
+        assert rel(e["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-6
+        assert rel(e["contact_duration_s"][0], ref["t_first_uplift"]) < 1e-4
 
 
 AP_CASES = {  # devices and soils of a random sweep whose plate acceleration peaks between grid points
