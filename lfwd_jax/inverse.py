@@ -79,7 +79,7 @@ from .sensor import BandLimit, band_corners, lowpass_delay, noise_autocorrelatio
 from .records import CHANNELS, DRIVEN_MIN_RATE_HZ, Record, RecordError, check_rate, detect_drops, read_record, si_column
 from .soil import SOIL_MODELS, cone_stiffness
 from .units import split_unit
-from .solver import Options, check_resolution, resolution_check, simulate_shifted
+from .solver import Options, _down, check_resolution, resolution_check, simulate_shifted
 from .system import assemble
 
 #: Default fitted parameters per soil model.
@@ -122,8 +122,11 @@ PRE_WINDOW_S = 0.01
 STIFF_NEARFIELD = 50.0
 STIFF_DT = 2e-5
 #: The fit's largest simulation step [s] where ``dt_max`` is not given. A fit whose estimate then has a stiff
-#: near field (above) is fitted again with steps of at most STIFF_DT (:func:`_fine_step_needed`).
+#: near field (above), or a soil the step does not resolve (:func:`lfwd_jax.solver.resolution_check`), is
+#: fitted again with finer steps (:func:`_refit_step`).
 DT_MAX = 1e-4
+#: The smallest step [s] of such a refit (the smallest dt_max): a soil that needs finer steps keeps its warning.
+MIN_DT = 1e-6
 
 #: Seconds simulated beyond the window after the onset (the impact may precede the detected onset).
 SIM_MARGIN_S = 0.003
@@ -1171,10 +1174,12 @@ class FitResult(JsonOutput):
     #: the t intervals) and interval_factor, the largest factor by which it widened a parameter's interval over
     #: the independent-noise one (docs/fit.md, Uncertainty)
     residual_noise: dict = None
-    #: the fit's simulation step [s] (the record's interval over its substeps), and whether it was refined
-    #: below the default dt_max because the estimate's near field is stiff (see :func:`fit`, dt_max)
+    #: the fit's simulation step [s] (the record's interval over its substeps), whether it was refined below
+    #: the default dt_max because the estimate needed finer steps (see :func:`fit`, dt_max), and why ("" where
+    #: it was not): "stiff near field" or the resolution check's reason ("stiffest mode", ...)
     step_s: float = None
     step_refined: bool = False
+    step_reason: str = ""
     #: what :attr:`evaluation` is computed from (fit_evaluation's arguments), None for a failed fit
     evaluation_inputs: tuple = dataclasses.field(default=None, repr=False, compare=False)
 
@@ -1225,6 +1230,7 @@ class FitResult(JsonOutput):
             "band_order": int(self.band_order) if self.band else None,
             "step_s": json_number(self.step_s) if self.step_s is not None else None,
             "step_refined": bool(self.step_refined),
+            "step_reason": self.step_reason,
             "evaluation": _finite_tree(self.evaluation),
         }
         if rms_key != "rms_residual_m_s2":
@@ -1254,8 +1260,8 @@ class FitResult(JsonOutput):
                 for k, label, unit in (("s_max_mm", "s_max", "mm"), ("Evd_MN_m2", "Evd", "MN/m²"),
                                        ("s_over_v_ms", "s/v", "ms"))))
         if self.step_refined:
-            lines.append(f"  simulated with steps of {self.step_s:.3g} s, finer than the default {DT_MAX:g} s: the fitted "
-                         f"near field is stiff (K_p > {STIFF_NEARFIELD:g} x the cone's K)")
+            lines.append(f"  simulated with steps of {self.step_s:.3g} s, finer than the default {DT_MAX:g} s: "
+                         f"{_REASON_TEXT.get(self.step_reason, self.step_reason)}")
         rn = self.residual_noise or {}
         if rn.get("interval_factor", 1.0) > 1.0:
             if rn.get("chain_fraction") is not None:
@@ -1393,6 +1399,7 @@ class Prepared:
     force: np.ndarray = None  # (drops, n) driving force of the load-driven mode (zeros otherwise)
     load: np.ndarray = None  # (drops,) the level [N] above which that force counts as loaded (zeros otherwise)
     auto_step: bool = False  # dt_max was not given: a stiff near field in the estimate is fitted again finer
+    step_reason: str = ""  # "stiff soil" where dt_max was not given and the start needed a finer step than DT_MAX
 
 
 def _settings(starts, refine, max_iter, window, dt_max, band_limit="record", band_order=None):
@@ -1425,7 +1432,7 @@ FIT_SECTION = {
     "band_order": ("integer in [1, 8]", "Butterworth order of each part of the band limit, as --band-order"),
     "window": ("number in [0.01, 5] s", "as --window"),
     "starts": ("integer in [1, 4096]", "as --starts"),
-    "dt_max": ("number in [1e-6, 1e-3] s", "largest simulation step of the fit (default 1e-4 s, and 2e-5 s where the fitted near field is stiff)"),
+    "dt_max": ("number in [1e-6, 1e-3] s", "largest simulation step of the fit (default 1e-4 s; finer where the fitted near field or soil is stiff)"),
 }
 
 
@@ -1578,6 +1585,13 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     options = Options(dt=T / q, duration=0.04)
     if from_record:
         soil = _resolvable_start(soil, device, options)
+    step_reason = ""
+    if auto_step and not driven:  # a start stiffer than DT_MAX resolves: the largest step that resolves it
+        limit, error = resolution_check(assemble(device, soil.coefficients(device.plate_radius)), options)
+        if error is not None and _down(limit) >= MIN_DT:
+            q = max(1, int(math.ceil(T / _down(limit) - 1e-9)))
+            options = Options(dt=T / q, duration=0.04)
+            step_reason = "stiff soil"
     try:
         check_inputs(device, soil, options)
     except ParameterError as e:
@@ -1638,7 +1652,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
     lo = np.concatenate([[p.encode(p.low) for p in params], t_lo, np.full(L, -np.inf)])
     hi = np.concatenate([[p.encode(p.high) for p in params], t_hi, np.full(L, np.inf)])
     return Prepared(rec, channel, spec, data, mask, design, np.asarray(t_imp0), t_start, lo, hi, soil, device, band,
-                    (float(ftol), float(xtol), float(gtol), float(max_iter)), force, load, auto_step)
+                    (float(ftol), float(xtol), float(gtol), float(max_iter)), force, load, auto_step, step_reason)
 
 
 #: The last optax optimiser object seen for each fit setting (the Spec without it): see _note_optimiser.
@@ -1692,8 +1706,10 @@ def _run_batch(items: list) -> list:
         out = (_programs.cached("fit_batch", batch, key, args) or batch)(*args)
         out = jax.tree.map(np.asarray, out)
         outs = [jax.tree.map(lambda x: x[i], out) for i in range(len(items))]
-    return [_report(p.record, p.channel, p.spec, o, p.data, p.mask, p.soil, p.device, p.t_start, p.band, p.force, p.load)
-            for p, o in zip(items, outs)]
+    results = [_report(p.record, p.channel, p.spec, o, p.data, p.mask, p.soil, p.device, p.t_start, p.band, p.force,
+                       p.load) for p, o in zip(items, outs)]
+    return [dataclasses.replace(r, step_refined=True, step_reason=p.step_reason) if p.step_reason else r
+            for p, r in zip(items, results)]
 
 
 @partial(jax.jit, static_argnames=("spec",))
@@ -1723,8 +1739,9 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
     (1..8, of each part; default: the BandLimit's, else the record's ``# band_order`` line, else 2). window [s]: fitted span after the impact
     onset (None: the whole segment). dt_max [s]: largest simulation step (q = ceil(T / dt_max) substeps);
     default DT_MAX = 1e-4 s, and where the estimate then has a near field stiffer than STIFF_NEARFIELD times
-    the cone's K, the fit is made again with steps of at most STIFF_DT = 2e-5 s from the same start (its
-    result says so: ``step_refined``). A given dt_max is kept, with a warning in that case.
+    the cone's K, or a soil that step does not resolve, the fit is made again with steps of at most STIFF_DT
+    = 2e-5 s (or the resolution check's limit), from its estimate (its result says so: ``step_refined``,
+    ``step_reason``). A given dt_max is kept, with a warning in those cases.
     starts / refine: size of the global design and number of Levenberg-Marquardt chains (twice that run:
     from the first guess of the impact times and from the best shift of it); max_iter, ftol,
     xtol, gtol: stopping criteria; bounds: {name: (low, high)}; first_order: an optax optimiser run for
@@ -1746,47 +1763,84 @@ def fit(record, scenario=None, **kwargs) -> FitResult:
     except ParameterError as e:
         raise _named(e, from_section) from None
     res = _run_batch([prepared])[0]
-    if _fine_step_needed(res, prepared):
-        fine = _fine_prepared(prepared, scenario, kwargs)
+    refit = _refit_step(res, prepared)
+    if refit is not None:
+        fine = _fine_prepared(prepared, scenario, kwargs, refit[0], res)
         if fine is not None:
-            res = _finer_of(res, _run_batch([fine])[0])
+            res = _finer_of(res, _run_batch([fine])[0], refit[1])
     return res
 
 
-def _fine_step_needed(res: FitResult, p: Prepared) -> bool:
-    """True where a fit at the default step (dt_max not given) ended with a near field stiffer than
-    STIFF_NEARFIELD times the cone's loading stiffness, at a step above STIFF_DT. Its node then reacts within
-    microseconds, and the samples right after each switch are not resolved at 0.1 ms: on 24 reference records
-    of a soil with K_p = 1e11 N/m (about 5000 K) at 10 kHz, E_dyn_u's interval held the truth in 20 and K_p's
-    in 12; refitted with steps of 2e-5 s, in 23 and 23 (docs/fit.md, Limits)."""
-    if not p.auto_step or res is None or res.soil is None:
-        return False
-    return _unresolved_nearfield(res.soil.coefficients(res.device.plate_radius), p.spec.step)
+#: What a refit's reason (FitResult.step_reason) means, for the summary.
+_REASON_TEXT = {
+    "stiff near field": f"the fitted near field is stiff (K_p > {STIFF_NEARFIELD:g} x the cone's K)",
+    "stiff soil": "the default step does not resolve the fitted soil (its stiffest or fastest decaying mode)",
+}
+
+
+def _refit_step(res: FitResult, p: Prepared) -> tuple[float, str] | None:
+    """``(dt_max, reason)`` for a fit at the default step (dt_max not given) whose estimate needs finer steps,
+    None where its step stands.
+
+    - "stiff near field": a near field stiffer than STIFF_NEARFIELD times the cone's loading stiffness, at a
+      step above STIFF_DT, needs STIFF_DT. Its node then reacts within microseconds, and the samples right
+      after each switch are not resolved at 0.1 ms: on 24 reference records of a soil with K_p = 1e11 N/m
+      (about 5000 K) at 10 kHz, E_dyn_u's interval held the truth in 20 and K_p's in 12; refitted with steps
+      of 2e-5 s, in 23 and 23 (docs/fit.md, Limits).
+    - "stiff soil": a soil whose stiffest or fastest decaying mode the step does not resolve
+      (:func:`lfwd_jax.solver.resolution_check`, such as E_dyn_l above about 1 GPa at 0.1 ms) needs the
+      check's limit.
+
+    The finer of the two is taken; none below MIN_DT (the fit then keeps its warning). The load-driven mode
+    steps at T / substeps whatever dt_max, so it is never refitted."""
+    if not p.auto_step or p.spec.driven or res is None or res.soil is None:
+        return None
+    co = res.soil.coefficients(res.device.plate_radius)
+    step, reason = p.spec.step, None
+    if _unresolved_nearfield(co, step):
+        step, reason = STIFF_DT, "stiff near field"
+    limit, error = resolution_check(assemble(res.device, co), p.spec.options())
+    if error is not None and _down(limit) < step:
+        step, reason = _down(limit), "stiff soil"
+    if reason is None or step < MIN_DT:
+        return None
+    return step, reason
 
 
 def _unresolved_nearfield(co, step: float) -> bool:
     """True where the soil coefficients ``co`` have a near field stiffer than STIFF_NEARFIELD times the cone's
     loading stiffness and ``step`` [s] is above STIFF_DT: the fit's warning, and its refit where dt_max was not
-    given (:func:`_fine_step_needed`)."""
+    given (:func:`_refit_step`)."""
     return bool(co.nearfield) and float(co.K_p) > STIFF_NEARFIELD * float(co.K_l) and step > STIFF_DT * (1 + 1e-9)
 
 
-def _fine_prepared(p: Prepared, scenario, kwargs: dict) -> Prepared | None:
-    """The fit of ``p`` set up again with steps of at most STIFF_DT, from the same start; None where that
-    cannot be set up (the coarse result, with its warning, then stands)."""
-    try:
-        return prepare(p.record, scenario, **{**kwargs, "dt_max": STIFF_DT})
-    except ParameterError:
-        return None
+def _fine_prepared(p: Prepared, scenario, kwargs: dict, dt_max: float, coarse: FitResult) -> Prepared | None:
+    """The fit of ``p`` set up again with steps of at most ``dt_max`` [s], started from the ``coarse`` fit's
+    estimate with one start (its multi-start found the basin) in the same bounds and without a first-order
+    stage; from the user's start where that cannot be set up, and None where neither can (the coarse result,
+    with its warning, then stands). On 24 records with a stiff near field (docs/fit.md, Limits) the refits
+    took 133 s instead of 379 s from the user's start with its 24 starts, their intervals held the truth as
+    often, and their residuals were at most 1e-5 larger (and up to 8e-4 smaller)."""
+    fine = {**kwargs, "dt_max": dt_max}
+    local = {**fine, "soil": coarse.soil, "device": coarse.device, "starts": 1, "refine": 1, "first_order": None,
+             "first_order_steps": 0, "bounds": {q.name: (q.low, q.high) for q in p.spec.params}}
+    for kw in (local, fine):
+        try:
+            return prepare(p.record, scenario, **kw)
+        except ParameterError:
+            pass
+    return None
 
 
-def _finer_of(coarse: FitResult, fine: FitResult) -> FitResult:
-    """The refit at the finer step, marked as such; the coarse fit where only it converged (with a warning
-    that says the refit failed)."""
+def _finer_of(coarse: FitResult, fine: FitResult, reason: str) -> FitResult:
+    """The refit at the finer step, marked as such (``reason``: see :func:`_refit_step`); the coarse fit where
+    only it converged (with a warning that says the refit failed)."""
     if fine.converged or not coarse.converged:
-        return dataclasses.replace(fine, step_refined=True)
+        # the refit has one start: the coarse fit's multi-start is what saw another minimum
+        other = [w for w in coarse.warnings if w.startswith("another local minimum") and w not in fine.warnings]
+        return dataclasses.replace(fine, step_refined=True, step_reason=reason, warnings=fine.warnings + other)
     return dataclasses.replace(coarse, warnings=coarse.warnings + [
-        f"the refit with steps of {STIFF_DT:g} s for the stiff near field did not converge ({fine.message})"])
+        f"the refit with steps of {fine.step_s:.3g} s for the {reason} did not converge ({fine.message})"])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1847,7 +1901,7 @@ class BatchResult(CsvOutput):
             else:
                 est = ", ".join(f"{k} = {row[k]:.4g}" for k in res.parameters)
                 evd = f", Evd = {row['Evd_MN_m2']:.4g} MN/m²" if row.get("Evd_MN_m2") is not None else ""
-                step = f", steps of {res.step_s:.3g} s (stiff near field)" if res.step_refined else ""
+                step = f", steps of {res.step_s:.3g} s ({res.step_reason})" if res.step_refined else ""
                 lines.append(f"  {row['record']}: {row['status']}, {est}{evd}, R^2 = {row['r_squared']:.4f}{step}")
         return "\n".join(lines)
 
@@ -1892,14 +1946,16 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
     bar = tqdm(total=len(prepared), desc="fitting", unit="record", disable=not progress)
     for i, res in _fit_grouped(prepared, chunk, bar).items():
         results[i] = res
-    # the records whose estimate has a stiff near field, fitted again with finer steps (see fit)
-    fine = {i: _fine_prepared(p, scenario, kwargs) for i, p in prepared.items() if _fine_step_needed(results[i], p)}
+    # the records whose estimate needs finer steps (a stiff near field or soil), fitted again with them (see fit)
+    refits = {i: _refit_step(results[i], p) for i, p in prepared.items()}
+    fine = {i: _fine_prepared(p, scenario, kwargs, refits[i][0], results[i]) for i, p in prepared.items()
+            if refits[i] is not None}
     fine = {i: p for i, p in fine.items() if p is not None}
     if fine:
         bar.total += len(fine)
         bar.refresh()
         for i, res in _fit_grouped(fine, chunk, bar).items():
-            results[i] = _finer_of(results[i], res)
+            results[i] = _finer_of(results[i], res, refits[i][1])
     bar.close()
     return BatchResult(names=names, results=results, errors=errors)
 

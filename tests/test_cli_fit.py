@@ -467,7 +467,8 @@ def test_the_onset_is_found_in_a_long_noisy_pre_trigger():
 def test_a_start_from_the_record_is_made_resolvable_and_a_given_one_names_dt_max(tmp_path):
     """Starting moduli estimated from the record are only where the starts are centred: one too stiff for
     the fit's step (a baseline inside the pulse) is softened until the step resolves it. Starting values the
-    user gives that need a finer step get an error naming fit.dt_max, the fit's own setting."""
+    user gives that need a finer step than a given dt_max get an error naming it (fit.dt_max, the fit's own
+    setting); without dt_max the fit takes the step that resolves them."""
     from lfwd_jax.inverse import _resolvable_start
     from lfwd_jax.solver import resolution_check
     from lfwd_jax.system import assemble
@@ -480,8 +481,11 @@ def test_a_start_from_the_record_is_made_resolvable_and_a_given_one_names_dt_max
     assert soft.E_dyn_l < stiff.E_dyn_l and soft.E_dyn_u / soft.E_dyn_l == pytest.approx(2.0)
     rec = reference_record(TRUTH, fs=5_000, seed=3)
     with pytest.raises(lf.ParameterError) as exc:
-        lf.fit(rec, soil=stiff)
+        lf.fit(rec, soil=stiff, dt_max=1e-4)
     assert exc.value.field == "dt_max" and "E_dyn_l = 3e+09" in str(exc.value), str(exc.value)  # the keyword
+    p = lf.inverse.prepare(rec, soil=stiff)  # set up only: the fit itself is test_fit_modes.py's
+    assert p.step_reason == "stiff soil" and p.spec.step < 1e-4
+    lf.check_inputs(device, stiff, p.spec.options())
 
 
 def test_an_unknown_model_names_the_option(records, capsys):

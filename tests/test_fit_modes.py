@@ -55,6 +55,7 @@ def test_poorly_identifiable_parameter_is_flagged():
     res = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)})
     assert res.step_refined and res.step_s == pytest.approx(2e-5, rel=1e-12)  # 5 kHz: 10 substeps
     assert res.summary_dict()["step_refined"] is True and "steps of 2e-05 s" in res.summary()
+    assert res.step_reason == res.summary_dict()["step_reason"] == "stiff near field"
     assert abs(res.parameters["E_dyn"] / 8e7 - 1) < 0.01
     assert any("K_p" in w and "poorly determined" in w for w in res.warnings)
     assert not any("stiff near field" in w for w in res.warnings)  # the step is fine enough now
@@ -68,6 +69,44 @@ def test_poorly_identifiable_parameter_is_flagged():
     coarse = lf.fit(rec, soil=start, bounds={"K_p": (1e7, 1e11)}, dt_max=1e-4)  # given: kept, and warned about
     assert not coarse.step_refined and coarse.step_s == pytest.approx(1e-4, rel=1e-12)
     assert any("stiff near field" in w and "dt_max <= 2e-05" in w for w in coarse.warnings)
+
+
+def test_which_fits_are_made_again_with_finer_steps():
+    """inverse._refit_step on estimates (no fit): a stiff near field gets 2e-5 s; a soil whose stiffest mode
+    the default 0.1 ms step does not resolve gets the largest step that lf.check_inputs accepts for it; neither
+    where dt_max was given, in the load-driven mode (its own substeps) or where the step is already fine. A start
+    that stiff sets the finer step before the fit (inverse.prepare)."""
+    from types import SimpleNamespace as NS
+
+    def prepared(step=1e-4, auto=True, driven=False):
+        return NS(auto_step=auto, spec=NS(step=step, driven=driven, options=lambda: lf.Options(dt=step, duration=0.04)))
+
+    def estimate(soil):
+        return NS(soil=soil, device=lf.Device())
+
+    medium = lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=8e7)
+    assert inverse._refit_step(estimate(medium), prepared()) is None
+    stiff_nf = lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=1e11)
+    assert inverse._refit_step(estimate(stiff_nf), prepared()) == (2e-5, "stiff near field")
+    assert inverse._refit_step(estimate(stiff_nf), prepared(step=2e-5)) is None
+    stiff = lf.SawToothNearField(E_dyn_l=2e9, E_dyn_u=3e9, K_p=1e10)  # K_p about 10 K: only the soil is stiff
+    with pytest.raises(lf.ParameterError, match="stiffest mode"):
+        lf.check_inputs(lf.Device(), stiff, lf.Options(dt=1e-4, duration=0.04))
+    step, reason = inverse._refit_step(estimate(stiff), prepared())
+    assert reason == "stiff soil" and 0.5e-4 < step < 1e-4
+    lf.check_inputs(lf.Device(), stiff, lf.Options(dt=step, duration=0.04))  # accepted
+    with pytest.raises(lf.ParameterError):
+        lf.check_inputs(lf.Device(), stiff, lf.Options(dt=step * 1.01, duration=0.04))  # the largest such step
+    for p in (prepared(auto=False), prepared(step=2e-5, driven=True)):
+        assert inverse._refit_step(estimate(stiff), p) is None and inverse._refit_step(estimate(stiff_nf), p) is None
+    # a start that stiff is fitted at the finer step from the outset (10 kHz: 2 substeps), unless dt_max is given
+    rec = reference_record(stiff, fs=10_000, seed=1, name="stiff_soil")
+    p = inverse.prepare(rec, soil=stiff)
+    assert p.step_reason == "stiff soil" and p.spec.step == pytest.approx(5e-5, rel=1e-12)
+    lf.check_inputs(lf.Device(), stiff, p.spec.options())
+    assert inverse.prepare(rec, soil=medium).spec.step == pytest.approx(1e-4, rel=1e-12)
+    with pytest.raises(lf.ParameterError, match="dt_max: the starting soil"):
+        inverse.prepare(rec, soil=stiff, dt_max=1e-4)
 
 
 def test_starting_values_from_the_record_alone():
