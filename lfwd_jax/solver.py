@@ -745,10 +745,9 @@ def _step(s: System, options: Options, split, r, n, y1=None):
         # crossing. Without it an uplift at the stop taken late left the plate the precompression force's
         # impulse F_pre back: the permanent set 2e-4 off at dt = 1e-4 s, 3e-3 at 2e-4 s, where the plate
         # turned 7-15 us before the weight left (tests/test_sweep_cases.py).
-        l_c = _late_moments(f0, fr0, tail, back)
-        l_g = _late_moments(Fg, dFg, tail, back)
-        u = _keep(tuple(jnp.where(is_uplift, -(mc * dt ** (k + 1) + lc), jnp.where(is_gap, mg + lg, 0.0))
-                        for k, (mc, mg, lc, lg) in enumerate(zip(m_c, m_g, l_c, l_g))), one)
+        late = _late_moments(jnp.where(is_uplift, f0, Fg), jnp.where(is_uplift, fr0, dFg), tail, back)
+        u = _keep(tuple(jnp.where(is_uplift, -(mc * dt ** (k + 1) + lm), jnp.where(is_gap, mg + lm, 0.0))
+                        for k, (mc, mg, lm) in enumerate(zip(m_c, m_g, late))), one)
         y_ev = _impulse_response(s, y1, *u, jnp.where(is_gap, 1.0, 0.0), branch, tail + back)
     d_t = _kept_rates(_rates(s, yt, contact, branch), one)
     y_rev = _reversal(s, y_ev, yt, d_t, contact, branch, y[6], tail)
