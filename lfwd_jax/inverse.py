@@ -1175,8 +1175,8 @@ class FitResult(JsonOutput):
     #: the independent-noise one (docs/fit.md, Uncertainty)
     residual_noise: dict = None
     #: the fit's simulation step [s] (the record's interval over its substeps), whether it was refined below
-    #: the default dt_max because the estimate needed finer steps (see :func:`fit`, dt_max), and why ("" where
-    #: it was not): "stiff near field" or the resolution check's reason ("stiffest mode", ...)
+    #: the default dt_max because the start or the estimate needed finer steps (see :func:`fit`, dt_max), and
+    #: why ("" where it was not): "stiff near field" or "stiff soil" (:func:`_refit_step`)
     step_s: float = None
     step_refined: bool = False
     step_reason: str = ""
