@@ -1,6 +1,6 @@
 """Random sweep of lfwd_jax against the event-located reference solver (tests/reference.py).
 
-Run:  python benchmarks/sweep.py [seed] [groups] [out_dir]     (defaults: 1, 24, sweep_results)
+Run:  python benchmarks/sweep.py [seed] [groups] [out_dir] [low]     (defaults: 1, 24, sweep_results)
 
 Devices, soils (every model, both Poisson branches, both damping formulas) and Options (dt 1e-5 ... 2e-4,
 1 or 3 drops, catch or not) are drawn log-uniformly over wide ranges; every case runs lf.run, lf.run_reduced
@@ -9,6 +9,10 @@ the peak buffer force, the contact duration, the permanent set and the peak plat
 Cases are drawn in groups that share the soil model (and damping formula) and the Options, so that each group
 compiles once. Prints the worst error per output and dt; writes out_dir/results_<seed>.json and
 out_dir/flags_<seed>.txt (flagged cases with copy-pasteable snippets). About 6 minutes per seed here.
+
+With ``low`` the drop heights are drawn over 1-30 mm instead of 0.1-1 m and the weight is never caught, so
+that it lands again within the record (a flight of 2 v0 / g, 30-160 ms): the re-contacts, the bounces after
+them and a re-contact in the same step as a reversal of the plate are scored against the reference too.
 """
 from __future__ import annotations
 
@@ -31,6 +35,9 @@ from reference import reference_solution  # noqa: E402
 SEED = int(sys.argv[1]) if len(sys.argv) > 1 else 1
 N_GROUPS = int(sys.argv[2]) if len(sys.argv) > 2 else 24
 OUT = Path(sys.argv[3] if len(sys.argv) > 3 else "sweep_results")
+LOW = len(sys.argv) > 4 and sys.argv[4] == "low"
+if len(sys.argv) > 4 and not LOW:
+    sys.exit(f"sweep.py: the fourth argument must be 'low', got {sys.argv[4]!r}")
 rng = np.random.default_rng(SEED)
 
 DTS = (1e-5, 5e-5, 1e-4, 2e-4)
@@ -52,7 +59,7 @@ def draw_device():
         guide_rod_mass=0.0 if rng.random() < 0.15 else logu(1.0, 8.0),
         plate_mass=logu(5.0, 30.0),
         plate_radius=logu(0.1, 0.225),
-        drop_height=logu(0.1, 1.0),
+        drop_height=logu(1e-3, 3e-2) if LOW else logu(0.1, 1.0),
         buffer_stiffness=logu(1e5, 3e6),
         buffer_damping=0.0 if rng.random() < 0.1 else logu(10.0, 2000.0),
         buffer_precompression=0.0 if rng.random() < 0.5 else logu(1e-4, 5e-3),
@@ -241,7 +248,7 @@ def main():
     for g, model in enumerate(models):
         dt = float(rng.choice(DTS))
         opt = lf.Options(dt=dt, duration=float(rng.choice(DURATIONS)), drops=int(rng.choice([1, 3])),
-                         catch=bool(rng.random() < 0.5))
+                         catch=False if LOW else bool(rng.random() < 0.5))
         damping = "printed" if (model not in ("lumped", "rigid") and rng.random() < 0.2) else "wolf"
         n_want = int(rng.integers(3, 10))
         members, rejected, tries = [], [], 0
