@@ -74,6 +74,10 @@ GAP_TOL = 1e-13
 #: one (moving the node by less than REV_TOL * dt on the old branch).
 REV_TOL = 1e-12
 
+#: Time [s] after a re-contact at which the node's velocity, extrapolated in the contact mode, decides whether
+#: the landing reverses the saw-tooth branch at once (as in tests/reference.py): far below any period.
+LANDING_PROBE_S = 1e-6
+
 #: Event codes of the ``event`` series (0 = no event in the step ending at that sample).
 EVENTS = ("none", "uplift_force", "uplift_stop", "recontact", "reversal")
 
@@ -733,30 +737,47 @@ def _step(s: System, options: Options, split, r, n, y1=None):
         y_ev = y1
     else:
         # the buffer force over the tail (1 - theta) dt that the old mode applied (uplift) or omitted (re-contact):
-        # its moments int u (tau - s)^k ds, k = 0, 1, 2
+        # its moments int u (tau - s)^k ds, k = 0, 1, 2, from the Hermite cubic of the contact force k (z0 - zp)
+        # + c (v0 - vp) along the old mode's trajectory, which the step computed at both ends. The state's error
+        # obeys e' = A_new e + (A_new - A_old) y_old, so the force is the one along the old mode's path also at a
+        # re-contact (the flight's), not along the contact's: with the contact mode's rate of the force the
+        # re-contact on a precompressed buffer, where the force jumps to k z0pre, put the weight's velocity
+        # 1.2e-4 m/s off at dt = 2e-4 s (its damper's rate c (dv0 - dvp) differs by c Fb (1/m + 1/M)), the
+        # permanent set 2e-4 (tests/test_sweep_cases.py)
         (f0, fr0), (f1, fr1) = sw0[0], sw1[0]
         m_c = hermite_tail_moments(theta, f0, fr0 * dt, f1, fr1 * dt, order=3)
-        dt_c = _kept_rates(_rates(s, yt, 1.0, branch), one)
-        Fg, dFg = dt_c["Fb"], dt_c["dFb"]  # re-contact: the contact force from theta on, linear in time
-        m_g = (Fg * tail + 0.5 * dFg * tail**2, 0.5 * Fg * tail**2 + dFg * tail**3 / 6.0,
-               Fg * tail**3 / 3.0 + dFg * tail**4 / 12.0)
         # a carried switch: the previous step's mode also ran over its last ``back`` seconds (the force it
         # applied or omitted there, extrapolated from this step's start), so the tail reaches back to the
         # crossing. Without it an uplift at the stop taken late left the plate the precompression force's
         # impulse F_pre back: the permanent set 2e-4 off at dt = 1e-4 s, 3e-3 at 2e-4 s, where the plate
         # turned 7-15 us before the weight left (tests/test_sweep_cases.py).
-        late = _late_moments(jnp.where(is_uplift, f0, Fg), jnp.where(is_uplift, fr0, dFg), tail, back)
-        u = _keep(tuple(jnp.where(is_uplift, -(mc * dt ** (k + 1) + lm), jnp.where(is_gap, mg + lm, 0.0))
-                        for k, (mc, mg, lm) in enumerate(zip(m_c, m_g, late))), one)
+        late = _late_moments(f0, fr0, tail, back)
+        sign = jnp.where(is_uplift, -1.0, jnp.where(is_gap, 1.0, 0.0))
+        u = _keep(tuple(sign * (mc * dt ** (k + 1) + lm) for k, (mc, lm) in enumerate(zip(m_c, late))), one)
         y_ev = _impulse_response(s, y1, *u, jnp.where(is_gap, 1.0, 0.0), branch, tail + back)
     d_t = _kept_rates(_rates(s, yt, contact, branch), one)
-    y_rev = _reversal(s, y_ev, yt, d_t, contact, branch, y[6], tail)
-    y_ev = tuple(jnp.where(is_rev, a, b) for a, b in zip(y_rev, y_ev[:7]))
+    # a landing that drives the node against its branch reverses it at once: the weight may land on a plate
+    # at rest, whose node velocity is then of round-off size, or slowly decaying, and turns at the landing.
+    # Left to the next step's reversal (at its start), the rest of this step ran on the old branch: after a
+    # re-contact on a saw-tooth plate at rest the plate velocity was 1e-6 m/s off at dt = 1e-4 s, and each
+    # later bounce amplified it (tests/test_sweep_cases.py). As tests/reference.py: the node's velocity
+    # LANDING_PROBE_S after the landing, in the contact mode, decides.
+    # To second order: with near field the node's acceleration follows the plate's velocity, which the landing
+    # has not changed yet, so only the next term (the plate's acceleration through K_p) turns it.
+    d_c = _kept_rates(_rates(s, yt, 1.0, branch), one)
+    a_c, r_c = _reversal_function(d_c, branch)
+    jerk_c = (d_c["dFb"] - d_c["dFs"]) / s.M if not s.rigid else 0.0 * a_c
+    q_c = (1.0 - 2.0 * branch) * node_acceleration(s, d_c["dvp"], d_c["an"], jerk_c, branch)
+    probe = LANDING_PROBE_S
+    land_rev = is_gap & (a_c + probe * (r_c + 0.5 * probe * q_c) < 0) & jnp.asarray(not s.rigid)
+    d_r = {k: jnp.where(is_gap, d_c[k], v) for k, v in d_t.items()}
+    y_rev = _reversal(s, y_ev, yt, d_r, jnp.where(is_gap, 1.0, contact), branch, y[6], tail)
+    y_ev = tuple(jnp.where(is_rev | land_rev, a, b) for a, b in zip(y_rev, y_ev[:7]))
 
     t_event = (n + theta) * dt - back  # a carried switch's time: at its crossing
     delta_sep = yt[0] - yt[2]
     contact_new = jnp.where(is_uplift, 0.0, jnp.where(is_gap, 1.0, contact))
-    branch_new = jnp.where(is_rev, 1.0 - branch, branch)
+    branch_new = jnp.where(is_rev | land_rev, 1.0 - branch, branch)
     delta_new = jnp.where(is_uplift, _relax(s, delta_sep, tail), delta1)
     nsep_new = nsep + is_uplift.astype(nsep.dtype)
     t_sep_new = jnp.where(is_uplift & (nsep < 0.5), t_event, t_sep)

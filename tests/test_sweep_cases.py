@@ -12,6 +12,11 @@
 - A reversal and then, 7-15 microseconds later in the same step, an uplift at the stop (a soft, precompressed
   buffer): the uplift taken at the start of the next step also takes back the precompression force that the
   previous step applied after its crossing.
+- A weight that lands again (a drop of 27 mm) on a precompressed buffer, where the contact force jumps from 0
+  to k z0pre: the re-contact's correction takes the force along the flight's path, as the uplift's takes it
+  along the contact's.
+- A weight that lands on a plate whose motion has died down (near field, 3 mm drop): the landing drives the
+  node against its branch and reverses it at once, as in the reference, not a step later.
 - Three drops: each starts on the loading branch, so drops after the first do not depend on the branch that
   round-off chose at the end of the previous record (run and run_reduced agree to round-off).
 - An overdamped plate (lumped soil, fastest mode real): dt is limited by the decay rate, not only by the
@@ -81,6 +86,60 @@ def test_uplift_at_the_stop_carried_to_the_next_step_takes_back_its_force(dt, dr
         assert rel(e["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 3e-5
         assert rel(e["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-6
         assert rel(e["contact_duration_s"][0], ref["t_first_uplift"]) < 1e-4
+
+
+RECONTACT_DEVICE = dict(drop_mass=9.605, guide_rod_mass=0.0, plate_mass=8.332, plate_radius=0.1516, drop_height=0.02671,
+                        buffer_stiffness=1.62e6, buffer_damping=251.9, buffer_precompression=5.101e-4)
+RECONTACT_SOIL = dict(E_dyn_l=1.2714e7, E_dyn_u=1.8467e7, K_p=2.0205e6, poisson=0.1276, density=2053.6, damping="wolf")
+
+
+@pytest.mark.parametrize("dt, vp_tol, was", [(1e-4, 3e-7, 2.7e-5), (2e-4, 5e-6, 1.7e-4)])
+def test_recontact_on_a_precompressed_buffer_corrects_for_the_force_along_the_flight(dt, vp_tol, was):
+    """The weight lands again 6.8 ms after the impact, on a buffer at its stop, so the contact force jumps to
+    k z0pre + c (v0 - vp) (about 0.9 kN). The flight step omitted that force over the rest of the step; the
+    error it leaves obeys e' = A_contact e + (A_contact - A_flight) y_flight, so the force to add is the
+    contact force along the flight's path. The rate along the contact's (which the correction took) differs
+    by the damper's c Fb (1/m + 1/M): the plate velocity after the landing was ``was`` m/s off, and the
+    permanent set 1.6e-5 (dt = 1e-4 s) and 1.1e-4 (2e-4 s)."""
+    device, soil = lf.Device(**RECONTACT_DEVICE), lf.SawToothNearField(**RECONTACT_SOIL)
+    options = lf.Options(dt=dt, duration=0.03)
+    t = np.arange(options.n_steps + 1) * dt
+    ref = reference_solution(ref_params(device, soil), t, catch=False, duration=t[-1])
+    assert [k for _, k in ref["events"][:4]] == ["uplift_stop", "recontact", "reversal_lu", "uplift_stop"]
+    series, ev = lf.run(device, soil, options, keep=("vp", "event"))
+    landed = int(np.nonzero(np.asarray(series["event"])[0] == 3)[0][0])
+    assert abs(landed * dt - ref["events"][1][0]) < dt
+    assert np.max(np.abs(np.asarray(series["vp"])[0, landed:] - ref["vp"][landed:])) < vp_tol
+    for e in (ev, lf.run_reduced(device, soil, options)):
+        assert rel(e["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 1e-5
+        assert int(e["n_uplifts"][0]) == 2
+
+
+LANDING_DEVICE = dict(drop_mass=6.374, guide_rod_mass=1.2835, plate_mass=15.772, plate_radius=0.12912, drop_height=0.0029833,
+                      buffer_stiffness=7.7163e5, buffer_damping=916.35, buffer_precompression=8.6212e-4)
+LANDING_SOIL = dict(E_dyn_l=7.9764e7, E_dyn_u=1.8718e8, K_p=5.6537e7, poisson=0.15675, density=2046.9, damping="printed")
+
+
+@pytest.mark.parametrize("dt, set_tol", [(1e-4, 1e-5), (2e-4, 1e-4)])
+def test_landing_on_a_plate_at_rest_reverses_its_branch_at_once(dt, set_tol):
+    """The weight lands again 39.7 ms after the impact, on a plate that has nearly come to rest on the
+    unloading branch (its velocity -4.5e-10 m/s). The landing pushes it down at once, so the reference
+    reverses the branch at the landing. With near field the node's acceleration follows the plate's velocity,
+    which the landing has not changed yet, so the probe of the node's velocity takes the second-order term.
+    The reversal was taken at the start of the next step: the rest of the landing's step ran on the stiffer
+    branch, and the plate velocity after the landing was 2.2e-5 m/s off (the permanent set 1.2e-4 and 1.8e-4;
+    both with the re-contact force along the contact's path, test above)."""
+    device, soil = lf.Device(**LANDING_DEVICE), lf.SawToothNearField(**LANDING_SOIL)
+    options = lf.Options(dt=dt, duration=0.042)
+    t = np.arange(options.n_steps + 1) * dt
+    ref = reference_solution(ref_params(device, soil), t, catch=False, duration=t[-1])
+    assert [k for tt, k in ref["events"] if tt > 0.0395] == ["recontact", "reversal_ul"]
+    series, ev = lf.run(device, soil, options, keep=("vp", "event", "branch"))
+    landed = int(np.nonzero(np.asarray(series["event"])[0] == 3)[0][0])
+    assert float(series["branch"][0][landed]) == 0.0  # loading from the landing on
+    assert np.max(np.abs(np.asarray(series["vp"])[0, landed:] - ref["vp"][landed:])) < 1e-6
+    for e in (ev, lf.run_reduced(device, soil, options)):
+        assert rel(e["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < set_tol
 
 
 AP_CASES = {  # devices and soils of a random sweep whose plate acceleration peaks between grid points
