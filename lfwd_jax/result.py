@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from ._io import CsvOutput, JsonOutput, json_number
+from .constants import GRAVITY
 from .errors import ParameterError
 from .evaluate import EVALUATION_KEYS, evd
 
@@ -32,6 +33,11 @@ SUMMARY_KEYS = ("s_max_mm", "Evd_MN_m2", "s_over_v_ms", "buffer_force_max_N", "c
 
 #: s_max [mm] of a first drop outside this range is reported as implausible (unit slip, wrong device).
 S_MAX_PLAUSIBLE_MM = (0.02, 20.0)
+
+#: More uplifts than this in a drop, with a precompression above the weight's own compression m g / k of the
+#: buffer, are a weight bouncing on the stop: warned (a random sweep of 1-30 mm drops: 6-952 uplifts in
+#: 0.1 s, whose count and the permanent set after them depend on dt).
+BOUNCES_WARNED = 3
 
 
 def _fields(obj) -> dict:
@@ -185,6 +191,15 @@ class Result(JsonOutput, CsvOutput):
             out.append(f"the weight did not lift off within the record in drop(s) {_drops(no_up)} (duration "
                        f"{self.options.duration:g} s): contact time and permanent set are not those of a whole "
                        "impact; increase simulation.duration")
+        dev = self.device
+        rest = float(dev.drop_mass) * GRAVITY / float(dev.buffer_stiffness)  # the buffer's compression under the weight
+        bounced = [i + 1 for i in range(self.drops) if n_up[i] > BOUNCES_WARNED + 0.5]
+        if bounced and not self.options.catch and float(dev.buffer_precompression) > rest:
+            out.append(f"the weight bounced on the buffer's stop in drop(s) {_drops(bounced)} ({int(n_up.max())} uplifts): "
+                       f"its precompression {float(dev.buffer_precompression):.4g} m exceeds the compression under "
+                       f"its weight m g / k = {rest:.4g} m, so it cannot come to rest on the buffer and the model "
+                       "bounces without end; the count of uplifts and the permanent set after the landings depend "
+                       "on dt (docs/accuracy.md); the first impact's figures do not")
         if slip:
             sinking = (f" (the plate still sinks at the end of the record in drop(s) {_drops(cut)}: s_max is that "
                        "of the last sample)") if cut else ""

@@ -99,3 +99,21 @@ def test_a_drop_out_of_range_names_drop(results):
     with pytest.raises(lf.ParameterError, match="drop"):
         res.plot(drop=5)
     assert res.drop(np.int64(0))["s_max_mm"] > 0
+
+
+def test_a_weight_bouncing_on_the_buffer_stop_is_warned():
+    """A 1.5 mm drop onto a buffer precompressed by 1.5 mm, about 26 times the compression m g / k under the
+    weight: the weight cannot rest on the buffer, and the model bounces on its stop without end (the reference
+    solver counts 46 uplifts in 60 ms). Caught after the first rebound, it does not; nor does the same weight
+    on a buffer without precompression."""
+    device = dict(drop_mass=16.29, guide_rod_mass=1.596, plate_mass=5.783, plate_radius=0.1307, drop_height=0.001538,
+                  buffer_stiffness=2.854e6, buffer_damping=15.89, buffer_precompression=0.001474)
+    soil = lf.Cone(E_dyn=1.641e8, poisson=0.3554, density=2304.0)
+    options = lf.Options(dt=5e-5, duration=0.06)
+    res = lf.simulate(soil, lf.Device(**device), options)
+    assert res.evaluation["n_uplifts"][0] > 10
+    w = [x for x in res.warnings if "bounced on the buffer's stop" in x]
+    assert len(w) == 1 and "drop(s) 1" in w[0] and "m g / k" in w[0], res.warnings
+    assert not any("bounced" in x for x in lf.simulate(soil, lf.Device(**device), options.replace(catch=True)).warnings)
+    relaxed = lf.simulate(soil, lf.Device(**{**device, "buffer_precompression": 0.0}), options)
+    assert not any("bounced" in x for x in relaxed.warnings)
