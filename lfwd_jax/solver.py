@@ -46,7 +46,7 @@ import numpy as np
 
 from ._pytree import check, pytree_dataclass, static_field
 from .errors import ParameterError
-from .hermite import hermite_interior_max, hermite_root, hermite_tail_moments, hermite_value
+from .hermite import hermite_interior_max, hermite_poly, hermite_root, hermite_tail_moments, hermite_value
 from .system import (
     N_AUG,
     N_DRIVEN,
@@ -725,14 +725,25 @@ def _step(s: System, options: Options, split, r, n, y1=None):
     tail = (1.0 - theta) * dt
 
     # an uplift or re-contact that crossed in the tail of the previous step, after another switch there, is
-    # taken at theta = 0 here, ``back`` [s] after its crossing (extrapolated linearly, at most one step)
-    def carried(sw, hit):
-        (a0, r0) = sw
+    # taken at theta = 0 here, ``back`` [s] after its crossing (at most one step). That tail ran in this
+    # step's mode, so the switching function there is this step's cubic, extrapolated back: two Newton steps
+    # on it from the linear estimate. The linear estimate alone put a zero-force uplift 2.4 us early (the
+    # contact duration 2.1e-4 off at dt = 2e-4 s, where the plate turned 150 us before the weight left;
+    # tests/test_sweep_cases.py).
+    def carried(sw_start, sw_end, hit):
+        (a0, r0), (a1, r1) = sw_start, sw_end
         late = hit & (a0 <= 0) & (r0 < 0)
-        return jnp.where(late, jnp.clip(a0 / jnp.where(late, r0, -1.0), 0.0, dt), 0.0)
+        a0, r0, a1, r1 = (jnp.where(late, x, v) for x, v in zip((a0, r0, a1, r1), (0.0, -1.0, -1.0, -1.0)))
+        th = -jnp.clip(a0 / r0, 0.0, dt) / dt
+        for _ in range(2):
+            p, dp = hermite_poly(th, a0, r0 * dt, a1, r1 * dt)
+            falling = dp < 0
+            th = jnp.clip(th - jnp.where(falling, p / jnp.where(falling, dp, -1.0), 0.0), -1.0, 0.0)
+        return jnp.where(late, -th * dt, 0.0)
 
-    back = jnp.where(is_force, carried(sw0[0], hits[0]),
-                     jnp.where(is_stop, carried(sw0[1], hits[1]), jnp.where(is_gap, carried(sw0[2], hits[2]), 0.0)))
+    back = jnp.where(is_force, carried(sw0[0], sw1[0], hits[0]),
+                     jnp.where(is_stop, carried(sw0[1], sw1[1], hits[1]),
+                               jnp.where(is_gap, carried(sw0[2], sw1[2], hits[2]), 0.0)))
     if smooth:  # the smooth weight spreads the force change: no impulse correction
         y_ev = y1
     else:

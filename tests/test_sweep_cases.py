@@ -12,6 +12,9 @@
 - A reversal and then, 7-15 microseconds later in the same step, an uplift at the stop (a soft, precompressed
   buffer): the uplift taken at the start of the next step also takes back the precompression force that the
   previous step applied after its crossing.
+- The plate turns 150 us before the weight leaves by zero force (lumped soil, undamped buffer), in one step
+  at dt = 2e-4 s: the uplift taken at the start of the next step gets its time from the step's cubic
+  extrapolated back, not from a line.
 - A weight that lands again (a drop of 27 mm) on a precompressed buffer, where the contact force jumps from 0
   to k z0pre: the re-contact's correction takes the force along the flight's path, as the uplift's takes it
   along the contact's.
@@ -86,6 +89,25 @@ def test_uplift_at_the_stop_carried_to_the_next_step_takes_back_its_force(dt, dr
         assert rel(e["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 3e-5
         assert rel(e["s_max_mm"][0] * 1e-3, ref["s_max"]) < 1e-6
         assert rel(e["contact_duration_s"][0], ref["t_first_uplift"]) < 1e-4
+
+
+def test_uplift_carried_to_the_next_step_gets_its_time_from_the_cubic():
+    """A lumped soil under an undamped buffer: at dt = 2e-4 s the plate turns (a reversal, a no-op of the
+    linear soil) and 150 us later the buffer force reaches zero, in the same step. The uplift is taken at the
+    start of the next step; its time was the force's value there divided by its rate, 2.4 us early (the contact
+    duration 2.1e-4 off, 2.0e-5 at 1e-4 s). The tail after the reversal ran in the next step's mode, so two
+    Newton steps on that step's cubic, extrapolated back, find it."""
+    device = lf.Device(drop_mass=10.288, guide_rod_mass=4.2, plate_mass=6.7006, plate_radius=0.17194, drop_height=0.0036015,
+                       buffer_stiffness=8.2019e5, buffer_damping=0.0, buffer_precompression=0.0)
+    soil = lf.Lumped(K=1.5618e6, C=4274.4, dM=18.199)
+    ref = _reference(device, soil, lf.Options(dt=1e-5, duration=0.02))
+    assert [k for _, k in ref["events"][:2]] == ["reversal_lu", "uplift_force"]
+    for dt, tol in ((2e-4, 2e-6), (1e-4, 1e-7)):
+        series, ev = lf.run(device, soil, lf.Options(dt=dt, duration=0.02), keep=("event",))
+        codes = np.asarray(series["event"])[0]
+        first = int(np.nonzero(codes)[0][0])
+        assert codes[first] == 4 and codes[first + 1] == 1  # the reversal's step, then the uplift at theta = 0
+        assert rel(ev["contact_duration_s"][0], ref["t_first_uplift"]) < tol
 
 
 RECONTACT_DEVICE = dict(drop_mass=9.605, guide_rod_mass=0.0, plate_mass=8.332, plate_radius=0.1516, drop_height=0.02671,
