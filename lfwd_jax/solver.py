@@ -593,16 +593,28 @@ def _reversal_tail(s: System, y_end, yt, d_t, contact, branch, zpl_new, T):
     return (z0, v0, zp + dz, vp + dv, zn + dz, one)
 
 
-def _late_moments(F0, R0, tau, back):
-    """Moments int F(s) (tau - s)^k ds over s in [-back, 0], k = 0, 1, 2, of a force F(s) = F0 + R0 s [N]
-    (its value and rate at s = 0) in the ``back`` seconds before the start of a tail of ``tau`` [s]: what a
-    switch carried over from the previous step adds to the tail's moments (:func:`_step`). With sigma = -s,
-    int_0^back (F0 - R0 sigma)(tau + sigma)^k dsigma = F0 P_k - R0 (P_(k+1) - tau P_k), where P_k =
-    int_0^back (tau + sigma)^k dsigma = back sum_j (tau + back)^j tau^(k-j) / (k + 1) (no cancellation for a
-    small back)."""
-    c = tau + back
-    P = [back * sum(c**j * tau ** (k - j) for j in range(k + 1)) / (k + 1) for k in range(4)]
-    return tuple(F0 * P[k] - R0 * (P[k + 1] - tau * P[k]) for k in range(3))
+#: 3-point Gauss-Legendre nodes and weights on [0, 1]: exact for polynomials of degree 5, a cubic force times
+#: the quadratic (tau - s)^2 of :func:`_late_moments`
+_GAUSS3_X = tuple(0.5 * (1.0 + x) for x in np.polynomial.legendre.leggauss(3)[0])
+_GAUSS3_W = tuple(0.5 * w for w in np.polynomial.legendre.leggauss(3)[1])
+
+
+def _late_moments(force, tau, back, dt):
+    """Moments int F(s) (tau - s)^k ds over s in [-back, 0], k = 0, 1, 2, of the force F [N] in the ``back``
+    seconds before the start of a tail of ``tau`` [s]: what a switch carried over from the previous step adds
+    to the tail's moments (:func:`_step`). ``force = (F0, F0', F1, F1')``: values and rates [N, N/s] at both
+    ends of the step of length ``dt`` [s], whose Hermite cubic continued to theta = s / dt in [-1, 0] is the
+    force there (that tail ran in this step's mode). 3-point Gauss quadrature, exact for the cubic. (Until
+    2026-12-24 the force was the line F0 + F0' s: a zero-force uplift carried 147 us back, where the force is
+    curved, left the weight's velocity 1.5e-6 m/s off at dt = 2e-4 s, now 2e-9; tests/test_sweep_cases.py.)"""
+    f0, r0, f1, r1 = force
+    out = [0.0, 0.0, 0.0]
+    for x, w in zip(_GAUSS3_X, _GAUSS3_W):
+        s = -back * x
+        f = hermite_value(s / dt, f0, r0 * dt, f1, r1 * dt)
+        lever = tau - s
+        out = [out[k] + w * back * f * lever**k for k in range(3)]
+    return tuple(out)
 
 
 def _state_at(theta, y, d0, y1, d1, dt):
@@ -728,7 +740,7 @@ def _step(s: System, options: Options, split, r, n, y1=None):
     # taken at theta = 0 here, ``back`` [s] after its crossing (at most one step). That tail ran in this
     # step's mode, so the switching function there is this step's cubic, extrapolated back: two Newton steps
     # on it from the linear estimate. The linear estimate alone put a zero-force uplift 2.4 us early (the
-    # contact duration 2.1e-4 off at dt = 2e-4 s, where the plate turned 150 us before the weight left;
+    # contact duration 2.1e-4 off at dt = 2e-4 s, where the weight left 24 us after the plate turned, 147 us before the step's end;
     # tests/test_sweep_cases.py).
     def carried(sw_start, sw_end, hit):
         (a0, r0), (a1, r1) = sw_start, sw_end
@@ -762,7 +774,7 @@ def _step(s: System, options: Options, split, r, n, y1=None):
         # crossing. Without it an uplift at the stop taken late left the plate the precompression force's
         # impulse F_pre back: the permanent set 2e-4 off at dt = 1e-4 s, 3e-3 at 2e-4 s, where the plate
         # turned 7-15 us before the weight left (tests/test_sweep_cases.py).
-        late = _late_moments(f0, fr0, tail, back)
+        late = _late_moments((f0, fr0, f1, fr1), tail, back, dt)
         sign = jnp.where(is_uplift, -1.0, jnp.where(is_gap, 1.0, 0.0))
         u = _keep(tuple(sign * (mc * dt ** (k + 1) + lm) for k, (mc, lm) in enumerate(zip(m_c, late))), one)
         y_ev = _impulse_response(s, y1, *u, jnp.where(is_gap, 1.0, 0.0), branch, tail + back)

@@ -12,12 +12,14 @@
 - A reversal and then, 7-15 microseconds later in the same step, an uplift at the stop (a soft, precompressed
   buffer): the uplift taken at the start of the next step also takes back the precompression force that the
   previous step applied after its crossing.
-- The plate turns 150 us before the weight leaves by zero force (lumped soil, undamped buffer), in one step
-  at dt = 2e-4 s: the uplift taken at the start of the next step gets its time from the step's cubic
+- The weight leaves by zero force 24 us after the plate turns (lumped soil, undamped buffer), in one step
+  at dt = 2e-4 s and 147 us before its end: the uplift taken at the start of the next step gets its time from the step's cubic
   extrapolated back, not from a line.
 - A weight that lands again (a drop of 27 mm) on a precompressed buffer, where the contact force jumps from 0
   to k z0pre: the re-contact's correction takes the force along the flight's path, as the uplift's takes it
   along the contact's.
+- A weight that lands again 13 us after the plate turns, in one step: the landing, taken at the start of the
+  next step, also corrects for the contact force over the rest of the previous step.
 - A weight that lands on a plate whose motion has died down (near field, 3 mm drop): the landing drives the
   node against its branch and reverses it at once, as in the reference, not a step later.
 - Three drops: each starts on the loading branch, so drops after the first do not depend on the branch that
@@ -92,22 +94,29 @@ def test_uplift_at_the_stop_carried_to_the_next_step_takes_back_its_force(dt, dr
 
 
 def test_uplift_carried_to_the_next_step_gets_its_time_from_the_cubic():
-    """A lumped soil under an undamped buffer: at dt = 2e-4 s the plate turns (a reversal, a no-op of the
-    linear soil) and 150 us later the buffer force reaches zero, in the same step. The uplift is taken at the
-    start of the next step; its time was the force's value there divided by its rate, 2.4 us early (the contact
-    duration 2.1e-4 off, 2.0e-5 at 1e-4 s). The tail after the reversal ran in the next step's mode, so two
-    Newton steps on that step's cubic, extrapolated back, find it."""
+    """A lumped soil under an undamped buffer: the plate turns (a reversal, a no-op of the linear soil) and
+    24 us later the buffer force reaches zero, at dt = 2e-4 s in the same step, 147 us before its end. The
+    uplift is taken at the start of the next step; its time was the force's value there divided by its rate,
+    2.4 us early (the contact duration 2.1e-4 off, 2.0e-5 at 1e-4 s). The tail after the reversal ran in the next step's mode, so two
+    Newton steps on that step's cubic, extrapolated back, find it. The buffer force the previous step applied
+    over those 147 us is taken back with the same cubic: with a line from the step's start (the force curves
+    there) the weight's velocity after the uplift was 1.5e-6 m/s off (4.8e-8 at 1e-4 s), the plate's 1.6e-7."""
     device = lf.Device(drop_mass=10.288, guide_rod_mass=4.2, plate_mass=6.7006, plate_radius=0.17194, drop_height=0.0036015,
                        buffer_stiffness=8.2019e5, buffer_damping=0.0, buffer_precompression=0.0)
     soil = lf.Lumped(K=1.5618e6, C=4274.4, dM=18.199)
-    ref = _reference(device, soil, lf.Options(dt=1e-5, duration=0.02))
-    assert [k for _, k in ref["events"][:2]] == ["reversal_lu", "uplift_force"]
-    for dt, tol in ((2e-4, 2e-6), (1e-4, 1e-7)):
-        series, ev = lf.run(device, soil, lf.Options(dt=dt, duration=0.02), keep=("event",))
+    for dt, tol, v_tol in ((2e-4, 2e-6, 2e-8), (1e-4, 1e-7, 5e-10)):
+        options = lf.Options(dt=dt, duration=0.02)
+        t = np.array([0.0, options.n_steps * dt])
+        ref = reference_solution(ref_params(device, soil), t, catch=False, duration=t[-1])
+        assert [k for _, k in ref["events"][:2]] == ["reversal_lu", "uplift_force"]
+        assert len(ref["events"]) == 2  # in flight till the end of the record
+        series, ev = lf.run(device, soil, options, keep=("event", "v0", "vp"))
         codes = np.asarray(series["event"])[0]
         first = int(np.nonzero(codes)[0][0])
         assert codes[first] == 4 and codes[first + 1] == 1  # the reversal's step, then the uplift at theta = 0
         assert rel(ev["contact_duration_s"][0], ref["t_first_uplift"]) < tol
+        assert abs(float(series["v0"][0][-1]) - ref["v0"][-1]) < v_tol  # was 1.5e-6 (2e-4 s), 4.8e-8 (1e-4 s)
+        assert abs(float(series["vp"][0][-1]) - ref["vp"][-1]) < 0.1 * v_tol  # was 1.6e-7, 5.0e-9
 
 
 RECONTACT_DEVICE = dict(drop_mass=9.605, guide_rod_mass=0.0, plate_mass=8.332, plate_radius=0.1516, drop_height=0.02671,
@@ -135,6 +144,33 @@ def test_recontact_on_a_precompressed_buffer_corrects_for_the_force_along_the_fl
     for e in (ev, lf.run_reduced(device, soil, options)):
         assert rel(e["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 1e-5
         assert int(e["n_uplifts"][0]) == 2
+
+
+CARRIED_LANDING_DEVICE = dict(drop_mass=14.222, guide_rod_mass=3.797, plate_mass=13.634, plate_radius=0.17348,
+                              drop_height=0.0029638, buffer_stiffness=1.8773e6, buffer_damping=86.411, buffer_precompression=0.0)
+CARRIED_LANDING_SOIL = dict(E_dyn_l=1.2908e7, E_dyn_u=7.1583e7, K_p=1.9411e7, poisson=0.10384, density=1975.8, damping="wolf")
+
+
+@pytest.mark.parametrize("dt, v_tol", [(1e-4, 3e-8), (2e-4, 4e-7)])
+def test_landing_carried_to_the_next_step_reaches_back_to_its_crossing(dt, v_tol):
+    """In flight the plate turns (a saw-tooth reversal, to loading) and 13 us later the weight lands again (a 3 mm drop),
+    both in one step. The landing is taken at the start of the next step, and its correction also adds the
+    contact force over the part of the previous step after the crossing: without it (``back`` = 0 for the
+    re-contact) the velocities after the landing were 2.5e-5 (plate) and 3.1e-5 m/s (weight) off at both
+    steps, the permanent set 5.3e-5."""
+    device, soil = lf.Device(**CARRIED_LANDING_DEVICE), lf.SawToothNearField(**CARRIED_LANDING_SOIL)
+    options = lf.Options(dt=dt, duration=0.05)
+    t = np.arange(options.n_steps + 1) * dt
+    ref = reference_solution(ref_params(device, soil), t, catch=False, duration=t[-1])
+    (t_rev, k_rev), (t_land, k_land) = ref["events"][-2:]
+    assert k_rev == "reversal_ul" and k_land == "recontact" and int(t_rev // dt) == int(t_land // dt)  # in one step
+    series, ev = lf.run(device, soil, options, keep=("v0", "vp", "event"))
+    codes = np.asarray(series["event"])[0]
+    landed = int(np.nonzero(codes == 3)[0][0])
+    assert codes[landed - 1] == 4 and landed - 1 == int(t_land // dt) + 1  # the reversal's step, then the landing
+    for key, tol in (("vp", v_tol), ("v0", v_tol)):
+        assert np.max(np.abs(np.asarray(series[key])[0, landed:] - ref[key][landed:])) < tol
+    assert rel(ev["permanent_set_mm"][0] * 1e-3, ref["zpl_end"]) < 1e-6
 
 
 LANDING_DEVICE = dict(drop_mass=6.374, guide_rod_mass=1.2835, plate_mass=15.772, plate_radius=0.12912, drop_height=0.0029833,
