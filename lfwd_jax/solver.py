@@ -740,8 +740,8 @@ def _step(s: System, options: Options, split, r, n, y1=None):
     # taken at theta = 0 here, ``back`` [s] after its crossing (at most one step). That tail ran in this
     # step's mode, so the switching function there is this step's cubic, extrapolated back: two Newton steps
     # on it from the linear estimate. The linear estimate alone put a zero-force uplift 2.4 us early (the
-    # contact duration 2.1e-4 off at dt = 2e-4 s, where the weight left 24 us after the plate turned, 147 us before the step's end;
-    # tests/test_sweep_cases.py).
+    # contact duration 2.1e-4 off at dt = 2e-4 s, where the weight left 24 us after the plate turned, 147 us
+    # before the step's end; tests/test_sweep_cases.py).
     def carried(sw_start, sw_end, hit):
         (a0, r0), (a1, r1) = sw_start, sw_end
         late = hit & (a0 <= 0) & (r0 < 0)
@@ -770,8 +770,8 @@ def _step(s: System, options: Options, split, r, n, y1=None):
         (f0, fr0), (f1, fr1) = sw0[0], sw1[0]
         m_c = hermite_tail_moments(theta, f0, fr0 * dt, f1, fr1 * dt, order=3)
         # a carried switch: the previous step's mode also ran over its last ``back`` seconds (the force it
-        # applied or omitted there, extrapolated from this step's start), so the tail reaches back to the
-        # crossing. Without it an uplift at the stop taken late left the plate the precompression force's
+        # applied or omitted there: this step's cubic of the force continued back, :func:`_late_moments`), so
+        # the tail reaches back to the crossing. Without it an uplift at the stop taken late left the plate the precompression force's
         # impulse F_pre back: the permanent set 2e-4 off at dt = 1e-4 s, 3e-3 at 2e-4 s, where the plate
         # turned 7-15 us before the weight left (tests/test_sweep_cases.py).
         late = _late_moments((f0, fr0, f1, fr1), tail, back, dt)
