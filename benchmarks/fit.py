@@ -6,10 +6,11 @@ impact time and the offset, from the same starting values. The baseline is what 
 without lfwd_jax: scipy.optimize.least_squares (trust region, 2-point Jacobian, x_scale="jac") on
 log-parameters, the model integrated by solve_ivp (LSODA, located events) at each evaluation.
 
-Prints: our time per record (one record after compilation, and per record in a vmapped batch), scipy's
+Prints: our time per record (one record after compilation; per record in ``fit_many``, whose default on a
+CPU runs the records one at a time in one thread per core, and in vmapped chunks, ``vmap=True``), scipy's
 time per record, the ratio, and both methods' errors against the truth.
 
-Run:  python benchmarks/fit.py [--records 1000] [--scipy 3] [--fs 10000]
+Run:  python benchmarks/fit.py [--records 1000] [--scipy 3] [--fs 10000] [--chunk 100]
 """
 from __future__ import annotations
 
@@ -92,16 +93,23 @@ def main():
     t_single = (time.perf_counter() - t0) / 5
     err_single = [errors(r.parameters, tr) for r, tr in zip(singles, truths[1:6])]
 
-    lf.fit_many(recs[: args.chunk], soil=START, chunk=args.chunk, progress=False)  # compile the batch
-    t0 = time.perf_counter()
-    batch = lf.fit_many(recs[: args.records], soil=START, chunk=args.chunk, progress=False)
-    t_batch = time.perf_counter() - t0
-    ok = [r for r in batch.results if r is not None and r.converged]
-    err_batch = np.array([[abs(e) for e in errors(r.parameters, tr).values()]
-                          for r, tr in zip(batch.results, truths) if r is not None and r.converged])
+    def timed_many(**how):
+        t0 = time.perf_counter()
+        batch = lf.fit_many(recs[: args.records], soil=START, chunk=args.chunk, progress=False, **how)
+        t = time.perf_counter() - t0
+        ok = [r for r in batch.results if r is not None and r.converged]
+        err = np.array([[abs(e) for e in errors(r.parameters, tr).values()]
+                        for r, tr in zip(batch.results, truths) if r is not None and r.converged])
+        return t, len(ok), err
 
-    print(f"ours: one record {t_single * 1e3:.0f} ms (first call {t_first:.1f} s), batch {t_batch:.1f} s for "
-          f"{args.records} records ({len(ok)} converged)", flush=True)
+    # the default on a CPU: each record by the program of lf.fit (compiled above), in one thread per core
+    t_batch, n_ok, err_batch = timed_many()
+    # the vmapped chunks an accelerator gets by default (compiled first, on one chunk)
+    lf.fit_many(recs[: args.chunk], soil=START, chunk=args.chunk, progress=False, vmap=True)
+    t_vmap, n_ok_vmap, err_vmap = timed_many(vmap=True)
+
+    print(f"ours: one record {t_single * 1e3:.0f} ms (first call {t_first:.1f} s), fit_many {t_batch:.1f} s for "
+          f"{args.records} records ({n_ok} converged), vmapped chunks {t_vmap:.1f} s ({n_ok_vmap})", flush=True)
     t0 = time.perf_counter()
     sp = [scipy_fit(r) for r in recs[: args.scipy]]
     t_scipy = (time.perf_counter() - t0) / args.scipy
@@ -114,9 +122,11 @@ def main():
     print("|---|---|---|---|")
     es = np.max(np.abs([[*e.values()] for e in err_single]), axis=0)
     print(f"| lfwd_jax fit, one record | {t_single * 1e3:.0f} ms | {es[0]:.2%} / {es[1]:.2%} / {es[2]:.2%} | first call {t_first:.1f} s incl. compile |")
-    eb = err_batch.max(axis=0)
-    print(f"| lfwd_jax fit_many, {args.records} records | {t_batch / args.records * 1e3:.1f} ms | {eb[0]:.2%} / {eb[1]:.2%} / {eb[2]:.2%} | "
-          f"{t_batch:.1f} s total, {len(ok)}/{args.records} converged |")
+    for label, t, n, err in ((f"fit_many, {args.records} records", t_batch, n_ok, err_batch),
+                             (f"fit_many(vmap=True), chunks of {args.chunk}", t_vmap, n_ok_vmap, err_vmap)):
+        eb = err.max(axis=0)
+        print(f"| lfwd_jax {label} | {t / args.records * 1e3:.1f} ms | {eb[0]:.2%} / {eb[1]:.2%} / {eb[2]:.2%} | "
+              f"{t:.1f} s total, {n}/{args.records} converged |")
     ec = err_scipy.max(axis=0)
     print(f"| scipy least_squares + solve_ivp | {t_scipy * 1e3:.0f} ms | {ec[0]:.2%} / {ec[1]:.2%} / {ec[2]:.2%} | "
           f"{np.mean([n for _, n in sp]):.0f} model evaluations per fit |")

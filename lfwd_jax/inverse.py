@@ -61,6 +61,7 @@ import contextvars
 import dataclasses
 import inspect
 import math
+import os
 import statistics
 import warnings
 from functools import lru_cache, partial
@@ -1686,7 +1687,9 @@ def _pad(p: Prepared, n: int) -> Prepared:
 
 
 def _run_batch(items: list) -> list:
-    """Fit Prepared items that share one Spec, vmapped; returns their FitResults."""
+    """Fit Prepared items that share one Spec (one item: the single-record program of :func:`fit`; more: one
+    vmapped program); returns their FitResults. Safe to call from several threads once the item's programs
+    are compiled (:func:`_fit_grouped`)."""
     spec = items[0].spec
     stack = lambda name: jnp.asarray(np.stack([getattr(p, name) for p in items]))  # noqa: E731
     soil, device = items[0].soil, items[0].device
@@ -1912,8 +1915,18 @@ def _csv_value(v):
     return "" if v is None else v
 
 
-def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, **kwargs) -> BatchResult:
-    """Fit many records (a site survey): vmapped in chunks of ``chunk`` records of the same sampling rate.
+def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, vmap: bool | None = None,
+             workers: int | None = None, **kwargs) -> BatchResult:
+    """Fit many records (a site survey), each as :func:`fit` fits it.
+
+    How the records are run (:func:`_fit_grouped`): on a CPU (``vmap=None``, the default there, or
+    ``vmap=False``) one record at a time with the compiled program of :func:`fit`, ``workers`` records at once
+    in threads (default: the CPU cores this process may use); on an accelerator (``vmap=None`` there, or
+    ``vmap=True``) vmapped in chunks of ``chunk`` records of the same setting. A vmapped chunk runs its
+    Levenberg-Marquardt loop until the slowest chain of any of its records has stopped, which on a CPU cost
+    342 ms per record against 130 ms for the threads (docs/fit.md), and it compiles a program of its own.
+    The records of one setting are padded (masked) to the longest of them; where they have one length, as
+    a survey's records of one device do, each gets the numbers :func:`fit` gives it, to the last bit.
 
     A record that cannot be read or fitted gets its error in the result; every other record is still fitted.
     A progress bar (tqdm) is shown when ``progress`` and the output is a terminal. The scenario's ``[fit]``
@@ -1921,6 +1934,12 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
     """
     from tqdm.auto import tqdm
 
+    if chunk is None or not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
+        raise ParameterError("chunk", f"must be an integer >= 1, got {chunk!r}")
+    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
+        raise ParameterError("workers", f"must be an integer >= 1 or None, got {workers!r}")
+    vmapped = jax.default_backend() != "cpu" if vmap is None else bool(vmap)
+    run = dict(chunk=chunk, vmapped=vmapped, workers=workers or _cpu_cores())
     kwargs, from_section = fit_options(scenario, kwargs, caller="fit_many")
     names = [r.name if isinstance(r, Record) else str(r) for r in records]
     results, errors = [None] * len(names), [None] * len(names)
@@ -1944,7 +1963,7 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
         except ParameterError as e:
             errors[i] = str(_named(e, from_section))
     bar = tqdm(total=len(prepared), desc="fitting", unit="record", disable=not progress)
-    for i, res in _fit_grouped(prepared, chunk, bar).items():
+    for i, res in _fit_grouped(prepared, bar, **run).items():
         results[i] = res
     # the records whose estimate needs finer steps (a stiff near field or soil), fitted again with them (see fit)
     refits = {i: _refit_step(results[i], p) for i, p in prepared.items()}
@@ -1954,20 +1973,52 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
     if fine:
         bar.total += len(fine)
         bar.refresh()
-        for i, res in _fit_grouped(fine, chunk, bar).items():
+        for i, res in _fit_grouped(fine, bar, **run).items():
             results[i] = _finer_of(results[i], res, refits[i][1])
     bar.close()
     return BatchResult(names=names, results=results, errors=errors)
 
 
-def _fit_grouped(prepared: dict, chunk: int, bar) -> dict:
-    """FitResults of Prepared fits {index: Prepared}, vmapped in chunks of records that share one setting."""
+def _cpu_cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _fit_grouped(prepared: dict, bar, chunk: int, vmapped: bool, workers: int) -> dict:
+    """FitResults of Prepared fits {index: Prepared}, grouped by setting, each group's records padded to one
+    length (one compiled program per group).
+
+    ``vmapped``: chunks of ``chunk`` records in one vmapped program (the last chunk padded to the same shape).
+    Otherwise each record by the single-record program, the program of :func:`fit` (the same numbers): the
+    group's first record alone (it compiles the programs), then the rest in ``workers`` threads. XLA runs
+    one program call on one core, and a thread waiting for its call holds no lock, so two threads on two
+    cores fit two records at once; a vmapped loop instead runs every record of its chunk until the slowest
+    has stopped."""
     groups, results = {}, {}
     for i, p in prepared.items():
         key = dataclasses.replace(p.spec, n=0)
         groups.setdefault(key, []).append(i)
     for idx in groups.values():
         n = max(prepared[i].spec.n for i in idx)
+        if not vmapped:
+            def one(i):
+                res = _run_batch([_pad(prepared[i], n)])[0]
+                bar.update(1)
+                return res
+
+            results[idx[0]] = one(idx[0])
+            rest = idx[1:]
+            if workers > 1 and len(rest) > 1:
+                from concurrent.futures import ThreadPoolExecutor
+
+                with ThreadPoolExecutor(max_workers=min(workers, len(rest))) as pool:
+                    results.update(zip(rest, pool.map(one, rest)))
+            else:
+                results.update((i, one(i)) for i in rest)
+            continue
         for c in range(0, len(idx), chunk):
             part = idx[c:c + chunk]
             items = [_pad(prepared[i], n) for i in part]

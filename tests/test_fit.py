@@ -75,6 +75,25 @@ def test_recovers_the_soil_from_reference_records(fs):
         assert all(math.isfinite(v) for v in res.summary_dict()["parameters"].values())
 
 
+def test_fit_many_on_a_cpu_gives_each_record_the_fit_of_fit():
+    """fit_many runs each record with the single-record program of lf.fit on a CPU (threads, two here):
+    the same numbers to the last bit, whichever thread fitted a record. The vmapped path that accelerators
+    take (vmap=True, in chunks: 2 + 1 padded) gives the same optimum to the fit's tolerances."""
+    recs, batch = _batch(5_000)
+    singles = [lf.fit(r, soil=START) for r in recs]
+    for a, b in zip(batch.results, singles):
+        assert a.parameters == b.parameters and a.std == b.std and a.rms_residual == b.rms_residual
+    vmapped = lf.fit_many(recs, soil=START, progress=False, vmap=True, chunk=2)
+    for a, b in zip(vmapped.results, singles):
+        assert a.converged and b.converged
+        for k, v in b.parameters.items():
+            assert a.parameters[k] == pytest.approx(v, rel=1e-5, abs=1e-12), k
+    with pytest.raises(lf.LFWDError, match=r"^workers: must be an integer >= 1 or None, got 0$"):
+        lf.fit_many(recs, soil=START, workers=0)
+    with pytest.raises(lf.LFWDError, match=r"^chunk: must be an integer >= 1, got 0$"):
+        lf.fit_many(recs, soil=START, chunk=0)
+
+
 def test_95_percent_intervals_cover_the_truth_at_the_nominal_rate():
     _, batch = _batch(10_000)
     truth = SOILS["medium"]
