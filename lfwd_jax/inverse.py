@@ -1934,9 +1934,9 @@ def fit_many(records, scenario=None, *, chunk: int = 32, progress: bool = True, 
     """
     from tqdm.auto import tqdm
 
-    if chunk is None or not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ParameterError("chunk", f"must be an integer >= 1, got {chunk!r}")
-    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ParameterError("workers", f"must be an integer >= 1 or None, got {workers!r}")
     vmapped = jax.default_backend() != "cpu" if vmap is None else bool(vmap)
     run = dict(chunk=chunk, vmapped=vmapped, workers=workers or _cpu_cores())

@@ -771,9 +771,9 @@ def _step(s: System, options: Options, split, r, n, y1=None):
         m_c = hermite_tail_moments(theta, f0, fr0 * dt, f1, fr1 * dt, order=3)
         # a carried switch: the previous step's mode also ran over its last ``back`` seconds (the force it
         # applied or omitted there: this step's cubic of the force continued back, :func:`_late_moments`), so
-        # the tail reaches back to the crossing. Without it an uplift at the stop taken late left the plate the precompression force's
-        # impulse F_pre back: the permanent set 2e-4 off at dt = 1e-4 s, 3e-3 at 2e-4 s, where the plate
-        # turned 7-15 us before the weight left (tests/test_sweep_cases.py).
+        # the tail reaches back to the crossing. Without it an uplift at the stop taken late left the plate
+        # the precompression force's impulse F_pre back: the permanent set 2e-4 off at dt = 1e-4 s, 3e-3 at
+        # 2e-4 s, where the plate turned 7-15 us before the weight left (tests/test_sweep_cases.py).
         late = _late_moments((f0, fr0, f1, fr1), tail, back, dt)
         sign = jnp.where(is_uplift, -1.0, jnp.where(is_gap, 1.0, 0.0))
         u = _keep(tuple(sign * (mc * dt ** (k + 1) + lm) for k, (mc, lm) in enumerate(zip(m_c, late))), one)
