@@ -1604,7 +1604,7 @@ def prepare(record, scenario=None, *, soil=None, device=None, parameters=None, c
                              "from softer values") from None
 
     D = len(segs)
-    n = max(b - a for _, a, b, _ in segs)
+    n = int(max(b - a for _, a, b, _ in segs))
     sim_len = n
     if window is not None:  # a fixed length, so that records of one rate share one compiled fit
         n = max(n, int(round(PRE_WINDOW_S * fs)) + int(round(window * fs)))

@@ -252,6 +252,21 @@ def test_a_record_built_in_python_obeys_the_file_rules():
     assert rec.channels["plate_velocity_m_s"].dtype == np.float64 and rec.fs == pytest.approx(5_000.0)
 
 
+def test_records_of_one_rate_share_one_fit_program():
+    """The same 5 kHz stamps made two ways: k / 5000 has a mean interval of 1.9999999999999998e-4 s, k * 2e-4
+    (and an offset start) of 2e-4 s. The fit's setting (inverse.Spec, the key of its compiled program) is the
+    same for both, so a survey of such records compiles one fit, not one per round-off of the stamps."""
+    k = np.arange(250)
+    x = np.zeros(250)
+    x[60:120] = np.sin(np.linspace(0.0, np.pi, 60)) * 400.0
+    stamps = [k / 5_000.0, k * 2e-4, 0.5 + k * 2e-4]
+    assert len({float((t[-1] - t[0]) / (len(t) - 1)) for t in stamps}) > 1  # the raw means differ in the last bits
+    recs = [lf.Record(time=t, channels={"plate_acceleration_m_s2": x}) for t in stamps]
+    assert {r.dt for r in recs} == {2e-4} and {r.fs for r in recs} == {5_000.0}
+    specs = {lf.inverse.prepare(r, soil=TRUTH).spec for r in recs}
+    assert len(specs) == 1 and type(next(iter(specs)).n) is int
+
+
 def test_record_round_trip(tmp_path):
     rec = lf.Record(time=np.arange(300) / 10_000.0, channels={"plate_acceleration_m_s2": np.sin(np.arange(300.0))},
                     metadata={"band_limit_hz": "8, 100"})
