@@ -65,6 +65,7 @@ import os
 import statistics
 import warnings
 from functools import lru_cache, partial
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -472,6 +473,8 @@ def _predict_drops(spec: Spec, theta, t_imp, soil, device, chan, force=None, loa
         pred = jnp.where(j >= 0, sim[jnp.clip(j, 0, spec.sim_len - 1)], 0.0)
         return _band(spec, pred), _stop_weight(out["t_sep"][-1], system.z0pre, spec.n, k0, T)
 
+    if spec.drops == 1:  # no vmap of one: each batching level traces the scan's body again (_residuals_and_jacobians)
+        return jax.tree.map(lambda x: x[None], one(t_imp[0]))
     return jax.vmap(one)(t_imp)
 
 
@@ -515,32 +518,49 @@ def _residual(spec: Spec, u, obs, soil, device):
 
 
 def _residual_and_jacobian(spec: Spec, u, obs, soil, device):
-    """r (m,) and J (m, n_u): forward mode over the parameters and impact times; the columns of the offsets
-    and the filter's start states are exact (the model is linear in them).
+    """r (m,) and J (m, n_u) at u (n_u,): :func:`_residuals_and_jacobians` of one point."""
+    return jax.tree.map(lambda x: x[0], _residuals_and_jacobians(spec, u[None], obs, soil, device))
+
+
+def _residuals_and_jacobians(spec: Spec, U, obs, soil, device):
+    """r (C, m) and J (C, m, n_u) at the C points U (C, n_u): forward mode over the parameters and impact
+    times; the columns of the offsets and the filter's start states are exact (the model is linear in them).
 
     This is ``jax.jacfwd`` with the primal batched along with the tangents (each of the P + D tangent lanes
     recomputes the primal): every operation of the step then has the same batched shape and XLA fuses the
     tangent program as well as the forward one. The plain jacfwd (unbatched primal, batched tangents) gives
     the same numbers but costs more: measured with benchmarks/fit.py (200 records) 46 ms per record and a 39 s
-    first call, against 23-27 ms and 22 s this way.
+    first call, against 23-27 ms and 22 s this way. The lanes of all C points are one vmap (C (P + D) lanes),
+    not a vmap over the points of a vmap over their lanes: every batching level traces the simulation's scan
+    again. With it and one drop simulated without a vmap (:func:`_predict_drops`), the whole fit of a 5 kHz
+    record traced in 5.8-6.3 instead of 7.9-8.5 s and XLA compiled it in 13.1-13.4 instead of 15.4-16.4 s,
+    the same optimum (a /tmp probe, both versions alternated three times in fresh processes, 2026-12-25).
     """
     D, n = spec.drops, spec.n
     k = spec.n_theta + spec.n_time
+    C = U.shape[0]
 
-    def f(v):  # the weighted residual, and the weights (their tangents are not used)
-        r_plain, sw = _residual_parts(spec, jnp.concatenate([v, u[k:]]), obs, soil, device)
-        return jnp.concatenate([sw * r_plain, sw])
+    def lane(uu, e):  # the weighted residual, and the weights (their tangents are not used)
+        def f(v):
+            r_plain, sw = _residual_parts(spec, jnp.concatenate([v, uu[k:]]), obs, soil, device)
+            return jnp.concatenate([sw * r_plain, sw])
 
-    lanes = jnp.broadcast_to(u[:k], (k, k))
-    out_lanes, J_lanes = jax.vmap(lambda v, e: jax.jvp(f, (v,), (e,)))(lanes, jnp.eye(k, dtype=u.dtype))
+        return jax.jvp(f, (uu[:k],), (e,))
+
+    out, tangents = jax.vmap(lane)(jnp.repeat(U, k, axis=0), jnp.tile(jnp.eye(k, dtype=U.dtype), (C, 1)))
+    out, tangents = out.reshape(C, k, -1)[:, 0], tangents.reshape(C, k, -1)
     m = D * n
-    r, sw, J1 = out_lanes[0, :m], out_lanes[0, m:], J_lanes[:, :m].T
-    # d r / d (offset, start state) of drop d: the weighted, masked basis functions on that drop's rows
     basis = jnp.asarray(spec.linear_basis())
-    own = (obs["mask"] * sw.reshape(D, n)).astype(r.dtype)[:, :, None, None] * jnp.eye(D)[:, None, :, None]
-    cols = own * basis.T[None, :, None, :]  # (D, n, D, 1 + n_free)
-    linear = jnp.concatenate([cols[..., 0].reshape(m, D), cols[..., 1:].reshape(m, D * spec.n_free)], axis=1)
-    return r, jnp.concatenate([J1, linear], axis=1)
+
+    def assemble_one(out_c, J_lanes):
+        r, sw, J1 = out_c[:m], out_c[m:], J_lanes[:, :m].T
+        # d r / d (offset, start state) of drop d: the weighted, masked basis functions on that drop's rows
+        own = (obs["mask"] * sw.reshape(D, n)).astype(r.dtype)[:, :, None, None] * jnp.eye(D)[:, None, :, None]
+        cols = own * basis.T[None, :, None, :]  # (D, n, D, 1 + n_free)
+        linear = jnp.concatenate([cols[..., 0].reshape(m, D), cols[..., 1:].reshape(m, D * spec.n_free)], axis=1)
+        return r, jnp.concatenate([J1, linear], axis=1)
+
+    return jax.vmap(assemble_one)(out, tangents)
 
 
 #: Impact times are kept this fraction of a sample inside their sample interval once it is fixed, so that the
@@ -559,8 +579,8 @@ GAIN_TOL = 1e-3
 
 
 def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
-    """One Levenberg-Marquardt chain as ``(init, step, predicted_minimum, m_valid)``: functions on a state dict
-    (code 0: running) and the number of valid samples.
+    """One Levenberg-Marquardt chain as a :class:`_Chain`: functions on a state dict (code 0: running), and the
+    number of valid samples.
 
     Bounds are handled by projection with an active set (a variable at a bound whose gradient points out of
     the box leaves the step). The impact times need more care: the first simulated sample changes when an
@@ -598,11 +618,14 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
     if first_order:
         import optax
 
-    def evaluate(u):
-        r, J = _residual_and_jacobian(spec, u, obs, soil, device)
+    def checked(r, J):
         cost = 0.5 * jnp.sum(r * r)
         ok = jnp.isfinite(cost) & jnp.all(jnp.isfinite(J))
         return jnp.where(ok, cost, jnp.inf), jnp.where(ok, J, 0.0), jnp.where(ok, r, 0.0)
+
+    def evaluate_many(U):
+        """(cost, J, r) of each row of U (C, n_u): the chains' evaluations in one program (see body)."""
+        return jax.vmap(checked)(*_residuals_and_jacobians(spec, U, obs, soil, device))
 
     def interval(u):
         """Sample index k0 of the interval each impact time lies in: t in ((k0 - 1) T, k0 T]."""
@@ -644,7 +667,8 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         t_new = jnp.clip(t_new, lo[P + d], hi[P + d])
         return u.at[P + d].set(t_new)
 
-    def body(st):
+    def propose(st):
+        """The point a chain evaluates next (``u_eval``), with what :func:`finish` needs of the step to it."""
         J, r, u = st["J"], st["r"], st["u"]
         lo_b, hi_b = box(u, st["locked"])
         free = free_of(u, J.T @ r, lo_b, hi_b)
@@ -665,7 +689,19 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
             u_eval = jnp.where(fo_step, u_fo, u_eval)
         else:
             fo_step = jnp.asarray(False)
-        cost_new, J_new, r_new = evaluate(u_eval)
+        to = dict(u_lm=u_lm, u_eval=u_eval, g=g, H=H, dH=dH, free=free, jump=jump, fo_step=fo_step)
+        if first_order:
+            to["fo_state"] = fo_state
+        return to
+
+    def finish(st, step_to, evaluation):
+        """The chain's state after the evaluation (cost, J, r) of ``propose(st)["u_eval"]``."""
+        cost_new, J_new, r_new = evaluation
+        J, r, u = st["J"], st["r"], st["u"]
+        u_lm, u_eval, g, H, dH = (step_to[k] for k in ("u_lm", "u_eval", "g", "H", "dH"))
+        free, jump, fo_step = step_to["free"], step_to["jump"], step_to["fo_step"]
+        pending, fresh = st["pending"], st["fresh"]
+        fo_state = step_to.get("fo_state")
         bad_start = fresh & ~jnp.isfinite(cost_new)
         step = u_lm - u
         predicted = -(g @ step + 0.5 * step @ (H @ step))
@@ -781,7 +817,26 @@ def _lm_chain(spec: Spec, obs, soil, device, lo, hi):
         """The cost at the Gauss-Newton optimum of the chain's local linear model."""
         return gn_optimum(st["u"], st["locked"], st["J"], st["r"], st["cost"])
 
-    return init, body, predicted_minimum, m_valid
+    def body(st):
+        """One iteration of one chain."""
+        step_to = propose(st)
+        return finish(st, step_to, jax.tree.map(lambda x: x[0], evaluate_many(step_to["u_eval"][None])))
+
+    return _Chain(init, body, propose, finish, evaluate_many, predicted_minimum, m_valid)
+
+
+class _Chain(NamedTuple):
+    """A Levenberg-Marquardt chain's functions (:func:`_lm_chain`). ``body(st)`` is ``finish(st, s,
+    evaluate_many(s["u_eval"][None]))`` with ``s = propose(st)``: the loop of several chains vmaps propose and
+    finish over them and evaluates all their points in one call of evaluate_many."""
+
+    init: Callable
+    body: Callable
+    propose: Callable
+    finish: Callable
+    evaluate_many: Callable
+    predicted_minimum: Callable
+    m_valid: jax.Array
 
 
 #: Chain code of a chain stopped because another chain converged lower than it could reach.
@@ -803,7 +858,8 @@ def _levenberg_marquardt(spec: Spec, u_starts, obs, soil, device, lo, hi):
     went on from 3.05 to the minimum, 0.20, in 7 iterations; dropped at once, it left the fit 14-23 % off
     with K_p at its bound (docs/fit.md). Returns the stacked final states.
     """
-    init, step, predicted_minimum, m_valid = _lm_chain(spec, obs, soil, device, lo, hi)
+    chain = _lm_chain(spec, obs, soil, device, lo, hi)
+    init, predicted_minimum, m_valid = chain.init, chain.predicted_minimum, chain.m_valid
     converged_codes = jnp.asarray(_CONVERGED_CODES)
 
     def behind(st):
@@ -819,7 +875,8 @@ def _levenberg_marquardt(spec: Spec, u_starts, obs, soil, device, lo, hi):
 
     def body(st):
         run, _ = active(st)
-        new = jax.vmap(step)(st)
+        step_to = jax.vmap(chain.propose)(st)
+        new = jax.vmap(chain.finish)(st, step_to, chain.evaluate_many(step_to["u_eval"]))
         new = jax.tree.map(lambda a, b: jnp.where(run.reshape(run.shape + (1,) * (a.ndim - 1)), a, b), new, st)
         new["behind"] = jnp.where(run & behind(new), new["behind"] + 1, jnp.where(run, 0, new["behind"]))
         return new

@@ -200,7 +200,8 @@ def test_first_order_step_follows_the_cost_gradient():
     spec, obs = p.spec, inverse._obs(p)
     lo, hi = jnp.asarray(p.lo), jnp.asarray(p.hi)
     u0, h = _gradient_point(p)
-    init, body, _, _ = inverse._lm_chain(spec, obs, p.soil, p.device, lo, hi)
+    chain = inverse._lm_chain(spec, obs, p.soil, p.device, lo, hi)
+    init, body = chain.init, chain.body
     start, after = jax.jit(lambda u: (lambda s: (s, body(s)))(body(init(u))))(u0)
 
     def cost(u):
