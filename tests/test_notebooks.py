@@ -4,7 +4,7 @@ The notebooks run in a ``python3`` kernel that must be the interpreter running p
 the lfwd_jax under test): ``JUPYTER_PREFER_ENV_PATH=1`` makes jupyter_client look for the kernelspec in
 ``sys.prefix/share/jupyter/kernels`` (installed there by ipykernel) before any user-level one, the spec's
 ``python`` is replaced by ``sys.executable``, and a first cell injected into the in-memory copy checks
-``sys.prefix``. The notebooks on disk are not modified.
+``sys.prefix`` and switches on the run's compilation cache. The notebooks on disk are not modified.
 """
 from __future__ import annotations
 
@@ -26,7 +26,12 @@ CHECK_KERNEL = (
     "import sys as _sys\n"
     f"assert _sys.prefix == {sys.prefix!r}, "
     f"f'kernel runs {{_sys.executable}} (prefix {{_sys.prefix}}), tests run {sys.executable}'\n"
-    "del _sys"
+    "del _sys\n"
+    # the run's shared compilation cache ($LFWD_CACHE_DIR, tests/conftest.py), as the lfwd command keeps one: a
+    # program that a test compiled earlier is not compiled again in the kernel (no result depends on it)
+    "import lfwd_jax as _lf\n"
+    "_lf.enable_compilation_cache()\n"
+    "del _lf"
 )
 
 
