@@ -117,8 +117,8 @@ class Record:
         """Sampling interval [s]: the mean over the record, rounded to 12 significant digits. The mean of a
         5 kHz record's stamps can come out 1.9999999999999998e-4 s or 2e-4 s; a fit compiles one program per
         interval (lfwd_jax.inverse.Spec), so without the rounding records of one rate would not share it
-        (one 5 kHz survey compiled twice, 30-50 s each). The rounding changes the interval by at most 5e-13 of
-        itself."""
+        (tests/test_fit.py's 5 kHz record of three drops compiled a program of its own, 48 s). The rounding
+        changes the interval by at most 5e-13 of itself."""
         return float(f"{(self.time[-1] - self.time[0]) / (len(self.time) - 1):.12g}")
 
     @property
