@@ -1852,8 +1852,12 @@ def _refit_step(res: FitResult, p: Prepared) -> tuple[float, str] | None:
       check's limit.
 
     The finer of the two is taken; none below MIN_DT (the fit then keeps its warning). The load-driven mode
-    steps at T / substeps whatever dt_max, so it is never refitted."""
+    steps at T / substeps whatever dt_max, so it is never refitted. Nor is a fit that explains none of its
+    record (R^2 <= 0, a failed fit: a record of noise alone, which the coarse fit ended in a stiff soil and the
+    refit, a second compile, could only fail again)."""
     if not p.auto_step or p.spec.driven or res is None or res.soil is None:
+        return None
+    if not (np.isfinite(res.r_squared) and res.r_squared > 0):
         return None
     co = res.soil.coefficients(res.device.plate_radius)
     step, reason = p.spec.step, None

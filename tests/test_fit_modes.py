@@ -5,6 +5,7 @@ tolerances these share). A separate file so that the two test workers can share 
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -81,8 +82,8 @@ def test_which_fits_are_made_again_with_finer_steps():
     def prepared(step=1e-4, auto=True, driven=False):
         return NS(auto_step=auto, spec=NS(step=step, driven=driven, options=lambda: lf.Options(dt=step, duration=0.04)))
 
-    def estimate(soil):
-        return NS(soil=soil, device=lf.Device())
+    def estimate(soil, r_squared=0.99):
+        return NS(soil=soil, device=lf.Device(), r_squared=r_squared)
 
     medium = lf.SawToothNearField(E_dyn_l=8e7, E_dyn_u=1.6e8, K_p=8e7)
     assert inverse._refit_step(estimate(medium), prepared()) is None
@@ -99,6 +100,9 @@ def test_which_fits_are_made_again_with_finer_steps():
         lf.check_inputs(lf.Device(), stiff, lf.Options(dt=step * 1.01, duration=0.04))  # the largest such step
     for p in (prepared(auto=False), prepared(step=2e-5, driven=True)):
         assert inverse._refit_step(estimate(stiff), p) is None and inverse._refit_step(estimate(stiff_nf), p) is None
+    for r2 in (0.0, -3.0, float("nan")):  # a failed fit, which explains none of its record, is not made again
+        assert inverse._refit_step(estimate(stiff, r2), prepared()) is None
+        assert inverse._refit_step(estimate(stiff_nf, r2), prepared()) is None
     # a start that stiff is fitted at the finer step from the outset (10 kHz: 2 substeps), unless dt_max is given
     rec = reference_record(stiff, fs=10_000, seed=1, name="stiff_soil")
     p = inverse.prepare(rec, soil=stiff)
@@ -156,6 +160,11 @@ def test_record_of_pure_noise_is_a_failed_fit():
     res = lf.fit(rec, soil=START)
     assert not res.converged and res.r_squared <= 0
     assert any("explains none of the record" in w for w in res.warnings), res.warnings
+    # its estimate needs finer steps (a fit that explained the record would be made again), but a failed fit is
+    # not: it was the second of two compiled programs, and could only fail again
+    p = inverse.prepare(rec, soil=START)
+    assert inverse._refit_step(dataclasses.replace(res, r_squared=0.5), p) is not None
+    assert inverse._refit_step(res, p) is None and not res.step_refined
 
 
 def test_optax_first_order_stage():
