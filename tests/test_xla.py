@@ -92,7 +92,8 @@ opt = lf.Options(dt=1e-4, duration=0.04)
 def s_max(E):
     soil = lf.SawToothNearField(E_dyn_l=E, E_dyn_u=2.0 * E, K_p=E)
     return lf.run(lf.Device(), soil, opt, keep=("zp",))[1]["s_max_mm"][0]
-figures = [float(jax.jit(s_max)(8e7)), float(jax.jit(jax.jacfwd(s_max))(8e7))]
+# one program for both (the primal of the jvp is s_max's own evaluation): each process compiles it once
+figures = [float(x) for x in jax.jit(lambda E: jax.jvp(s_max, (E,), (1.0,)))(8e7)]
 """
 
 
