@@ -287,7 +287,7 @@ def test_a_small_study_compiles_quick_and_agrees_to_round_off(st, table, monkeyp
     np.testing.assert_allclose(quick, table, rtol=1e-12, atol=0)
 
 
-def test_elasticities_against_finite_differences(st, table):
+def test_elasticities_against_finite_differences(st, table, tmp_path):
     """wrt="all": the varied fields and every other positive numeric field of the device and the soil."""
     from lfwd_jax.api import run_reduced
     from lfwd_jax.montecarlo import check_wrt
@@ -314,6 +314,15 @@ def test_elasticities_against_finite_differences(st, table):
             fd = (log_evd(j, math.exp(h)) - log_evd(j, math.exp(-h))) / (2 * h)
             col = n.split(".", 1)[1]
             assert e[col][i] == pytest.approx(fd, abs=2e-5), n
+    # their tornado plot (what montecarlo_study.ipynb and the command line's --tornado draw): a bar per field
+    import matplotlib.pyplot as plt
+
+    from lfwd_jax.montecarlo import tornado_plot
+
+    fig = tornado_plot(e, tmp_path / "tornado.png")
+    assert (tmp_path / "tornado.png").stat().st_size > 10_000
+    assert len(fig.axes[0].patches) == len(names)
+    plt.close(fig)
 
 
 def test_elasticities_equal_those_of_the_whole_record(st, monkeypatch):
@@ -597,6 +606,7 @@ def test_cli_bad_input(tmp_path, name):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "cache") == ["s.toml"]
 
 
+@pytest.mark.slow  # the API's elasticities are checked above; this is the command line's copy of them, 45 s
 def test_cli_writes_the_per_sample_elasticities(cli_dir, tmp_path):
     """--elasticities-csv: one row per sample with the API's elasticities of the same study (which the test
     above checks against finite differences), and the JSON's summary is theirs."""

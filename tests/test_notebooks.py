@@ -35,7 +35,15 @@ CHECK_KERNEL = (
 )
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+#: Notebooks that only rerun what faster tests cover: left to ``pytest -m slow``. montecarlo_study.ipynb (45-65 s)
+#: calls lf.montecarlo, its plot, elasticities and tornado, and a vmapped run_reduced, which
+#: tests/test_montecarlo.py (with its command line's --plot and --tornado) and tests/test_batch.py check. The
+#: other notebooks run in every run (fit_record.ipynb fits the README's example record, site_a.csv).
+SLOW = {"montecarlo_study.ipynb"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW else p for p in NOTEBOOKS],
+                         ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path, monkeypatch):
     monkeypatch.setenv("JUPYTER_PREFER_ENV_PATH", "1")
     monkeypatch.setenv("PYDEVD_DISABLE_FILE_VALIDATION", "1")  # quiet debugpy's frozen-modules warning

@@ -123,6 +123,7 @@ def test_a_kept_monte_carlo_chunk_gives_the_same_table(programs, monkeypatch):
     assert np.isfinite(np.asarray(direct)[:, :4]).all()
 
 
+@pytest.mark.slow  # the mechanism is the one of the chunk and the simulation above and below; a fit is 50 s
 def test_a_kept_fit_gives_the_same_result(programs, monkeypatch):
     truth = lf.Cone(E_dyn=6e7)
     rec = reference_record(truth, fs=5000.0, impact_time=3.3e-3, seed=4)
@@ -159,6 +160,7 @@ def test_a_kept_simulation_gives_the_same_series(programs, monkeypatch):
         np.testing.assert_array_equal(kept.evaluation[k], direct.evaluation[k])
 
 
+@pytest.mark.slow  # as the kept fit: two more programs of the same mechanism, 30-35 s
 def test_kept_elasticities_are_the_same(programs, monkeypatch):
     scen = lf.from_dict({"soil": {"model": "cone", "E_dyn": 8e7}})
     st = montecarlo.study(scen, samples=5, vary={"soil": {"E_dyn": {"dist": "lognormal", "median": 8e7, "cov": 0.3}}},
