@@ -93,6 +93,13 @@ SLOW_FILES = ("test_fit.py", "test_fit_modes.py", "test_gradients.py", "test_not
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(SLOW_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))  # stable: the rest keep their order
+    # the tests marked slow (README.md, Quickstart) run only where asked for: by a marker expression (pytest -m
+    # slow, -m "slow or not slow") or by their own node id (tests/test_programs.py::test_a_kept_fit_...)
+    if not config.option.markexpr and not any("::" in str(a) for a in config.args):
+        slow = [item for item in items if item.get_closest_marker("slow")]
+        if slow:
+            config.hook.pytest_deselected(items=slow)
+            items[:] = [item for item in items if not item.get_closest_marker("slow")]
 
 #: Options shared across the modules (each distinct one costs a compile per soil type).
 OPT = lf.Options(dt=1e-5, duration=0.06, drops=1, switching="masked", catch=False)
