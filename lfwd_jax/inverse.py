@@ -1857,7 +1857,7 @@ def _refit_step(res: FitResult, p: Prepared) -> tuple[float, str] | None:
     refit, a second compile, could only fail again)."""
     if not p.auto_step or p.spec.driven or res is None or res.soil is None:
         return None
-    if not (np.isfinite(res.r_squared) and res.r_squared > 0):
+    if _explains_none(res.r_squared):
         return None
     co = res.soil.coefficients(res.device.plate_radius)
     step, reason = p.spec.step, None
@@ -2389,6 +2389,12 @@ def student_t_quantile(prob: float, nu: float) -> float:
     return float(t)
 
 
+def _explains_none(r2: float) -> bool:
+    """True where a fit's R^2 is not above 0 (or not finite): its model explains none of the record, and the fit
+    failed (:func:`_report`'s warning; :func:`_refit_step` makes no refit of it)."""
+    return not (np.isfinite(r2) and r2 > 0)
+
+
 def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, band, force=None, load=None) -> FitResult:
     P, D = spec.n_theta, spec.drops
     code = int(out["code"])
@@ -2523,8 +2529,8 @@ def _report(rec, channel, spec: Spec, out, data, mask, soil, device, t_start, ba
             message = "the impact time ended at the record segment's first sample (the impact precedes the record)"
     if not np.isfinite(out["cost"]):
         converged = False
-    if not (np.isfinite(r2) and r2 > 0):  # worse than the record's mean: converged or not, far from any fit (a
-        # random sweep found lumped starts and band limits above fs/2 ending here; a record of noise alone)
+    if _explains_none(r2):  # worse than the record's mean: converged or not, far from any fit (a random sweep
+        # found lumped starts and band limits above fs/2 ending here; a record of noise alone)
         warnings.append(f"the fitted model explains none of the record (R^2 = {r2:.3g}): the fit failed; do not use its numbers")
         if converged:
             message = f"the fitted model explains none of the record (R^2 = {r2:.3g})"

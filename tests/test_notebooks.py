@@ -37,7 +37,8 @@ CHECK_KERNEL = (
 
 #: Notebooks that only rerun what faster tests cover: left to ``pytest -m slow``. montecarlo_study.ipynb (45-65 s)
 #: calls lf.montecarlo, its plot, elasticities and tornado, and a vmapped run_reduced, which
-#: tests/test_montecarlo.py (with its command line's --plot and --tornado) and tests/test_batch.py check. The
+#: tests/test_montecarlo.py (elasticities and their tornado plot), tests/test_demo.py (the study's plot) and
+#: tests/test_batch.py check. The
 #: other notebooks run in every run (fit_record.ipynb fits the README's example record, site_a.csv).
 SLOW = {"montecarlo_study.ipynb"}
 
